@@ -1,0 +1,96 @@
+"""``companion``: one entry point, one subcommand per job.
+
+Every subcommand has ``--help`` and exits non-zero with a one-line reason on bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from companion.config.errors import ConfigError
+
+log = logging.getLogger("companion")
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from sim.runner import run_headless
+    from sim.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    if args.mavlink:
+        from sim.mavlink.cli import run_mavlink_sim
+
+        return run_mavlink_sim(scenario, args)
+    _, summary = run_headless(scenario, seed=args.seed, truth_dir=Path(args.truth) if args.truth else None,
+                              duration_s=args.duration)
+    _print_summary(summary, args.truth)
+    return 0
+
+
+def _print_summary(summary, truth_dir: str | None) -> None:  # type: ignore[no-untyped-def]
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    con.print(f"[bold]{summary.scenario}[/bold] seed {summary.seed}: {summary.sim_time_s:.2f} s simulated in "
+              f"{summary.wall_time_s:.2f} s ({summary.real_time_factor:.0f}x real time, "
+              f"{summary.steps} steps, up to {summary.max_substeps} contact sub-steps)")
+    p, v = summary.final_pos_ned, summary.final_vel_ned
+    con.print(f"final position NED ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m, velocity ({v[0]:.3f}, {v[1]:.3f}, "
+              f"{v[2]:.3f}) m/s, {'armed' if summary.armed else 'disarmed'}, mode {summary.mode}")
+    if summary.episodes:
+        t = Table(title="contact episodes")
+        for c in ("obstacle", "start s", "end s", "impact m/s", "peak N", "impulse N s", "point_b", "normal"):
+            t.add_column(c)
+        for e in summary.episodes:
+            t.add_row(e.obstacle, f"{e.t_start_s:.4f}", f"{e.t_end_s:.4f}", f"{e.impact_speed_m_s:.3f}",
+                      f"{e.peak_force_n:.1f}", f"{e.impulse_n_s:.4f}",
+                      "(" + ", ".join(f"{x:.2f}" for x in e.point_b) + ")",
+                      "(" + ", ".join(f"{x:.2f}" for x in e.surface_normal_ned) + ")")
+        con.print(t)
+    else:
+        con.print("no contacts")
+    if truth_dir:
+        con.print(f"truth written to {truth_dir}/truth.csv, contacts.jsonl, meta.json")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="companion", description=__doc__)
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v info, -vv debug)")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("sim", help="run the simulator: headless with truth files, or as a MAVLink autopilot")
+    s.add_argument("--scenario", required=True, help="scenario name (configs/scenarios) or TOML file")
+    s.add_argument("--truth", metavar="DIR", help="write truth.csv, contacts.jsonl and meta.json to DIR")
+    s.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    s.add_argument("--duration", type=float, default=None, help="seconds to simulate (default: the scenario's)")
+    s.add_argument("--mavlink", metavar="URL", help="serve MAVLink, e.g. udpout:127.0.0.1:14540")
+    s.add_argument("--speed", type=float, default=1.0, help="MAVLink mode: simulated seconds per wall second")
+    s.add_argument("--tlog", metavar="FILE", help="MAVLink mode: record everything sent and received")
+    s.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4", help="MAVLink personality")
+    s.add_argument("--signing-key", metavar="FILE", help="MAVLink mode: require MAVLink 2 signing with this key")
+    s.set_defaults(func=_cmd_sim)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args))
+    except (ConfigError, FileNotFoundError, KeyError, ValueError) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+        print(f"companion {args.command}: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,333 @@
+"""The simulated autopilot: modes, arming, land detector, and the cascaded
+controller of the paper's Fig. 1 (position controller (5) here, at
+``position_rate_hz``; attitude controller (6) at the physics rate, compiled in
+``sim.kernel``).
+
+It flies on its own *estimate* of the state (``sim.sensors.EstimateModel``), as
+PX4 would. External setpoints (MAVLink offboard/guided, or the in-process
+companion of ``companion evaluate``) come in through ``set_offboard_*``.
+
+Normalised thrust (0..1) maps to newtons through the vehicle's output map:
+``T = N k_f Omega_max^2 rel(thrust_norm)`` (companion.core.vehicle).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from companion.core.frames import G_M_S2, quat_to_rot
+from companion.core.vehicle import VehicleParams
+from sim import kernel as K
+from sim.scenario import AutopilotGains
+from sim.trajectory import WaypointTrajectory
+
+log = logging.getLogger(__name__)
+
+
+class FlightMode(Enum):
+    """Autopilot modes (the MAVLink endpoint maps them onto PX4 / ArduPilot numbers)."""
+
+    MANUAL = "manual"  # disarmed or idle on the ground
+    TAKEOFF = "takeoff"
+    HOLD = "hold"  # hold position (PX4 AUTO.LOITER, ArduPilot LOITER/BRAKE)
+    POSITION = "position"  # hold position, pilot-style (PX4 POSCTL, ArduPilot POSHOLD)
+    MISSION = "mission"  # fly the scenario's waypoints (PX4 AUTO.MISSION, ArduPilot AUTO)
+    LAND = "land"
+    OFFBOARD = "offboard"  # external setpoints (PX4 OFFBOARD, ArduPilot GUIDED / GUIDED_NOGPS)
+
+
+class SetpointKind(Enum):
+    NONE = 0
+    ATTITUDE = 1  # quaternion + collective thrust
+    RATES = 2  # body rates + collective thrust
+    POSITION = 3  # position / velocity / acceleration / yaw targets
+
+
+@dataclass(slots=True)
+class OffboardSetpoint:
+    kind: SetpointKind = SetpointKind.NONE
+    t_s: float = -1.0
+    q_ned_b: np.ndarray | None = None
+    rates_b: np.ndarray | None = None
+    thrust_n: float = 0.0
+    pos_ned: np.ndarray | None = None  # None: not controlled
+    vel_ned: np.ndarray | None = None
+    acc_ned: np.ndarray | None = None
+    yaw_rad: float | None = None
+
+
+class CommandResult(Enum):
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatedState:
+    t_s: float
+    pos_ned: np.ndarray
+    vel_ned: np.ndarray
+    q_ned_b: np.ndarray
+    rates_b: np.ndarray
+
+
+class Autopilot:
+    def __init__(self, vehicle: VehicleParams, gains: AutopilotGains, trajectory: WaypointTrajectory,
+                 ground_z_ned: float = 0.0) -> None:
+        self.vehicle = vehicle
+        self.gains = gains
+        self.trajectory = trajectory
+        self.kp = np.array(gains.kp)
+        self.kd = np.array(gains.kd)
+        self.tilt_max_rad = math.radians(gains.tilt_max_deg)
+        self.pos_period_s = 1.0 / gains.position_rate_hz
+        self.ground_z_ned = ground_z_ned
+        self.armed = False
+        self.mode = FlightMode.MANUAL
+        self.landed = True
+        self.offboard = OffboardSetpoint()
+        self.offboard_loss_timeout_s = 1.0  # PX4 COM_OF_LOSS_T
+        self.offboard_loss_mode = FlightMode.HOLD
+        self.offboard_losses = 0
+        # position-control references
+        self.r_d = np.zeros(3)
+        self.v_d = np.zeros(3)
+        self.a_d = np.zeros(3)
+        self.yaw_d = 0.0
+        self._takeoff_target_z = -1.0
+        self._next_pos_t = 0.0
+        self._q_d = np.array([1.0, 0.0, 0.0, 0.0])
+        self._thrust_n = 0.0
+        self._land_timer_s = 0.0
+        self._last_t = 0.0
+        self.mode_listeners: list = []  # callables(mode, armed) on every change
+
+    # ------------------------------------------------------------------ commands
+    def _set_mode(self, mode: FlightMode, t_s: float) -> None:
+        if mode is not self.mode:
+            log.info("t=%.3f mode %s -> %s", t_s, self.mode.value, mode.value)
+            self.mode = mode
+            for f in self.mode_listeners:
+                f(mode, self.armed)
+
+    def arm(self, t_s: float, est: EstimatedState) -> CommandResult:
+        if self.armed:
+            return CommandResult.ACCEPTED
+        if not self.landed:
+            return CommandResult.DENIED
+        self.armed = True
+        self._hold_here(est)
+        log.info("t=%.3f armed", t_s)
+        for f in self.mode_listeners:
+            f(self.mode, self.armed)
+        return CommandResult.ACCEPTED
+
+    def disarm(self, t_s: float, force: bool = False) -> CommandResult:
+        if not self.armed:
+            return CommandResult.ACCEPTED
+        if not self.landed and not force:
+            return CommandResult.DENIED
+        self.armed = False
+        self._set_mode(FlightMode.MANUAL, t_s)
+        log.info("t=%.3f disarmed", t_s)
+        for f in self.mode_listeners:
+            f(self.mode, self.armed)
+        return CommandResult.ACCEPTED
+
+    def takeoff(self, t_s: float, est: EstimatedState, altitude_m: float | None = None) -> CommandResult:
+        if not self.armed:
+            return CommandResult.DENIED
+        alt = altitude_m if altitude_m is not None else self.gains.takeoff_altitude_m
+        self._hold_here(est)
+        self._takeoff_target_z = self.ground_z_ned - alt
+        self._set_mode(FlightMode.TAKEOFF, t_s)
+        return CommandResult.ACCEPTED
+
+    def land(self, t_s: float, est: EstimatedState) -> CommandResult:
+        if not self.armed:
+            return CommandResult.DENIED
+        self._hold_here(est)
+        self._land_timer_s = 0.0
+        self._set_mode(FlightMode.LAND, t_s)
+        return CommandResult.ACCEPTED
+
+    def set_mode(self, mode: FlightMode, t_s: float, est: EstimatedState) -> CommandResult:
+        if mode is FlightMode.OFFBOARD:
+            if not self.offboard_stream_ok(t_s):
+                return CommandResult.DENIED
+            self._set_mode(mode, t_s)
+            return CommandResult.ACCEPTED
+        if mode is FlightMode.LAND:
+            return self.land(t_s, est)
+        if mode is FlightMode.TAKEOFF:
+            return self.takeoff(t_s, est)
+        if mode in (FlightMode.HOLD, FlightMode.POSITION):
+            if self.mode is not mode:
+                self._hold_here(est)
+            self._set_mode(mode, t_s)
+            return CommandResult.ACCEPTED
+        if mode is FlightMode.MISSION:
+            if self.trajectory.empty:
+                return CommandResult.DENIED
+            self._set_mode(mode, t_s)
+            return CommandResult.ACCEPTED
+        if mode is FlightMode.MANUAL:
+            if self.armed and not self.landed:
+                return CommandResult.DENIED
+            self._set_mode(mode, t_s)
+            return CommandResult.ACCEPTED
+        return CommandResult.DENIED
+
+    # offboard setpoint stream
+    offboard_stream_min_hz = 2.0
+    offboard_stream_min_s = 1.0
+
+    def set_offboard(self, sp: OffboardSetpoint) -> None:
+        if self._stream_start_t < 0 or sp.t_s - self.offboard.t_s > 1.0 / self.offboard_stream_min_hz:
+            self._stream_start_t = sp.t_s
+        self.offboard = sp
+
+    _stream_start_t = -1.0
+
+    def offboard_stream_ok(self, t_s: float) -> bool:
+        """PX4: setpoints faster than 2 Hz for at least 1 s before OFFBOARD is accepted."""
+        sp = self.offboard
+        if sp.kind is SetpointKind.NONE or self._stream_start_t < 0:
+            return False
+        if t_s - sp.t_s > 1.0 / self.offboard_stream_min_hz:
+            return False
+        return sp.t_s - self._stream_start_t >= self.offboard_stream_min_s - 1e-9
+
+    def _hold_here(self, est: EstimatedState) -> None:
+        self.r_d = est.pos_ned.copy()
+        self.v_d = np.zeros(3)
+        self.a_d = np.zeros(3)
+        R = quat_to_rot(est.q_ned_b)
+        self.yaw_d = math.atan2(R[1, 0], R[0, 0])
+
+    def set_hover_state(self, est: EstimatedState) -> None:
+        """Start armed and flying (scenarios with ``initial.state = "hover"``)."""
+        self.armed = True
+        self.landed = False
+        self._hold_here(est)
+        self.mode = FlightMode.HOLD
+        self._thrust_n = self.vehicle.weight_n
+
+    # ----------------------------------------------------------------- control
+    def update(self, est: EstimatedState, C: np.ndarray) -> None:
+        """Fill the kernel's control vector for this physics step."""
+        t = est.t_s
+        dt = t - self._last_t
+        self._last_t = t
+        C[K.C_EST_Q : K.C_EST_Q + 4] = est.q_ned_b
+        C[K.C_EST_W : K.C_EST_W + 3] = est.rates_b
+        self._update_land_detector(est, dt)
+        if not self.armed:
+            C[K.C_MODE] = K.MODE_OFF
+            return
+        if self.mode is FlightMode.OFFBOARD and t - self.offboard.t_s > self.offboard_loss_timeout_s:
+            self.offboard_losses += 1
+            log.warning("t=%.3f offboard setpoints lost for %.2f s: failsafe to %s",
+                        t, t - self.offboard.t_s, self.offboard_loss_mode.value)
+            self._hold_here(est)
+            self._set_mode(self.offboard_loss_mode, t)
+        if self.mode is FlightMode.MANUAL or (self.landed and self.mode in (FlightMode.HOLD, FlightMode.POSITION)):
+            C[K.C_MODE] = K.MODE_IDLE
+            return
+        if self.mode is FlightMode.OFFBOARD and self.offboard.kind in (SetpointKind.ATTITUDE, SetpointKind.RATES):
+            sp = self.offboard
+            if sp.kind is SetpointKind.ATTITUDE:
+                C[K.C_MODE] = K.MODE_ATTITUDE
+                C[K.C_QD : K.C_QD + 4] = sp.q_ned_b
+            else:
+                C[K.C_MODE] = K.MODE_RATES
+                C[K.C_WD : K.C_WD + 3] = sp.rates_b
+            C[K.C_THRUST] = min(max(sp.thrust_n, 0.0), self.vehicle.thrust_max_n)
+            if self.landed and sp.thrust_n > 0.6 * self.vehicle.weight_n:
+                self.landed = False
+            return
+        if t + 1e-12 >= self._next_pos_t:
+            self._next_pos_t = t + self.pos_period_s
+            self._update_reference(est)
+            self._position_control(est)
+        C[K.C_MODE] = K.MODE_ATTITUDE
+        C[K.C_QD : K.C_QD + 4] = self._q_d
+        C[K.C_THRUST] = self._thrust_n
+
+    def _update_reference(self, est: EstimatedState) -> None:
+        t = est.t_s
+        dt = self.pos_period_s
+        if self.mode is FlightMode.TAKEOFF:
+            self.landed = False
+            step = self.gains.takeoff_speed_m_s * dt
+            if self.r_d[2] - step > self._takeoff_target_z:
+                self.r_d[2] -= step
+                self.v_d = np.array([0.0, 0.0, -self.gains.takeoff_speed_m_s])
+            else:
+                self.r_d[2] = self._takeoff_target_z
+                self.v_d = np.zeros(3)
+                if abs(est.pos_ned[2] - self._takeoff_target_z) < 0.1:
+                    self._set_mode(FlightMode.HOLD, t)
+            self.a_d = np.zeros(3)
+        elif self.mode is FlightMode.LAND:
+            v = self.gains.land_speed_m_s
+            # ramp the reference down, but never far below the vehicle (no wind-up into the ground)
+            self.r_d[2] = min(self.r_d[2] + v * dt, est.pos_ned[2] + 0.3)
+            self.v_d = np.array([0.0, 0.0, v])
+            self.a_d = np.zeros(3)
+        elif self.mode is FlightMode.MISSION:
+            p, vel, acc, yaw = self.trajectory.sample(t)
+            self.r_d, self.v_d, self.a_d, self.yaw_d = p, vel, acc, yaw
+        elif self.mode is FlightMode.OFFBOARD and self.offboard.kind is SetpointKind.POSITION:
+            sp = self.offboard
+            if sp.pos_ned is not None:
+                self.r_d = sp.pos_ned.copy()
+            else:
+                self.r_d = est.pos_ned.copy()
+            self.v_d = sp.vel_ned.copy() if sp.vel_ned is not None else np.zeros(3)
+            self.a_d = sp.acc_ned.copy() if sp.acc_ned is not None else np.zeros(3)
+            if sp.pos_ned is None:
+                # velocity control: no position error feedback
+                self.r_d = est.pos_ned.copy()
+            if sp.yaw_rad is not None:
+                self.yaw_d = sp.yaw_rad
+
+    def _position_control(self, est: EstimatedState) -> None:
+        """Paper (5) and the attitude/thrust extraction (compiled: ``sim.kernel.position_control``)."""
+        T = K.position_control(self.vehicle.mass_kg, G_M_S2, self.kp, self.kd, self.tilt_max_rad, self.yaw_d,
+                               self.r_d, self.v_d, self.a_d, est.pos_ned, est.vel_ned, est.q_ned_b, self._q_d)
+        if self.mode is FlightMode.LAND and self.landed:
+            T = 0.0
+        self._thrust_n = min(max(T, 0.0), self.vehicle.thrust_max_n)
+        if self.landed and self.mode is not FlightMode.LAND and self._thrust_n > 0.9 * self.vehicle.weight_n:
+            self.landed = False
+
+    def _update_land_detector(self, est: EstimatedState, dt: float) -> None:
+        """PX4-like: slow vertical speed, low rotation and low thrust for 1 s -> landed."""
+        if not self.armed or self.landed:
+            return
+        near_ground = est.pos_ned[2] > self.ground_z_ned - 0.5
+        if not near_ground:
+            self._land_timer_s = 0.0
+            return
+        w = est.rates_b
+        still = abs(est.vel_ned[2]) < 0.25 and math.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2) < math.radians(20)
+        low_thrust = self._thrust_n < 0.7 * self.vehicle.weight_n or self.mode is FlightMode.LAND
+        if near_ground and still and low_thrust and self.mode in (FlightMode.LAND, FlightMode.HOLD,
+                                                                   FlightMode.POSITION, FlightMode.OFFBOARD):
+            # in LAND the controller keeps pushing down: require the reference to be below the vehicle
+            if self.mode is not FlightMode.LAND or self.r_d[2] > est.pos_ned[2] + 0.1:
+                self._land_timer_s += dt
+        else:
+            self._land_timer_s = 0.0
+        if self._land_timer_s >= 1.0:
+            self.landed = True
+            self._land_timer_s = 0.0
+            log.info("t=%.3f autopilot land detector: landed", est.t_s)
+            if self.mode is FlightMode.LAND:
+                self.disarm(est.t_s)

@@ -1,0 +1,191 @@
+"""IMU and state-estimate models.
+
+The IMU integrates specific force and body rate over each sample interval (a
+delta-velocity / delta-angle sensor, so a 1 ms impact between two 4 ms samples
+is not missed) and reports their averages, plus noise: white noise with per-
+sample sigma = density * sqrt(rate), a bias random walk, and a turn-on bias drawn
+once. The sample is stamped at the end of its interval (a group delay of half
+an interval, as a real ODR-averaged IMU has).
+
+The autopilot's state estimate (attitude, rates, position, velocity) is the
+truth plus white noise of the profile's size; the simulated autopilot flies on
+it and the MAVLink endpoint reports it.
+
+All randomness from one seeded ``numpy.random.Generator``, drawn in blocks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.scenario import Estimate, ImuProfileName
+
+
+@dataclass(frozen=True, slots=True)
+class ImuProfile:
+    name: str
+    gyro_noise_density: float  # rad/s/sqrt(Hz)
+    accel_noise_density: float  # m/s^2/sqrt(Hz)
+    gyro_bias_rw: float  # rad/s/sqrt(s)
+    accel_bias_rw: float  # m/s^2/sqrt(s)
+    gyro_turn_on_sigma: float  # rad/s
+    accel_turn_on_sigma: float  # m/s^2
+    gyro_vibration_sigma: float = 0.0  # rad/s per sample, broadband vibration when motors spin
+    accel_vibration_sigma: float = 0.0  # m/s^2 per sample
+    attitude_noise_deg: float = 0.0
+    position_noise_m: float = 0.0
+    velocity_noise_m_s: float = 0.0
+
+
+DEG = math.pi / 180.0
+IMU_PROFILES: dict[ImuProfileName, ImuProfile] = {
+    ImuProfileName.IDEAL: ImuProfile("ideal", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+    # TDK ICM-42688-P datasheet: 2.8 mdps/sqrt(Hz), 70 ug/sqrt(Hz). Residual turn-on
+    # biases after the autopilot's calibration; bias instability from the datasheet's order.
+    ImuProfileName.ICM42688: ImuProfile(
+        "icm42688",
+        gyro_noise_density=2.8e-3 * DEG,
+        accel_noise_density=70e-6 * 9.80665,
+        gyro_bias_rw=1.0e-5,
+        accel_bias_rw=1.0e-4,
+        gyro_turn_on_sigma=0.05 * DEG,
+        accel_turn_on_sigma=0.01,
+        attitude_noise_deg=0.05,
+        position_noise_m=0.01,
+        velocity_noise_m_s=0.02,
+    ),
+    # An older MEMS part (MPU-6000 densities) on a vibrating frame.
+    ImuProfileName.NOISY: ImuProfile(
+        "noisy",
+        gyro_noise_density=5e-3 * DEG,
+        accel_noise_density=400e-6 * 9.80665,
+        gyro_bias_rw=5.0e-5,
+        accel_bias_rw=5.0e-4,
+        gyro_turn_on_sigma=0.2 * DEG,
+        accel_turn_on_sigma=0.05,
+        gyro_vibration_sigma=0.02,
+        accel_vibration_sigma=0.3,
+        attitude_noise_deg=0.2,
+        position_noise_m=0.03,
+        velocity_noise_m_s=0.05,
+    ),
+}
+
+
+class NoiseBlock:
+    """Standard normal draws served one 3-vector at a time from pre-drawn blocks."""
+
+    def __init__(self, rng: np.random.Generator, block: int = 4096) -> None:
+        self._rng = rng
+        self._block = block
+        self._buf = rng.standard_normal((block, 3))
+        self._i = 0
+
+    def next3(self) -> np.ndarray:
+        if self._i >= self._block:
+            self._buf = self._rng.standard_normal((self._block, 3))
+            self._i = 0
+        v = self._buf[self._i]
+        self._i += 1
+        return v
+
+
+class ImuModel:
+    """Accumulates the kernel's per-step integrals and emits noisy averaged samples."""
+
+    def __init__(self, profile: ImuProfile, rate_hz: float, physics_dt_s: float, rng: np.random.Generator):
+        self.profile = profile
+        self.steps_per_sample = max(1, round(1.0 / (rate_hz * physics_dt_s)))
+        self.period_s = self.steps_per_sample * physics_dt_s
+        self.rate_hz = 1.0 / self.period_s
+        self._noise = NoiseBlock(rng)
+        p = profile
+        self.gyro_bias = rng.standard_normal(3) * p.gyro_turn_on_sigma
+        self.accel_bias = rng.standard_normal(3) * p.accel_turn_on_sigma
+        self._sig_g = p.gyro_noise_density * math.sqrt(self.rate_hz)
+        self._sig_a = p.accel_noise_density * math.sqrt(self.rate_hz)
+        self._rw_g = p.gyro_bias_rw * math.sqrt(self.period_s)
+        self._rw_a = p.accel_bias_rw * math.sqrt(self.period_s)
+        self._noisy = any(
+            x > 0
+            for x in (p.gyro_noise_density, p.accel_noise_density, p.gyro_bias_rw, p.accel_bias_rw,
+                      p.gyro_turn_on_sigma, p.accel_turn_on_sigma, p.gyro_vibration_sigma,
+                      p.accel_vibration_sigma)
+        )
+        self._dv = np.zeros(3)
+        self._dth = np.zeros(3)
+        self._n = 0
+
+    def accumulate(self, dv_b: np.ndarray, dtheta_b: np.ndarray) -> bool:
+        """Add one physics step's integrals; True when a sample is complete."""
+        self._dv += dv_b
+        self._dth += dtheta_b
+        self._n += 1
+        return self._n >= self.steps_per_sample
+
+    def take(self, motors_spinning: bool) -> tuple[np.ndarray, np.ndarray]:
+        """The completed sample ``(accel_b, gyro_b)``; resets the integrators."""
+        T = self.period_s
+        accel = self._dv / T
+        gyro = self._dth / T
+        self._dv = np.zeros(3)
+        self._dth = np.zeros(3)
+        self._n = 0
+        if not self._noisy:
+            return accel, gyro
+        p = self.profile
+        sa = self._sig_a
+        sg = self._sig_g
+        if motors_spinning:
+            sa = math.hypot(sa, p.accel_vibration_sigma)
+            sg = math.hypot(sg, p.gyro_vibration_sigma)
+        accel = accel + self.accel_bias + sa * self._noise.next3()
+        gyro = gyro + self.gyro_bias + sg * self._noise.next3()
+        self.accel_bias = self.accel_bias + self._rw_a * self._noise.next3()
+        self.gyro_bias = self.gyro_bias + self._rw_g * self._noise.next3()
+        return accel, gyro
+
+
+class EstimateModel:
+    """The autopilot's estimate: truth plus white noise (attitude as a small random rotation)."""
+
+    def __init__(self, profile: ImuProfile, override: Estimate, physics_dt_s: float, rng: np.random.Generator):
+        att = override.attitude_noise_deg if override.attitude_noise_deg is not None else profile.attitude_noise_deg
+        pos = override.position_noise_m if override.position_noise_m is not None else profile.position_noise_m
+        vel = override.velocity_noise_m_s if override.velocity_noise_m_s is not None else profile.velocity_noise_m_s
+        self.att_sigma_rad = att * DEG
+        self.pos_sigma_m = pos
+        self.vel_sigma_m_s = vel
+        # the rate loop sees the gyro at the physics rate
+        self.rate_sigma = profile.gyro_noise_density * math.sqrt(1.0 / physics_dt_s)
+        self._noise = NoiseBlock(rng)
+
+    def attitude(self, q: np.ndarray) -> np.ndarray:
+        if self.att_sigma_rad == 0.0:
+            return q.copy()
+        e = self._noise.next3() * (self.att_sigma_rad / 2.0)
+        w, x, y, z = q
+        # q ⊗ [1, e] (small body-frame rotation), renormalised
+        r = np.array([w - x * e[0] - y * e[1] - z * e[2],
+                      x + w * e[0] + y * e[2] - z * e[1],
+                      y + w * e[1] - x * e[2] + z * e[0],
+                      z + w * e[2] + x * e[1] - y * e[0]])
+        return r / np.linalg.norm(r)
+
+    def rates(self, w_b: np.ndarray, gyro_bias: np.ndarray) -> np.ndarray:
+        if self.rate_sigma == 0.0 and not gyro_bias.any():
+            return w_b.copy()
+        return w_b + gyro_bias + self.rate_sigma * self._noise.next3()
+
+    def position(self, p: np.ndarray) -> np.ndarray:
+        if self.pos_sigma_m == 0.0:
+            return p.copy()
+        return p + self.pos_sigma_m * self._noise.next3()
+
+    def velocity(self, v: np.ndarray) -> np.ndarray:
+        if self.vel_sigma_m_s == 0.0:
+            return v.copy()
+        return v + self.vel_sigma_m_s * self._noise.next3()

@@ -1,0 +1,332 @@
+"""The simulator: the world, the vehicle, its sensors and its autopilot, stepped
+at the physics rate, with a ground-truth record.
+
+One ``Simulator`` is driven by every user: ``companion sim`` (headless, truth
+files), the MAVLink endpoint (``sim.mavlink``), and ``companion evaluate``
+(in-process, the companion's pipeline fed sample by sample).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.config.vehicle import load_vehicle
+from companion.core.frames import G_M_S2, euler_to_quat, quat_to_rot
+from companion.core.vehicle import VehicleParams
+from sim import kernel as K
+from sim.autopilot import Autopilot, EstimatedState, FlightMode
+from sim.materials import material
+from sim.scenario import ActionKind, InitialState, Scenario
+from sim.sensors import IMU_PROFILES, EstimateModel, ImuModel
+from sim.trajectory import WaypointTrajectory
+from sim.truth import ContactEpisode, TruthRecorder
+from sim.wind import WindModel
+
+log = logging.getLogger(__name__)
+
+EPISODE_MERGE_GAP_S = 0.010  # contacts with one obstacle closer than this in time are one episode
+WIND_RATE_HZ = 100.0
+
+
+@dataclass(frozen=True, slots=True)
+class SimImuSample:
+    t_s: float
+    accel_b: np.ndarray
+    gyro_b: np.ndarray
+
+
+class Simulator:
+    def __init__(self, scenario: Scenario, *, seed: int | None = None, vehicle: VehicleParams | None = None,
+                 record_truth: bool = True) -> None:
+        self.scenario = scenario
+        self.seed = scenario.seed if seed is None else seed
+        self.vehicle = vehicle if vehicle is not None else load_vehicle(scenario.vehicle)
+        v = self.vehicle
+        ph = scenario.physics
+        self.dt_s = 1.0 / ph.rate_hz
+        self.step_index = 0
+        rng_imu, rng_est, rng_wind = (np.random.default_rng(s) for s in np.random.SeedSequence(self.seed).spawn(3))
+
+        # ---- kernel parameters
+        P = np.zeros(K.P_LEN)
+        P[K.P_MASS] = v.mass_kg
+        P[K.P_G] = G_M_S2 if ph.gravity else 0.0
+        P[K.P_KF] = v.k_f
+        P[K.P_KM] = v.k_m
+        P[K.P_TAU_UP] = v.tau_up_s
+        P[K.P_TAU_DN] = v.tau_down_s
+        P[K.P_MOTOR_LAG] = 1.0 if ph.motor_lag else 0.0
+        P[K.P_THRUST_SCALE] = ph.thrust_scale
+        P[K.P_DRAG : K.P_DRAG + 3] = v.drag_lin_b
+        P[K.P_ROTOR_DRAG] = v.rotor_drag_coeff
+        P[K.P_OMEGA_MIN] = v.omega_min_rad_s
+        P[K.P_OMEGA_MAX] = v.omega_max_rad_s
+        g = scenario.autopilot
+        P[K.P_ATT_C] = g.att_c
+        P[K.P_KW : K.P_KW + 3] = g.att_kw
+        P[K.P_IMU : K.P_IMU + 3] = v.imu_pos_b
+        P[K.P_THR_FAC] = v.thrust_model_factor
+        P[K.P_MAX_SUB] = ph.max_substeps
+        self.P = P
+        self.inertia = np.ascontiguousarray(v.inertia_kg_m2, dtype=float)
+        self.inertia_inv = np.linalg.inv(self.inertia)
+        self.rotor_pos = np.ascontiguousarray(v.rotor_pos_b, dtype=float)
+        self.spin = np.ascontiguousarray(v.rotor_spin, dtype=float)
+        B = v.allocation_matrix()
+        A = np.vstack([-B[2], B[3], B[4], B[5]]) * 1.0  # [T, m_x, m_y, m_z] = A u
+        self.Minv = np.ascontiguousarray(np.linalg.pinv(A))
+        self.pts = np.ascontiguousarray(v.contact_points_b, dtype=float)
+
+        # ---- world: ground first, then the scenario's obstacles
+        self.obstacle_names = ["ground"]
+        rows = [self._plane_row([0.0, 0.0, 0.0], [0.0, 0.0, -1.0], scenario.ground_material)]
+        for ob in scenario.obstacles:
+            self.obstacle_names.append(ob.name)
+            if ob.type == "plane":
+                assert ob.point_ned_m is not None and ob.normal_ned is not None
+                rows.append(self._plane_row(ob.point_ned_m, ob.normal_ned, ob.material))
+            else:
+                assert ob.center_ned_m is not None and ob.size_m is not None
+                rows.append(self._box_row(ob.center_ned_m, ob.size_m, ob.yaw_deg, ob.material))
+        self.O = np.ascontiguousarray(np.array(rows))
+        self.CS = np.zeros((self.pts.shape[0], self.O.shape[0], 4))
+        self.E = np.zeros((self.O.shape[0], K.E_LEN))
+
+        # ---- state
+        n = v.n_rotors
+        self.X = np.zeros(K.X_ROT + n)
+        ini = scenario.initial
+        q0 = euler_to_quat(0.0, 0.0, math.radians(ini.yaw_deg))
+        self.X[K.X_Q : K.X_Q + 4] = q0
+        self.X[K.X_VEL : K.X_VEL + 3] = ini.vel_ned_m_s
+        pos = np.array(ini.pos_ned_m, dtype=float)
+        if ini.state is InitialState.LANDED:
+            pos[2] = self._resting_z(scenario.ground_material)
+            self.X[K.X_VEL : K.X_VEL + 3] = 0.0
+        self.X[K.X_POS : K.X_POS + 3] = pos
+        self.C = np.zeros(K.C_MOTORS + n)
+        self.C[K.C_QD] = 1.0
+        self.Y = np.zeros(K.Y_LEN)
+        self.omega_cmd = np.zeros(n)
+        self.m_cmd_b = np.zeros(3)
+        self.f_app_ned = np.zeros(3)
+        self.m_app_b = np.zeros(3)
+
+        # ---- sensors, wind, autopilot
+        profile = IMU_PROFILES[scenario.imu.profile]
+        self.imu = ImuModel(profile, scenario.imu.rate_hz, self.dt_s, rng_imu)
+        self.estimate_model = EstimateModel(profile, scenario.estimate, self.dt_s, rng_est)
+        self.wind = WindModel(scenario.wind, 1.0 / WIND_RATE_HZ, rng_wind)
+        self._wind_every = max(1, round(1.0 / (WIND_RATE_HZ * self.dt_s)))
+        self.wind_ned = self.wind.mean_ned.copy()
+        self.trajectory = WaypointTrajectory(scenario.reference.waypoints, scenario.reference.yaw_deg)
+        self.autopilot = Autopilot(v, scenario.autopilot, self.trajectory)
+        self.est = self._estimate()
+        if ini.state is InitialState.HOVER:
+            self.autopilot.set_hover_state(self.est)
+            w_h = v.omega_hover_rad_s / math.sqrt(ph.thrust_scale)
+            self.X[K.X_ROT : K.X_ROT + n] = w_h
+            if not self.trajectory.empty and scenario.autostart:
+                self.autopilot.mode = FlightMode.MISSION
+        self._actions = sorted(scenario.reference.actions, key=lambda a: a.t_s) if scenario.autostart else []
+        self._next_action = 0
+
+        self.truth = TruthRecorder(n, capacity=int(scenario.duration_s / self.dt_s) + 2) if record_truth else None
+        self.episodes: list[ContactEpisode] = []
+        self.imu_listeners: list[Callable[[SimImuSample], None]] = []
+        self.episode_listeners: list[Callable[[ContactEpisode], None]] = []
+        self.pre_step_hooks: list[Callable[[Simulator], None]] = []
+        self.last_imu: SimImuSample | None = None
+        self.max_substeps_used = 1
+        if self.truth is not None:
+            self.truth.record(0.0, self.X, np.zeros(3), np.zeros(3), np.zeros(3), self.omega_cmd)
+
+    # ----------------------------------------------------------------- world rows
+    @staticmethod
+    def _plane_row(point: list[float], normal: list[float], mat_name: str) -> np.ndarray:
+        m = material(mat_name)
+        r = np.zeros(K.O_LEN)
+        n = np.array(normal, dtype=float)
+        r[K.O_TYPE] = 0
+        r[K.O_P0 : K.O_P0 + 3] = point
+        r[K.O_N : K.O_N + 3] = n / np.linalg.norm(n)
+        r[K.O_K], r[K.O_ALPHA], r[K.O_MU], r[K.O_NEXP], r[K.O_KT] = m.k, m.alpha_s_m, m.mu, m.n, m.tangential_ratio
+        return r
+
+    @staticmethod
+    def _box_row(center: list[float], size: list[float], yaw_deg: float, mat_name: str) -> np.ndarray:
+        m = material(mat_name)
+        r = np.zeros(K.O_LEN)
+        c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        r[K.O_TYPE] = 1
+        r[K.O_P0 : K.O_P0 + 3] = center
+        r[K.O_R : K.O_R + 9] = R.ravel()
+        r[K.O_HALF : K.O_HALF + 3] = np.array(size) / 2.0
+        r[K.O_K], r[K.O_ALPHA], r[K.O_MU], r[K.O_NEXP], r[K.O_KT] = m.k, m.alpha_s_m, m.mu, m.n, m.tangential_ratio
+        return r
+
+    def _resting_z(self, mat_name: str) -> float:
+        """CoM height at which the lowest contact points carry the weight (static equilibrium)."""
+        m = material(mat_name)
+        zmax = float(self.pts[:, 2].max())
+        feet = int(np.sum(np.abs(self.pts[:, 2] - zmax) < 1e-9))
+        depth = (self.vehicle.weight_n / feet / m.k) ** (1.0 / m.n) if self.scenario.physics.gravity else 0.0
+        return -zmax + depth
+
+    # ------------------------------------------------------------------- stepping
+    @property
+    def t_s(self) -> float:
+        return self.step_index * self.dt_s
+
+    def _estimate(self) -> EstimatedState:
+        X = self.X
+        em = self.estimate_model
+        return EstimatedState(
+            t_s=self.t_s,
+            pos_ned=em.position(X[K.X_POS : K.X_POS + 3]),
+            vel_ned=em.velocity(X[K.X_VEL : K.X_VEL + 3]),
+            q_ned_b=em.attitude(X[K.X_Q : K.X_Q + 4]),
+            rates_b=em.rates(X[K.X_W : K.X_W + 3], self.imu.gyro_bias),
+        )
+
+    def _run_actions(self) -> None:
+        t = self.t_s
+        ap = self.autopilot
+        while self._next_action < len(self._actions) and self._actions[self._next_action].t_s <= t + 1e-12:
+            a = self._actions[self._next_action]
+            self._next_action += 1
+            if a.action is ActionKind.ARM:
+                res = ap.arm(t, self.est)
+            elif a.action is ActionKind.DISARM:
+                res = ap.disarm(t)
+            elif a.action is ActionKind.TAKEOFF:
+                if not ap.armed:
+                    ap.arm(t, self.est)
+                res = ap.takeoff(t, self.est, a.altitude_m)
+            elif a.action is ActionKind.LAND:
+                res = ap.land(t, self.est)
+            elif a.action is ActionKind.MISSION:
+                res = ap.set_mode(FlightMode.MISSION, t, self.est)
+            else:
+                res = ap.set_mode(FlightMode.HOLD, t, self.est)
+            log.info("t=%.3f scenario action %s: %s", t, a.action.value, res.name)
+
+    def _applied_wrench(self, t: float) -> None:
+        self.f_app_ned[:] = 0.0
+        self.m_app_b[:] = 0.0
+        if not self.scenario.applied:
+            return
+        R = quat_to_rot(self.X[K.X_Q : K.X_Q + 4])
+        for a in self.scenario.applied:
+            if t < a.t_start_s or t >= a.t_end_s:
+                continue
+            w = 1.0
+            if a.ramp_s > 0:
+                w = min(1.0, (t - a.t_start_s) / a.ramp_s, (a.t_end_s - t) / a.ramp_s)
+            f_ned = np.zeros(3)
+            if a.force_ned_n is not None:
+                f_ned = np.array(a.force_ned_n) * w
+            elif a.force_b_n is not None:
+                f_ned = R @ (np.array(a.force_b_n) * w)
+            self.f_app_ned += f_ned
+            f_b = R.T @ f_ned
+            self.m_app_b += np.cross(np.array(a.point_b_m), f_b)
+            if a.torque_b_nm is not None:
+                self.m_app_b += np.array(a.torque_b_nm) * w
+            elif a.torque_ned_nm is not None:
+                self.m_app_b += R.T @ (np.array(a.torque_ned_nm) * w)
+
+    def step(self) -> None:
+        """Advance one physics step."""
+        for hook in self.pre_step_hooks:
+            hook(self)
+        t0 = self.t_s
+        self._run_actions()
+        self.autopilot.update(self.est, self.C)
+        self._applied_wrench(t0)
+        if self.step_index % self._wind_every == 0:
+            self.wind_ned = self.wind.update()
+        K.step(self.P, self.inertia, self.inertia_inv, self.rotor_pos, self.spin, self.Minv, self.pts, self.O,
+               self.X, self.CS, self.E, self.C, self.f_app_ned, self.m_app_b, self.wind_ned, t0, self.dt_s,
+               self.Y, self.omega_cmd, self.m_cmd_b)
+        self.step_index += 1
+        t1 = self.t_s
+        Y = self.Y
+        nsub = int(Y[K.Y_NSUB])
+        if nsub > self.max_substeps_used:
+            self.max_substeps_used = nsub
+        inv = 1.0 / self.dt_s
+        if self.truth is not None:
+            self.truth.record(t1, self.X, Y[K.Y_FEXT_NED : K.Y_FEXT_NED + 3] * inv,
+                              Y[K.Y_MEXT_B : K.Y_MEXT_B + 3] * inv, Y[K.Y_FDRAG_NED : K.Y_FDRAG_NED + 3] * inv,
+                              self.omega_cmd)
+        self._close_episodes(t1)
+        if self.imu.accumulate(Y[K.Y_DV_B : K.Y_DV_B + 3], Y[K.Y_DTHETA_B : K.Y_DTHETA_B + 3]):
+            spinning = bool(self.X[K.X_ROT] > 1.0)
+            accel, gyro = self.imu.take(spinning)
+            sample = SimImuSample(t1, accel, gyro)
+            self.last_imu = sample
+            for f in self.imu_listeners:
+                f(sample)
+        self.est = self._estimate()
+
+    def _close_episodes(self, t: float) -> None:
+        E = self.E
+        for j in range(E.shape[0]):
+            if E[j, K.E_ACTIVE] > 0.0 and t - E[j, K.E_T_LAST] > EPISODE_MERGE_GAP_S:
+                ep = ContactEpisode.from_row(self.obstacle_names[j], E[j])
+                E[j, K.E_ACTIVE] = 0.0
+                self.episodes.append(ep)
+                for f in self.episode_listeners:
+                    f(ep)
+
+    def finish(self) -> None:
+        """Close any contact episode still open (e.g. resting on the ground at the end)."""
+        E = self.E
+        for j in range(E.shape[0]):
+            if E[j, K.E_ACTIVE] > 0.0:
+                ep = ContactEpisode.from_row(self.obstacle_names[j], E[j], open_at_end=True)
+                E[j, K.E_ACTIVE] = 0.0
+                self.episodes.append(ep)
+                for f in self.episode_listeners:
+                    f(ep)
+        self.episodes.sort(key=lambda e: e.t_start_s)
+
+    def run(self, duration_s: float | None = None) -> None:
+        n = round((duration_s if duration_s is not None else self.scenario.duration_s) / self.dt_s)
+        for _ in range(n):
+            self.step()
+        self.finish()
+
+    # ------------------------------------------------------------- conveniences
+    @property
+    def pos_ned(self) -> np.ndarray:
+        return self.X[K.X_POS : K.X_POS + 3].copy()
+
+    @property
+    def vel_ned(self) -> np.ndarray:
+        return self.X[K.X_VEL : K.X_VEL + 3].copy()
+
+    @property
+    def q_ned_b(self) -> np.ndarray:
+        return self.X[K.X_Q : K.X_Q + 4].copy()
+
+    @property
+    def omega_b(self) -> np.ndarray:
+        return self.X[K.X_W : K.X_W + 3].copy()
+
+    @property
+    def rotor_speeds(self) -> np.ndarray:
+        return self.X[K.X_ROT :].copy()
+
+    def motor_outputs(self) -> np.ndarray:
+        """The normalised outputs (0..1) the autopilot commands, in output order."""
+        if not self.autopilot.armed:
+            return np.zeros(self.vehicle.n_rotors)
+        return np.array([self.vehicle.output_from_omega(w) for w in self.omega_cmd])

@@ -539,7 +539,7 @@ def _substeps_needed(P: np.ndarray, X: np.ndarray, pts: np.ndarray, O: np.ndarra
             d = tc / 50.0
             if d < best_dt:
                 best_dt = d
-    n = int(math.ceil(dt / best_dt - 1e-9))
+    n = math.ceil(dt / best_dt - 1e-9)
     if n < 1:
         n = 1
     if n > int(P[P_MAX_SUB]):
@@ -641,7 +641,26 @@ def step(
                      wind_ned, t, h, True, acc, wdot, fext, mext, fdrag, fcon)
         for a in range(3):
             X[X_VEL + a] += 0.5 * h * acc[a]
-            X[X_W + a] += 0.5 * h * wdot[a]
+        # second half kick of the rates: implicit in the gyroscopic term (w_e = w_h + h/2 I^-1 (tau - w_e x I w_e)),
+        # which keeps the scheme second order (an explicit one would be first order in dt)
+        wh = X[X_W : X_W + 3].copy()
+        Iwh = inertia @ wh
+        tau = inertia @ wdot
+        tau[0] += wh[1] * Iwh[2] - wh[2] * Iwh[1]
+        tau[1] += wh[2] * Iwh[0] - wh[0] * Iwh[2]
+        tau[2] += wh[0] * Iwh[1] - wh[1] * Iwh[0]
+        we = wh + 0.5 * h * wdot
+        for _it in range(3):
+            Iwe = inertia @ we
+            g0 = tau[0] - (we[1] * Iwe[2] - we[2] * Iwe[1])
+            g1 = tau[1] - (we[2] * Iwe[0] - we[0] * Iwe[2])
+            g2 = tau[2] - (we[0] * Iwe[1] - we[1] * Iwe[0])
+            for a in range(3):
+                wdot[a] = inertia_inv[a, 0] * g0 + inertia_inv[a, 1] * g1 + inertia_inv[a, 2] * g2
+            for a in range(3):
+                we[a] = wh[a] + 0.5 * h * wdot[a]
+        for a in range(3):
+            X[X_W + a] = we[a]
         _specific_force_at_imu(P, X, acc, wdot, sf)
         for a in range(3):
             Y[Y_DV_B + a] += 0.5 * h * sf[a]

@@ -34,6 +34,8 @@ MATERIALS: dict[str, Material] = {
                  description="polystyrene foam block (the paper's experiment); ~9 ms contacts"),
         Material("human", 1.9e4, 1.2, 0.7, surface_class="soft",
                  description="soft tissue (ISO/TS 15066 body model); ~50 ms contacts"),
+        Material("elastic", 4.1e8, 0.0, 0.0, surface_class="rigid",
+                 description="lossless and frictionless (validation of the integrator only)"),
         Material("ground", 2.0e5, 3.0, 0.8, surface_class="rigid",
                  description="floor seen through compliant landing feet"),
     )

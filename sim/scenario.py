@@ -5,6 +5,7 @@ Unknown keys and bad values are errors that name the key (docs/SCENARIOS.md).
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import tomllib
@@ -77,7 +78,7 @@ class Reference(_Strict):
     @field_validator("waypoints")
     @classmethod
     def _increasing(cls, v: list[Waypoint]) -> list[Waypoint]:
-        for a, b in zip(v, v[1:]):
+        for a, b in itertools.pairwise(v):
             if b.t_s <= a.t_s:
                 raise ValueError("waypoint times must increase")
         return v

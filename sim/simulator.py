@@ -143,8 +143,6 @@ class Simulator:
         self.pre_step_hooks: list[Callable[[Simulator], None]] = []
         self.last_imu: SimImuSample | None = None
         self.max_substeps_used = 1
-        if self.truth is not None:
-            self.truth.record(0.0, self.X, np.zeros(3), np.zeros(3), np.zeros(3), self.omega_cmd)
 
     # ----------------------------------------------------------------- world rows
     @staticmethod

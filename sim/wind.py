@@ -47,8 +47,8 @@ class WindModel:
         h = self.mean_ned[:2]
         u = np.array([h[0], h[1], 0.0]) / np.linalg.norm(h) if np.linalg.norm(h) > 1e-6 else np.array([1.0, 0, 0])
         self._axes = np.stack([u, np.cross([0.0, 0.0, 1.0], u), np.array([0.0, 0.0, 1.0])], axis=1)
-        # continuous unit white noise sampled at dt has variance 1/dt
-        self._noise_scale = 1.0 / math.sqrt(dt_s)
+        # the Dryden forms are driven by white noise of power spectral density pi (variance pi/dt when sampled)
+        self._noise_scale = math.sqrt(math.pi / dt_s)
 
     def update(self) -> np.ndarray:
         """Advance one wind step; returns the wind velocity, NED (m/s)."""

@@ -1,0 +1,287 @@
+"""Input wrench models (docs/MATH.md, "Input wrench") and the zero-order-hold streams.
+
+Control wrench in body axes ``w = [f_b; m_b] = B u``, ``u_i = Omega_i^2``
+(paper Section II-A). Two sources:
+
+(b) motor outputs: normalised 0..1 in autopilot output order (the rotor order
+    of :class:`VehicleParams`, or ``vehicle.motor_order`` when given) ->
+    ``Omega_cmd = vehicle.omega_from_output(s)`` (idle speed is the floor; an
+    output below 0, e.g. a disarmed channel, means the rotor is stopped).
+(a) thrust setpoint: collective thrust ``T`` -> one virtual rotor with
+    ``Omega_cmd = sqrt(T / (N k_f))`` and ``B = [0, 0, -N k_f, 0, 0, 0]^T``, so
+    the same motor-lag model applies. The torque of the autopilot's attitude
+    loop is not known from a setpoint.
+
+Zero-order hold by timestamp: a command sampled at ``t_j`` is in effect on
+``[t_j, t_{j+1})``. Samples whose timestamp is ahead of the IMU wait in a queue,
+so the estimate does not depend on the order in which streams arrive, only on
+their timestamps.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from companion.core.estimation.enums import InputModel
+from companion.core.frames import FloatArray
+from companion.core.vehicle import VehicleParams
+
+Wrench6 = tuple[float, float, float, float, float, float]  # (f_b x,y,z N; m_b x,y,z N m)
+ZERO6: Wrench6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+FORCE_ROWS = np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+TORQUE_ROWS = np.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
+
+
+def motor_allocation(vehicle: VehicleParams, thrust_scale: float = 1.0) -> FloatArray:
+    """``B`` (6 x N) of the rotors, scaled (true wrench = scale x model)."""
+    return thrust_scale * vehicle.allocation_matrix()
+
+
+def setpoint_allocation(vehicle: VehicleParams, thrust_scale: float = 1.0) -> FloatArray:
+    """``B`` (6 x 1) of the virtual collective rotor of a thrust setpoint."""
+    B = np.zeros((6, 1))
+    B[2, 0] = -thrust_scale * vehicle.n_rotors * vehicle.k_f
+    return B
+
+
+def allocations(
+    vehicle: VehicleParams, model: InputModel, thrust_scale: float = 1.0
+) -> tuple[FloatArray | None, FloatArray | None]:
+    """``(B_motors, B_setpoint)`` for an input model, rows masked to what each stream provides."""
+    if model is InputModel.MOTOR_OUTPUTS:
+        return motor_allocation(vehicle, thrust_scale), None
+    if model is InputModel.SETPOINT:
+        return None, setpoint_allocation(vehicle, thrust_scale)
+    return (
+        motor_allocation(vehicle, thrust_scale) * TORQUE_ROWS[:, None],
+        setpoint_allocation(vehicle, thrust_scale),
+    )
+
+
+def motor_commands(vehicle: VehicleParams, outputs: tuple[float, ...]) -> tuple[float, ...] | None:
+    """Commanded rotor speeds (rad/s) of normalised outputs; None if too few outputs.
+
+    Callers check finiteness first. Outputs above 1 saturate; below 0 mean stopped.
+    """
+    order = vehicle.motor_order
+    n = vehicle.n_rotors
+    if order:
+        if len(outputs) <= max(order):
+            return None
+        vals = [outputs[j] for j in order]
+    else:
+        if len(outputs) < n:
+            return None
+        vals = list(outputs[:n])
+    return tuple(0.0 if s < 0.0 else vehicle.omega_from_output(s) for s in vals)
+
+
+def setpoint_command(vehicle: VehicleParams, thrust_n: float) -> tuple[float]:
+    """Speed (rad/s) of the virtual collective rotor for a thrust in N (>= 0)."""
+    return (math.sqrt(max(0.0, thrust_n) / (vehicle.n_rotors * vehicle.k_f)),)
+
+
+def motor_commands_batch(vehicle: VehicleParams, outputs: FloatArray) -> FloatArray:
+    """Vectorised :func:`motor_commands`: (M, n_outputs) -> (M, N) rad/s (inputs finite, wide enough)."""
+    order = list(vehicle.motor_order) if vehicle.motor_order else list(range(vehicle.n_rotors))
+    s = outputs[:, order]
+    sc = np.clip(s, 0.0, 1.0)
+    f = vehicle.thrust_model_factor
+    rel = f * sc * sc + (1.0 - f) * sc
+    omega = np.maximum(vehicle.omega_min_rad_s, vehicle.omega_max_rad_s * np.sqrt(rel))
+    return np.where(s < 0.0, 0.0, omega)
+
+
+def setpoint_command_batch(vehicle: VehicleParams, thrust_n: FloatArray) -> FloatArray:
+    return np.sqrt(np.maximum(0.0, thrust_n) / (vehicle.n_rotors * vehicle.k_f))[:, None]
+
+
+class InputChannel:
+    """One input-wrench stream: ZOH of commanded rotor speeds, optional exact motor lag.
+
+    ``advance(t_prev, t)`` returns the control wrench averaged over ``(t_prev, t]``,
+    body axes; ``start(t)`` the wrench of the command in effect at ``t``.
+    """
+
+    __slots__ = (
+        "_cols",
+        "_n",
+        "_tau_down",
+        "_tau_up",
+        "dropped",
+        "held_cmd",
+        "held_t",
+        "held_w",
+        "lag",
+        "late",
+        "max_pending",
+        "omega",
+        "pending",
+    )
+
+    def __init__(self, B: FloatArray, tau_up_s: float, tau_down_s: float, lag: bool, max_pending: int) -> None:
+        self._cols: tuple[Wrench6, ...] = tuple(
+            (float(B[0, i]), float(B[1, i]), float(B[2, i]), float(B[3, i]), float(B[4, i]), float(B[5, i]))
+            for i in range(B.shape[1])
+        )
+        self._n = B.shape[1]
+        self._tau_up = float(tau_up_s)
+        self._tau_down = float(tau_down_s)
+        self.lag = lag and (self._tau_up > 0.0 or self._tau_down > 0.0)
+        self.max_pending = max_pending
+        self.pending: deque[tuple[float, tuple[float, ...], Wrench6]] = deque()
+        self.late = 0
+        self.dropped = 0
+        self.held_t = -math.inf
+        self.held_cmd: tuple[float, ...] = (0.0,) * self._n
+        self.held_w: Wrench6 = ZERO6
+        self.omega: list[float] = [0.0] * self._n
+
+    def clear(self) -> None:
+        self.pending.clear()
+        self.held_t = -math.inf
+        self.held_cmd = (0.0,) * self._n
+        self.held_w = ZERO6
+
+    def wrench_of(self, cmd: tuple[float, ...]) -> Wrench6:
+        """``B Omega^2`` of a speed vector."""
+        fx = fy = fz = mx = my = mz = 0.0
+        for col, om in zip(self._cols, cmd):
+            u = om * om
+            fx += col[0] * u
+            fy += col[1] * u
+            fz += col[2] * u
+            mx += col[3] * u
+            my += col[4] * u
+            mz += col[5] * u
+        return (fx, fy, fz, mx, my, mz)
+
+    def push(self, t_s: float, cmd: tuple[float, ...]) -> None:
+        pend = self.pending
+        if len(pend) >= self.max_pending:  # fold the oldest into the held value (counted)
+            self.held_t, self.held_cmd, self.held_w = pend.popleft()
+            self.dropped += 1
+        pend.append((t_s, cmd, self.wrench_of(cmd)))
+
+    def time_at(self, t_s: float) -> float:
+        """Timestamp of the sample in effect at ``t_s`` (-inf if none); consumes nothing."""
+        ts = self.held_t
+        for p in self.pending:
+            if p[0] > t_s:
+                break
+            ts = p[0]
+        return ts
+
+    def start(self, t_s: float) -> Wrench6:
+        """Begin a run at ``t_s``: take the command in effect, assume the rotors settled on it."""
+        pend = self.pending
+        while pend and pend[0][0] <= t_s:
+            self.held_t, self.held_cmd, self.held_w = pend.popleft()
+        self.omega = list(self.held_cmd)
+        return self.held_w
+
+    def advance(self, t_prev: float, t_s: float) -> Wrench6:
+        """Mean control wrench over ``(t_prev, t_s]``; consumes the samples up to ``t_s``.
+
+        The mean (not the value at ``t_s``) is what both estimator halves need: the
+        momentum integrals integrate it, and a delta-velocity IMU reports the
+        specific force averaged over the same interval.
+        """
+        pend = self.pending
+        if not pend or pend[0][0] > t_s:  # the common case: one piece, the held command
+            if not self.lag:
+                return self.held_w
+            pieces: list[tuple[tuple[float, ...], Wrench6, float]] = [(self.held_cmd, self.held_w, t_s - t_prev)]
+        else:
+            pieces = []
+            tt = t_prev
+            while pend and pend[0][0] <= t_s:
+                ts, cmd, w = pend.popleft()
+                if ts > tt:
+                    pieces.append((self.held_cmd, self.held_w, ts - tt))
+                    tt = ts
+                elif ts < t_prev:
+                    self.late += 1  # arrived after the step it belonged to: applies from t_prev on
+                self.held_t, self.held_cmd, self.held_w = ts, cmd, w
+            pieces.append((self.held_cmd, self.held_w, t_s - tt))
+        inv = 1.0 / (t_s - t_prev)
+
+        if not self.lag:
+            a0 = a1 = a2 = a3 = a4 = a5 = 0.0
+            for _, w, h in pieces:
+                a0 += w[0] * h
+                a1 += w[1] * h
+                a2 += w[2] * h
+                a3 += w[3] * h
+                a4 += w[4] * h
+                a5 += w[5] * h
+            return (a0 * inv, a1 * inv, a2 * inv, a3 * inv, a4 * inv, a5 * inv)
+
+        # Exact first-order motor lag per rotor (discrete.lag_piece, inlined for speed).
+        tau_up = self._tau_up
+        tau_down = self._tau_down
+        omega = self.omega
+        cols = self._cols
+        expm1 = math.expm1
+        fx = fy = fz = mx = my = mz = 0.0  # integral of B Omega^2
+        for i in range(self._n):
+            om = omega[i]
+            u_int = 0.0
+            for cmd, _, h in pieces:
+                oc = cmd[i]
+                d = om - oc
+                tau = tau_up if d < 0.0 else tau_down  # below the command: spinning up
+                if d == 0.0 or tau <= 0.0:
+                    u_int += oc * oc * h
+                    om = oc
+                elif h > 0.0:
+                    q = -expm1(-h / tau)
+                    e = 1.0 - q
+                    u_int += oc * oc * h + 2.0 * oc * d * tau * q + 0.5 * d * d * tau * q * (1.0 + e)
+                    om = oc + d * e
+            omega[i] = om
+            c = cols[i]
+            fx += c[0] * u_int
+            fy += c[1] * u_int
+            fz += c[2] * u_int
+            mx += c[3] * u_int
+            my += c[4] * u_int
+            mz += c[5] * u_int
+        return (fx * inv, fy * inv, fz * inv, mx * inv, my * inv, mz * inv)
+
+
+class HeldStream:
+    """ZOH of an attitude or velocity stream: the latest sample with ``t <= t_imu``."""
+
+    __slots__ = ("dropped", "held", "held_t", "max_pending", "pending", "seq")
+
+    def __init__(self, max_pending: int) -> None:
+        self.max_pending = max_pending
+        self.pending: deque[tuple[float, object]] = deque()
+        self.held_t = -math.inf
+        self.held: object = None
+        self.seq = 0  # counts samples taken into the hold (detects new ones)
+        self.dropped = 0
+
+    def clear(self) -> None:
+        self.pending.clear()
+        self.held_t = -math.inf
+        self.held = None
+
+    def push(self, t_s: float, payload: object) -> None:
+        pend = self.pending
+        if len(pend) >= self.max_pending:
+            self.held_t, self.held = pend.popleft()
+            self.seq += 1
+            self.dropped += 1
+        pend.append((t_s, payload))
+
+    def advance_to(self, t_s: float) -> None:
+        pend = self.pending
+        while pend and pend[0][0] <= t_s:
+            self.held_t, self.held = pend.popleft()
+            self.seq += 1

@@ -1,0 +1,478 @@
+"""The streaming front end shared by every estimator kind.
+
+One IMU sample drives one step. Attitude, motor outputs / setpoint and local
+position arrive separately with their own timestamps and are zero-order held
+(the latest sample with ``t <= t_imu``; samples ahead of the IMU wait in a
+queue), each with a freshness limit. Order of a step:
+
+1. IMU values finite and plausible, else NON_FINITE / OUT_OF_RANGE (skipped).
+2. ``dt`` from the timestamps: ``dt <= 0`` is NON_POSITIVE_DT (skipped) or, when
+   time went back more than ``backwards_tol_s``, TIME_BACKWARDS (full reset:
+   estimator state and all held streams); ``dt > max_gap_s`` is GAP (the run
+   restarts from this sample, which yields no estimate).
+3. Freshness of attitude, input wrench and (if required) velocity, else
+   STALE_* (skipped).
+4. Kind-specific update; a non-finite result is NUMERIC (reset).
+
+A skipped sample leaves the state untouched; the next accepted sample
+integrates over the whole interval since the last accepted one, which the
+exact discretisations handle. Every accepted step returns a WrenchEstimate;
+``valid`` is False for ``warmup_s`` after a (re)start. Nothing non-finite
+leaves: inputs are range-gated and results checked.
+
+Hot path in plain floats and tuples (a numpy 3-vector costs ~25x more per call).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from companion.core.estimation.calibration import ThrustScaleCalibrator
+from companion.core.estimation.enums import CalibrationStatus, EstimatorKind, InputModel, RejectReason
+from companion.core.estimation.inputs import (
+    ZERO6,
+    HeldStream,
+    InputChannel,
+    Wrench6,
+    allocations,
+    motor_commands,
+    setpoint_command,
+)
+from companion.core.estimation.outputs import CalibrationEvent, EstimatorStats, WrenchEstimate
+from companion.core.estimation.params import EstimatorParams
+from companion.core.frames import FloatArray, Mat3, Quat, Vec3, rot_f
+from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs, ThrustSetpoint
+from companion.core.vehicle import VehicleParams
+
+log = logging.getLogger(__name__)
+
+_INF = math.inf
+InputSample = AttitudeSample | MotorOutputs | LocalPosition | ThrustSetpoint
+
+
+def _mat3(a: FloatArray) -> Mat3:
+    m = np.asarray(a, dtype=float)
+    return (
+        float(m[0, 0]),
+        float(m[0, 1]),
+        float(m[0, 2]),
+        float(m[1, 0]),
+        float(m[1, 1]),
+        float(m[1, 2]),
+        float(m[2, 0]),
+        float(m[2, 1]),
+        float(m[2, 2]),
+    )
+
+
+def _vec3(a: FloatArray) -> Vec3:
+    return (float(a[0]), float(a[1]), float(a[2]))
+
+
+class StreamingEstimator:
+    """Base class: alignment, gating, lever arm, calibration; subclasses implement the wrench update.
+
+    Subclass contract: ``_core_reset()``, ``_core_start(...)`` and
+    ``_core_update(...)`` set ``self._f`` (force, NED) and ``self._tb`` (torque,
+    body) and, optionally, ``self._cov``.
+    """
+
+    kind: EstimatorKind = EstimatorKind.HYBRID
+    needs_velocity: bool = False
+
+    def __init__(self, vehicle: VehicleParams, params: EstimatorParams | None = None) -> None:
+        if not isinstance(vehicle, VehicleParams):
+            raise TypeError("vehicle must be a VehicleParams")
+        p = params if params is not None else EstimatorParams()
+        if not isinstance(p, EstimatorParams):
+            raise TypeError("params must be an EstimatorParams")
+        self.vehicle = vehicle
+        self.params = p
+        g = p.gating
+        self._m = float(vehicle.mass_kg)
+        self._I: Mat3 = _mat3(vehicle.inertia_kg_m2)
+        self._I_inv: Mat3 = _mat3(np.linalg.inv(vehicle.inertia_kg_m2))
+        self._kf = float(p.k_i_force_rad_s)
+        self._km = float(p.k_i_torque_rad_s)
+        self._max_a2 = g.max_accel_m_s2**2
+        self._max_g2 = g.max_gyro_rad_s**2
+        self._max_v2 = g.max_speed_m_s**2
+        self._max_thrust = g.max_thrust_factor * vehicle.thrust_max_n
+        self._age_att = g.max_age_attitude_s
+        self._age_in = g.max_age_input_s
+        self._age_pos = g.max_age_position_s
+        self._max_gap = g.max_gap_s
+        self._back_tol = g.backwards_tol_s
+        self._quat_tol = g.quat_norm_tol
+        self._warmup = p.warmup_effective_s
+
+        r = np.asarray(vehicle.imu_pos_b, dtype=float)
+        self._r_imu: Vec3 = _vec3(r)
+        self.lever_arm = bool(np.any(r != 0.0)) if p.lever_arm is None else p.lever_arm
+        d = np.asarray(vehicle.drag_lin_b, dtype=float)
+        self._d_drag: Vec3 = _vec3(d)
+        self.drag = p.drag and bool(np.any(d != 0.0))
+
+        B_m, B_s = allocations(vehicle, p.input_model, p.thrust_scale)
+        tau_up, tau_down = vehicle.tau_up_s, vehicle.tau_down_s
+        self._motors = InputChannel(B_m, tau_up, tau_down, p.motor_lag, g.max_pending) if B_m is not None else None
+        self._setpoint = (
+            InputChannel(B_s, tau_up, tau_down, p.motor_lag, g.max_pending) if B_s is not None else None
+        )
+        self.torque_known = p.input_model is not InputModel.SETPOINT
+        self._att = HeldStream(g.max_pending)
+        self._pos = HeldStream(g.max_pending)
+        self._calib = (
+            ThrustScaleCalibrator(p.calibration, self._m, p.thrust_scale) if p.calibration.enabled else None
+        )
+
+        self._steps = 0
+        self._accepted = 0
+        self._resets = 0
+        self._rej_steps: dict[RejectReason, int] = dict.fromkeys(RejectReason, 0)
+        self._rej_inputs: dict[RejectReason, int] = dict.fromkeys(RejectReason, 0)
+        self._renorm = 0
+        self.last_reject: RejectReason | None = None
+
+        self._running = False
+        self._t_prev = 0.0
+        self._t_start = 0.0
+        self._g_prev: Vec3 = (0.0, 0.0, 0.0)
+        self._R_prev: Mat3 = rot_f((1.0, 0.0, 0.0, 0.0))
+        self._pos_seq = -1
+        self._f: Vec3 = (0.0, 0.0, 0.0)
+        self._tb: Vec3 = (0.0, 0.0, 0.0)
+        self._cov: FloatArray | None = None
+        self._drag_used = False
+        self._core_reset()
+
+    # ------------------------------------------------------------ subclass API
+    def _core_reset(self) -> None:
+        raise NotImplementedError
+
+    def _core_start(
+        self, R: Mat3, a: Vec3, g: Vec3, now: Wrench6, drag_b: Vec3 | None, vel: Vec3 | None, vel_t: float
+    ) -> None:
+        raise NotImplementedError
+
+    def _core_update(
+        self,
+        dt: float,
+        R: Mat3,
+        R_prev: Mat3,
+        a: Vec3,
+        g: Vec3,
+        g_prev: Vec3,
+        avg: Wrench6,
+        drag_b: Vec3 | None,
+        vel: Vec3 | None,
+        vel_t: float,
+        vel_new: bool,
+    ) -> None:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ inputs
+    def push(self, sample: InputSample) -> RejectReason | None:
+        """Queue an attitude, motor-output, setpoint or position sample; the reason if rejected."""
+        if isinstance(sample, AttitudeSample):
+            return self.push_attitude(sample)
+        if isinstance(sample, MotorOutputs):
+            return self.push_motors(sample)
+        if isinstance(sample, LocalPosition):
+            return self.push_position(sample)
+        if isinstance(sample, ThrustSetpoint):
+            return self.push_setpoint(sample)
+        raise TypeError(f"cannot push a {type(sample).__name__}; IMU samples go to step()")
+
+    def _reject_input(self, reason: RejectReason) -> RejectReason:
+        self._rej_inputs[reason] += 1
+        return reason
+
+    def push_attitude(self, s: AttitudeSample) -> RejectReason | None:
+        t = s.t_s
+        w, x, y, z = s.q_ned_b
+        n2 = w * w + x * x + y * y + z * z
+        if not (math.isfinite(t) and math.isfinite(w) and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            return self._reject_input(RejectReason.NON_FINITE)
+        n = math.sqrt(n2)
+        if not abs(n - 1.0) <= self._quat_tol:
+            return self._reject_input(RejectReason.BAD_QUATERNION)
+        q: Quat = s.q_ned_b
+        if abs(n - 1.0) > 1e-12:
+            q = (w / n, x / n, y / n, z / n)
+            self._renorm += 1
+        self._att.push(t, (q, rot_f(q)))
+        return None
+
+    def push_motors(self, s: MotorOutputs) -> RejectReason | None:
+        ch = self._motors
+        if ch is None:
+            return None  # not used by this input model
+        t = s.t_s
+        if not math.isfinite(t):
+            return self._reject_input(RejectReason.NON_FINITE)
+        for v in s.outputs:
+            if not math.isfinite(v):
+                return self._reject_input(RejectReason.NON_FINITE)
+        cmd = motor_commands(self.vehicle, s.outputs)
+        if cmd is None:
+            return self._reject_input(RejectReason.WRONG_SIZE)
+        ch.push(t, cmd)
+        return None
+
+    def push_setpoint(self, s: ThrustSetpoint) -> RejectReason | None:
+        ch = self._setpoint
+        if ch is None:
+            return None
+        t, thrust = s.t_s, s.thrust_n
+        if not (math.isfinite(t) and math.isfinite(thrust)):
+            return self._reject_input(RejectReason.NON_FINITE)
+        if not -1e-6 <= thrust <= self._max_thrust:
+            return self._reject_input(RejectReason.OUT_OF_RANGE)
+        ch.push(t, setpoint_command(self.vehicle, thrust))
+        return None
+
+    def push_position(self, s: LocalPosition) -> RejectReason | None:
+        t = s.t_s
+        vx, vy, vz = s.vel_ned
+        px, py, pz = s.pos_ned
+        if not (math.isfinite(t) and math.isfinite(vx + vy + vz) and math.isfinite(px + py + pz)):
+            # a sum of huge finite values can overflow: look closer before calling it non-finite
+            if not all(math.isfinite(v) for v in (t, vx, vy, vz, px, py, pz)):
+                return self._reject_input(RejectReason.NON_FINITE)
+        if not vx * vx + vy * vy + vz * vz <= self._max_v2:
+            return self._reject_input(RejectReason.OUT_OF_RANGE)
+        self._pos.push(t, s.vel_ned)
+        return None
+
+    # ------------------------------------------------------------------- step
+    def _reject(self, reason: RejectReason) -> None:
+        self._rej_steps[reason] += 1
+        self.last_reject = reason
+        return None
+
+    def _reset_run(self) -> None:
+        if self._running:
+            self._resets += 1
+            log.info("%s estimator reset", self.kind.value)
+        self._running = False
+        self._core_reset()
+        if self._calib is not None:
+            self._calib.reset_phase()
+
+    def reset(self) -> None:
+        """Forget the estimator state and every held input sample (counters are kept). Idempotent."""
+        self._reset_run()
+        self._att.clear()
+        self._pos.clear()
+        if self._motors is not None:
+            self._motors.clear()
+        if self._setpoint is not None:
+            self._setpoint.clear()
+
+    def step(
+        self,
+        imu: ImuSample,
+        attitude: AttitudeSample | None = None,
+        motors: MotorOutputs | None = None,
+        position: LocalPosition | None = None,
+        setpoint: ThrustSetpoint | None = None,
+    ) -> WrenchEstimate | None:
+        """Push any given input samples, then run one estimator step on ``imu``.
+
+        Returns None when the step is rejected (``last_reject`` says why).
+        """
+        if attitude is not None:
+            self.push_attitude(attitude)
+        if motors is not None:
+            self.push_motors(motors)
+        if position is not None:
+            self.push_position(position)
+        if setpoint is not None:
+            self.push_setpoint(setpoint)
+        self._steps += 1
+        t = imu.t_s
+        a = imu.accel_b
+        g = imu.gyro_b
+        ax, ay, az = a
+        gx, gy, gz = g
+        # NaN fails every comparison, so one chained test covers finite and in range.
+        if not (ax * ax + ay * ay + az * az <= self._max_a2 and gx * gx + gy * gy + gz * gz <= self._max_g2):
+            finite = all(math.isfinite(v) for v in (ax, ay, az, gx, gy, gz))
+            return self._reject(RejectReason.OUT_OF_RANGE if finite else RejectReason.NON_FINITE)
+        if not -_INF < t < _INF:
+            return self._reject(RejectReason.NON_FINITE)
+
+        gap = False
+        if self._running:
+            dt = t - self._t_prev
+            if dt <= 0.0:
+                if dt < -self._back_tol:  # autopilot reboot: old held samples are on the old clock
+                    self.reset()
+                    return self._reject(RejectReason.TIME_BACKWARDS)
+                return self._reject(RejectReason.NON_POSITIVE_DT)
+            if dt > self._max_gap:
+                self._reset_run()
+                gap = True
+        else:
+            dt = 0.0
+
+        att = self._att
+        att.advance_to(t)
+        if not 0.0 <= t - att.held_t <= self._age_att:
+            return self._reject(RejectReason.GAP if gap else RejectReason.STALE_ATTITUDE)
+        q, R = att.held  # type: ignore[misc]
+        ch_m = self._motors
+        if ch_m is not None and not 0.0 <= t - ch_m.time_at(t) <= self._age_in:
+            return self._reject(RejectReason.GAP if gap else RejectReason.STALE_INPUT)
+        ch_s = self._setpoint
+        if ch_s is not None and not 0.0 <= t - ch_s.time_at(t) <= self._age_in:
+            return self._reject(RejectReason.GAP if gap else RejectReason.STALE_INPUT)
+        pos = self._pos
+        pos.advance_to(t)
+        vel_t = pos.held_t
+        vel: Vec3 | None = pos.held if 0.0 <= t - vel_t <= self._age_pos else None  # type: ignore[assignment]
+        if vel is None and self.needs_velocity:
+            return self._reject(RejectReason.GAP if gap else RejectReason.STALE_VELOCITY)
+
+        drag_b: Vec3 | None = None
+        if vel is not None and self.drag:
+            vx, vy, vz = vel
+            dx, dy, dz = self._d_drag
+            # f_drag_b = -diag(d) R^T v
+            drag_b = (
+                -dx * (R[0] * vx + R[3] * vy + R[6] * vz),
+                -dy * (R[1] * vx + R[4] * vy + R[7] * vz),
+                -dz * (R[2] * vx + R[5] * vy + R[8] * vz),
+            )
+
+        self._drag_used = drag_b is not None
+        if not self._running or gap:
+            now = ZERO6
+            if ch_m is not None:
+                now = ch_m.start(t)
+            if ch_s is not None:
+                ns = ch_s.start(t)
+                now = (now[0] + ns[0], now[1] + ns[1], now[2] + ns[2], now[3], now[4], now[5])
+            a_cm = self._lever(a, g, 0.0, 0.0, 0.0) if self.lever_arm else a
+            self._core_start(R, a_cm, g, now, drag_b, vel, vel_t)
+            self._pos_seq = pos.seq
+            self._running = True
+            self._t_start = self._t_prev = t
+            self._g_prev = g
+            self._R_prev = R
+            if gap:
+                return self._reject(RejectReason.GAP)
+            return self._emit(t, 0.0, q, R)
+
+        if ch_m is not None:
+            avg = ch_m.advance(self._t_prev, t)
+            if ch_s is not None:
+                avs = ch_s.advance(self._t_prev, t)
+                avg = (avg[0] + avs[0], avg[1] + avs[1], avg[2] + avs[2], avg[3], avg[4], avg[5])
+        elif ch_s is not None:
+            avg = ch_s.advance(self._t_prev, t)
+        else:  # pragma: no cover - every input model has a channel
+            avg = ZERO6
+
+        g_prev = self._g_prev
+        if self.lever_arm:
+            inv = 1.0 / dt
+            a_cm = self._lever(a, g, (gx - g_prev[0]) * inv, (gy - g_prev[1]) * inv, (gz - g_prev[2]) * inv)
+        else:
+            a_cm = a
+        seq = pos.seq
+        vel_new = seq != self._pos_seq and vel is not None
+        self._core_update(dt, R, self._R_prev, a_cm, g, g_prev, avg, drag_b, vel, vel_t, vel_new)
+        if vel_new:
+            self._pos_seq = seq
+        self._t_prev = t
+        self._g_prev = g
+        self._R_prev = R
+        if self._calib is not None:
+            self._calib.update(
+                t, dt, a_cm, g, R, -avg[2], None if vel is None else vel[0] * vel[0] + vel[1] * vel[1] + vel[2] * vel[2]
+            )
+        return self._emit(t, dt, q, R)
+
+    def _lever(self, a: Vec3, g: Vec3, wdx: float, wdy: float, wdz: float) -> Vec3:
+        """Specific force at the centre of mass: ``a_cm = a_imu - w' x r - w x (w x r)``."""
+        rx, ry, rz = self._r_imu
+        gx, gy, gz = g
+        cx = gy * rz - gz * ry  # w x r
+        cy = gz * rx - gx * rz
+        cz = gx * ry - gy * rx
+        return (
+            a[0] - (wdy * rz - wdz * ry) - (gy * cz - gz * cy),
+            a[1] - (wdz * rx - wdx * rz) - (gz * cx - gx * cz),
+            a[2] - (wdx * ry - wdy * rx) - (gx * cy - gy * cx),
+        )
+
+    def _emit(self, t: float, dt: float, q: Quat, R: Mat3) -> WrenchEstimate | None:
+        fx, fy, fz = self._f
+        tx, ty, tz = self._tb
+        if not math.isfinite(fx + fy + fz + tx + ty + tz):
+            self._reset_run()
+            return self._reject(RejectReason.NUMERIC)
+        self._accepted += 1
+        self.last_reject = None
+        calib = self._calib
+        return WrenchEstimate(
+            t,
+            self._f,
+            (R[0] * tx + R[1] * ty + R[2] * tz, R[3] * tx + R[4] * ty + R[5] * tz, R[6] * tx + R[7] * ty + R[8] * tz),
+            self._tb,
+            (R[0] * fx + R[3] * fy + R[6] * fz, R[1] * fx + R[4] * fy + R[7] * fz, R[2] * fx + R[5] * fy + R[8] * fz),
+            q,
+            dt,
+            t - self._t_start >= self._warmup,
+            self.torque_known,
+            self._drag_used,
+            calib.status if calib is not None else CalibrationStatus.UNKNOWN,
+            self.kind,
+            self._cov,
+        )
+
+    # ------------------------------------------------------------- reporting
+    @property
+    def stats(self) -> EstimatorStats:
+        late = dropped = 0
+        for ch in (self._motors, self._setpoint):
+            if ch is not None:
+                late += ch.late
+                dropped += ch.dropped
+        dropped += self._att.dropped + self._pos.dropped
+        return EstimatorStats(
+            steps=self._steps,
+            accepted=self._accepted,
+            resets=self._resets,
+            rejected_steps=dict(self._rej_steps),
+            rejected_inputs=dict(self._rej_inputs),
+            renormalised_quaternions=self._renorm,
+            late_inputs=late,
+            dropped_inputs=dropped,
+        )
+
+    @property
+    def calibration_status(self) -> CalibrationStatus:
+        return self._calib.status if self._calib is not None else CalibrationStatus.UNKNOWN
+
+    @property
+    def thrust_scale_estimate(self) -> float | None:
+        """The last absolute thrust-scale estimate from a hover window (None before the first)."""
+        return self._calib.thrust_scale if self._calib is not None else None
+
+    def drain_events(self) -> list[CalibrationEvent]:
+        """Calibration events since the last call, oldest first."""
+        if self._calib is None:
+            return []
+        ev = list(self._calib.events)
+        self._calib.events.clear()
+        return ev
+
+    @property
+    def running(self) -> bool:
+        return self._running

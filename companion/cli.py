@@ -31,6 +31,12 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from companion.evaluate.run import run_cli
+
+    return run_cli(args)
+
+
 def _print_summary(summary, truth_dir: str | None) -> None:  # type: ignore[no-untyped-def]
     from rich.console import Console
     from rich.table import Table
@@ -74,6 +80,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4", help="MAVLink personality")
     s.add_argument("--signing-key", metavar="FILE", help="MAVLink mode: require MAVLink 2 signing with this key")
     s.set_defaults(func=_cmd_sim)
+
+    e = sub.add_parser("evaluate", help="run a scenario with the companion's pipeline in the loop, scored against truth")
+    e.add_argument("--scenario", required=True, help="scenario name (configs/scenarios) or TOML file")
+    e.add_argument("--out", required=True, metavar="DIR", help="truth, estimate.csv, events.jsonl, metrics.json")
+    e.add_argument("--estimator", default="hybrid", choices=["hybrid", "momentum", "acceleration", "kalman"])
+    e.add_argument("--k-force", type=float, default=3.0, help="K_I^f, rad/s (default 3)")
+    e.add_argument("--k-torque", type=float, default=12.0, help="K_I^m, rad/s (default 12)")
+    e.add_argument("--seed", type=int, default=None)
+    e.add_argument("--duration", type=float, default=None)
+    e.set_defaults(func=_cmd_evaluate)
     return p
 
 

@@ -59,6 +59,8 @@ class OffboardSetpoint:
     vel_ned: np.ndarray | None = None
     acc_ned: np.ndarray | None = None
     yaw_rad: float | None = None
+    # ArduPilot GUIDED (addition): thrust is a climb-rate command, m/s up; None = use thrust_n
+    climb_rate_m_s: float | None = None
 
 
 class CommandResult(Enum):
@@ -247,8 +249,14 @@ class Autopilot:
             else:
                 C[K.C_MODE] = K.MODE_RATES
                 C[K.C_WD : K.C_WD + 3] = sp.rates_b
-            C[K.C_THRUST] = min(max(sp.thrust_n, 0.0), self.vehicle.thrust_max_n)
-            if self.landed and sp.thrust_n > 0.6 * self.vehicle.weight_n:
+            thrust_n = sp.thrust_n
+            if sp.climb_rate_m_s is not None:  # ArduPilot GUIDED climb-rate semantics (addition)
+                if self.landed and sp.climb_rate_m_s <= 0.0:
+                    C[K.C_MODE] = K.MODE_IDLE  # stays on the ground, motors at idle
+                    return
+                thrust_n = self._climb_rate_thrust(est, dt, sp.climb_rate_m_s)
+            C[K.C_THRUST] = min(max(thrust_n, 0.0), self.vehicle.thrust_max_n)
+            if self.landed and thrust_n > 0.6 * self.vehicle.weight_n:
                 self.landed = False
             return
         if t + 1e-12 >= self._next_pos_t:
@@ -331,3 +339,30 @@ class Autopilot:
             log.info("t=%.3f autopilot land detector: landed", est.t_s)
             if self.mode is FlightMode.LAND:
                 self.disarm(est.t_s)
+
+    # ------------------------------------------------ ArduPilot GUIDED (additions)
+    # Used only by the MAVLink endpoint's ArduPilot personality; nothing above calls them.
+    _climb_z_d = 0.0
+    _climb_last_t = -1.0
+
+    def engage_guided(self, t_s: float) -> CommandResult:
+        """ArduPilot GUIDED / GUIDED_NOGPS: a setpoint takes effect at once (no PX4 prior-stream rule)."""
+        if not self.armed or self.offboard.kind is SetpointKind.NONE:
+            return CommandResult.DENIED
+        self._set_mode(FlightMode.OFFBOARD, t_s)
+        return CommandResult.ACCEPTED
+
+    def _climb_rate_thrust(self, est: EstimatedState, dt: float, climb_rate_m_s: float) -> float:
+        """Collective thrust (N) that tracks a climb rate, as ArduPilot's z controller does: the
+        climb rate moves an altitude target (so 0 holds altitude); PD on it with the z gains of (5)."""
+        z, vz = float(est.pos_ned[2]), float(est.vel_ned[2])
+        if self._climb_last_t < 0.0 or est.t_s - self._climb_last_t > 0.05:
+            self._climb_z_d = z  # (re)start: hold the altitude we are at
+        self._climb_last_t = est.t_s
+        vz_d = -climb_rate_m_s  # NED: down positive
+        # bound the target to 0.5 m from the vehicle (no wind-up against the ground or a ceiling)
+        self._climb_z_d = min(max(self._climb_z_d + vz_d * dt, z - 0.5), z + 0.5)
+        a_z = self.kp[2] * (self._climb_z_d - z) + self.kd[2] * (vz_d - vz)
+        _, qx, qy, _ = est.q_ned_b
+        r22 = max(1.0 - 2.0 * (qx * qx + qy * qy), 0.5)  # body z along NED z; tilt compensation up to 60 deg
+        return self.vehicle.mass_kg * (G_M_S2 - a_z) / r22

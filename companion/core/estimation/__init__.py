@@ -1,0 +1,57 @@
+"""External wrench estimation (Tomić & Haddadin, IROS 2014, Section III) — pure, no I/O, no clocks.
+
+Streaming (one sample at a time, plain floats)::
+
+    est = make_estimator("hybrid", vehicle, EstimatorParams(k_i_force_rad_s=10.0))
+    est.push(attitude_sample); est.push(motor_outputs)     # whenever they arrive
+    estimate = est.step(imu_sample)                        # WrenchEstimate | None (rejected)
+
+Batch (whole arrays, vectorised, for replay)::
+
+    result = estimate_batch("hybrid", vehicle, params, BatchInputs(...))
+
+Conventions: docs/MATH.md (NED / FRD, ``R`` body-to-NED). API: docs/ESTIMATION_API.md.
+"""
+
+from companion.core.estimation.acceleration import AccelerationEstimator
+from companion.core.estimation.calibration import ThrustScaleCalibrator
+from companion.core.estimation.enums import (
+    CalibrationKind,
+    CalibrationStatus,
+    EstimatorKind,
+    InputModel,
+    RejectReason,
+    StreamKind,
+)
+from companion.core.estimation.factory import WrenchEstimator, make_estimator, parse_kind
+from companion.core.estimation.hybrid import HybridEstimator
+from companion.core.estimation.kalman import KalmanEstimator
+from companion.core.estimation.momentum import MomentumEstimator
+from companion.core.estimation.outputs import CalibrationEvent, EstimatorStats, WrenchEstimate
+from companion.core.estimation.params import CalibrationParams, EstimatorParams, GatingParams, KalmanParams
+from companion.core.estimation.streaming import StreamingEstimator
+
+__all__ = [
+    "AccelerationEstimator",
+    "CalibrationEvent",
+    "CalibrationKind",
+    "CalibrationParams",
+    "CalibrationStatus",
+    "EstimatorKind",
+    "EstimatorParams",
+    "EstimatorStats",
+    "GatingParams",
+    "HybridEstimator",
+    "InputModel",
+    "KalmanEstimator",
+    "KalmanParams",
+    "MomentumEstimator",
+    "RejectReason",
+    "StreamKind",
+    "StreamingEstimator",
+    "ThrustScaleCalibrator",
+    "WrenchEstimate",
+    "WrenchEstimator",
+    "make_estimator",
+    "parse_kind",
+]

@@ -51,26 +51,27 @@ def lag_piece(omega0: float, omega_cmd: float, h_s: float, tau_up_s: float, tau_
 def linear_recurrence(decay: FloatArray, b: FloatArray, x0: FloatArray) -> FloatArray:
     """``x_k = exp(-decay_k) x_{k-1} + b_k`` for all k, vectorised; ``x_{-1} = x0``.
 
-    ``decay`` (N,) >= 0, ``b`` (N, d), ``x0`` (d,) -> (N, d). Solved in chunks by
-    prefix sums: inside a chunk starting at f, with ``c_k = sum_{i<=k} decay_i``,
+    ``decay`` (N,) or (N, d), >= 0; ``b`` (N, d); ``x0`` (d,) -> (N, d). Solved in
+    chunks by prefix sums: inside a chunk starting at f, with
+    ``c_k = sum_{i<=k} decay_i``,
     ``x_k = e^{-(c_k - c_f)} (e^{-decay_f} x_{f-1} + sum_{i=f..k} b_i e^{c_i - c_f})``.
-    The rounding error stays ~eps relative to ``|x|`` / ``alpha``; the chunk span
+    The rounding error stays ~eps relative to ``|x| / alpha``; the chunk span
     only guards against overflow.
     """
-    n = decay.shape[0]
-    out = np.empty((n, b.shape[1]))
+    n = b.shape[0]
+    out = np.empty(b.shape)
     if n == 0:
         return out
-    c = np.cumsum(decay)
+    dec = decay if decay.ndim == 2 else decay[:, None]
+    c = np.cumsum(dec, axis=0)
+    span = c.sum(axis=1) if c.shape[1] > 1 else c[:, 0]  # bounds every column's growth in a chunk
     x_prev = np.asarray(x0, dtype=float)
     f = 0
     while f < n:
-        last = int(np.searchsorted(c, c[f] + _SPAN, side="right"))  # exclusive end
-        last = max(last, f + 1)
-        rel = c[f:last] - c[f]
-        grow = np.exp(rel)[:, None]
+        last = max(int(np.searchsorted(span, span[f] + _SPAN, side="right")), f + 1)  # exclusive end
+        grow = np.exp(c[f:last] - c[f])
         s = np.cumsum(b[f:last] * grow, axis=0)
-        s += math.exp(-decay[f]) * x_prev
+        s += np.exp(-dec[f]) * x_prev
         out[f:last] = s / grow
         x_prev = out[last - 1]
         f = last

@@ -62,7 +62,7 @@ class HybridEstimator(StreamingEstimator):
         self._tb = (0.0, 0.0, 0.0)
 
     def _core_start(
-        self, R: Mat3, a: Vec3, g: Vec3, now: Wrench6, drag_b: Vec3 | None, vel: Vec3 | None, vel_t: float
+        self, t: float, R: Mat3, a: Vec3, g: Vec3, now: Wrench6, drag_b: Vec3 | None, vel: Vec3 | None, vel_t: float
     ) -> None:
         self._f = (0.0, 0.0, 0.0)  # both residuals start at zero, as the integral of (12) does
         self._momentum_start(g)
@@ -119,4 +119,23 @@ class HybridEstimator(StreamingEstimator):
         al = -math.expm1(-self._kf * dt)
         fx, fy, fz = self._f
         self._f = (fx + al * (rx - fx), fy + al * (ry - fy), fz + al * (rz - fz))
-        self._momentum_update(dt, g, avg)
+        # (12): _momentum_update inlined (the hot path); test_estimation_* checks they agree.
+        I = self._I
+        gx, gy, gz = g
+        px = I[0] * gx + I[1] * gy + I[2] * gz
+        py = I[3] * gx + I[4] * gy + I[5] * gz
+        pz = I[6] * gx + I[7] * gy + I[8] * gz
+        cx = gy * pz - gz * py
+        cy = gz * px - gx * pz
+        cz = gx * py - gy * px
+        ppx, ppy, ppz = self._p_prev
+        cpx, cpy, cpz = self._c_prev
+        inv = 1.0 / dt
+        ex = (px - ppx) * inv - avg[3] + 0.5 * (cx + cpx)
+        ey = (py - ppy) * inv - avg[4] + 0.5 * (cy + cpy)
+        ez = (pz - ppz) * inv - avg[5] + 0.5 * (cz + cpz)
+        al = -math.expm1(-self._km * dt)
+        tx, ty, tz = self._tb
+        self._tb = (tx + al * (ex - tx), ty + al * (ey - ty), tz + al * (ez - tz))
+        self._p_prev = (px, py, pz)
+        self._c_prev = (cx, cy, cz)

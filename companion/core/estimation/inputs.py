@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import Generic, TypeVar
 
 import numpy as np
 
@@ -29,6 +30,7 @@ from companion.core.estimation.enums import InputModel
 from companion.core.frames import FloatArray
 from companion.core.vehicle import VehicleParams
 
+T = TypeVar("T")
 Wrench6 = tuple[float, float, float, float, float, float]  # (f_b x,y,z N; m_b x,y,z N m)
 ZERO6: Wrench6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
@@ -207,7 +209,10 @@ class InputChannel:
                 elif ts < t_prev:
                     self.late += 1  # arrived after the step it belonged to: applies from t_prev on
                 self.held_t, self.held_cmd, self.held_w = ts, cmd, w
-            pieces.append((self.held_cmd, self.held_w, t_s - tt))
+            if t_s > tt:
+                pieces.append((self.held_cmd, self.held_w, t_s - tt))
+            if not self.lag and len(pieces) == 1:
+                return pieces[0][1]
         inv = 1.0 / (t_s - t_prev)
 
         if not self.lag:
@@ -254,25 +259,26 @@ class InputChannel:
         return (fx * inv, fy * inv, fz * inv, mx * inv, my * inv, mz * inv)
 
 
-class HeldStream:
+class HeldStream(Generic[T]):
     """ZOH of an attitude or velocity stream: the latest sample with ``t <= t_imu``."""
 
-    __slots__ = ("dropped", "held", "held_t", "max_pending", "pending", "seq")
+    __slots__ = ("_empty", "dropped", "held", "held_t", "max_pending", "pending", "seq")
 
-    def __init__(self, max_pending: int) -> None:
+    def __init__(self, max_pending: int, empty: T) -> None:
         self.max_pending = max_pending
-        self.pending: deque[tuple[float, object]] = deque()
+        self.pending: deque[tuple[float, T]] = deque()
         self.held_t = -math.inf
-        self.held: object = None
+        self.held: T = empty
+        self._empty = empty
         self.seq = 0  # counts samples taken into the hold (detects new ones)
         self.dropped = 0
 
     def clear(self) -> None:
         self.pending.clear()
         self.held_t = -math.inf
-        self.held = None
+        self.held = self._empty
 
-    def push(self, t_s: float, payload: object) -> None:
+    def push(self, t_s: float, payload: T) -> None:
         pend = self.pending
         if len(pend) >= self.max_pending:
             self.held_t, self.held = pend.popleft()

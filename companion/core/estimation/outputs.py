@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, fields
 
 from companion.core.estimation.enums import (
     CalibrationKind,
@@ -35,6 +35,57 @@ class WrenchEstimate:
     calibration: CalibrationStatus
     kind: EstimatorKind
     covariance: FloatArray | None = None  # Kalman only: (6, 6) of [force_ned (N); torque_b (N m)]
+
+
+def _fast_factory(cls: type[WrenchEstimate]) -> Callable[..., WrenchEstimate]:
+    """A positional constructor that fills the slots directly.
+
+    The frozen dataclass ``__init__`` goes through ``object.__setattr__`` per field
+    (~2.3 us for WrenchEstimate on these machines); setting the slot descriptors
+    gives an identical (==) object in about half the time. Hot path only.
+    """
+    names = tuple(f.name for f in fields(cls))
+    if names != cls.__slots__:  # pragma: no cover - guards the positional order below
+        raise RuntimeError("WrenchEstimate slots and fields disagree")
+    new = object.__new__
+    setters = tuple(getattr(cls, name).__set__ for name in names)
+    s0, s1, s2, s3, s4, s5, s6, s7, s8, s9, s10, s11, s12 = setters
+
+    def make(
+        t_s: float,
+        force_ned: Vec3,
+        torque_ned: Vec3,
+        torque_b: Vec3,
+        force_b: Vec3,
+        q_ned_b: Quat,
+        dt_s: float,
+        valid: bool,
+        torque_valid: bool,
+        drag_compensated: bool,
+        calibration: CalibrationStatus,
+        kind: EstimatorKind,
+        covariance: FloatArray | None,
+    ) -> WrenchEstimate:
+        o = new(cls)
+        s0(o, t_s)
+        s1(o, force_ned)
+        s2(o, torque_ned)
+        s3(o, torque_b)
+        s4(o, force_b)
+        s5(o, q_ned_b)
+        s6(o, dt_s)
+        s7(o, valid)
+        s8(o, torque_valid)
+        s9(o, drag_compensated)
+        s10(o, calibration)
+        s11(o, kind)
+        s12(o, covariance)
+        return o
+
+    return make
+
+
+make_wrench_estimate = _fast_factory(WrenchEstimate)
 
 
 @dataclass(frozen=True, slots=True)

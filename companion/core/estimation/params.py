@@ -75,8 +75,11 @@ class KalmanParams:
     vel_noise_m_s: float = 0.05  # per LocalPosition sample
     force_bandwidth_rad_s: float | None = None
     torque_bandwidth_rad_s: float | None = None
-    control_torque_noise_nm_rthz: float = 1e-4  # model error of the control torque (process noise on w)
-    control_force_noise_n_rthz: float = 1e-2  # model error of the control force (process noise on v)
+    # Model error of the control wrench (white process noise on w and v). Large values
+    # slow the torque response below torque_bandwidth_rad_s: the filter then explains
+    # a rate change as control-torque noise rather than as external torque.
+    control_torque_noise_nm_rthz: float = 1e-6
+    control_force_noise_n_rthz: float = 1e-2
     p0_force_n: float = 10.0  # initial 1-sigma of the wrench states
     p0_torque_nm: float = 1.0
     p0_vel_m_s: float = 1.0
@@ -86,6 +89,8 @@ class KalmanParams:
             if f.name in ("force_bandwidth_rad_s", "torque_bandwidth_rad_s"):
                 if getattr(self, f.name) is not None:
                     _positive(self, f.name)
+            elif f.name.startswith("control_"):
+                _non_negative(self, f.name)
             else:
                 _positive(self, f.name)
 
@@ -116,9 +121,7 @@ class CalibrationParams:
         if self.min_hover_thrust_ratio >= self.max_hover_thrust_ratio:
             raise _bad(self, "min_hover_thrust_ratio", "below max_hover_thrust_ratio", self.min_hover_thrust_ratio)
         if self.max_landed_thrust_ratio >= self.min_hover_thrust_ratio:
-            raise _bad(
-                self, "max_landed_thrust_ratio", "below min_hover_thrust_ratio", self.max_landed_thrust_ratio
-            )
+            raise _bad(self, "max_landed_thrust_ratio", "below min_hover_thrust_ratio", self.max_landed_thrust_ratio)
 
 
 @dataclass(frozen=True, slots=True)

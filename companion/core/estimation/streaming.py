@@ -29,6 +29,7 @@ import logging
 import math
 
 import numpy as np
+import numpy.typing as npt
 
 from companion.core.estimation.calibration import ThrustScaleCalibrator
 from companion.core.estimation.enums import CalibrationStatus, EstimatorKind, InputModel, RejectReason
@@ -41,7 +42,7 @@ from companion.core.estimation.inputs import (
     motor_commands,
     setpoint_command,
 )
-from companion.core.estimation.outputs import CalibrationEvent, EstimatorStats, WrenchEstimate
+from companion.core.estimation.outputs import CalibrationEvent, EstimatorStats, WrenchEstimate, make_wrench_estimate
 from companion.core.estimation.params import EstimatorParams
 from companion.core.frames import FloatArray, Mat3, Quat, Vec3, rot_f
 from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs, ThrustSetpoint
@@ -50,10 +51,11 @@ from companion.core.vehicle import VehicleParams
 log = logging.getLogger(__name__)
 
 _INF = math.inf
+_CALIB_PERIOD_S = 0.01  # the thrust-scale phase detector runs at <= 100 Hz
 InputSample = AttitudeSample | MotorOutputs | LocalPosition | ThrustSetpoint
 
 
-def _mat3(a: FloatArray) -> Mat3:
+def _mat3(a: npt.ArrayLike) -> Mat3:
     m = np.asarray(a, dtype=float)
     return (
         float(m[0, 0]),
@@ -119,15 +121,12 @@ class StreamingEstimator:
         B_m, B_s = allocations(vehicle, p.input_model, p.thrust_scale)
         tau_up, tau_down = vehicle.tau_up_s, vehicle.tau_down_s
         self._motors = InputChannel(B_m, tau_up, tau_down, p.motor_lag, g.max_pending) if B_m is not None else None
-        self._setpoint = (
-            InputChannel(B_s, tau_up, tau_down, p.motor_lag, g.max_pending) if B_s is not None else None
-        )
+        self._setpoint = InputChannel(B_s, tau_up, tau_down, p.motor_lag, g.max_pending) if B_s is not None else None
         self.torque_known = p.input_model is not InputModel.SETPOINT
-        self._att = HeldStream(g.max_pending)
-        self._pos = HeldStream(g.max_pending)
-        self._calib = (
-            ThrustScaleCalibrator(p.calibration, self._m, p.thrust_scale) if p.calibration.enabled else None
-        )
+        _identity: Quat = (1.0, 0.0, 0.0, 0.0)
+        self._att: HeldStream[tuple[Quat, Mat3]] = HeldStream(g.max_pending, (_identity, rot_f(_identity)))
+        self._pos: HeldStream[Vec3] = HeldStream(g.max_pending, (0.0, 0.0, 0.0))
+        self._calib = ThrustScaleCalibrator(p.calibration, self._m, p.thrust_scale) if p.calibration.enabled else None
 
         self._steps = 0
         self._accepted = 0
@@ -147,6 +146,7 @@ class StreamingEstimator:
         self._tb: Vec3 = (0.0, 0.0, 0.0)
         self._cov: FloatArray | None = None
         self._drag_used = False
+        self._calib_dt = 0.0
         self._core_reset()
 
     # ------------------------------------------------------------ subclass API
@@ -154,7 +154,7 @@ class StreamingEstimator:
         raise NotImplementedError
 
     def _core_start(
-        self, R: Mat3, a: Vec3, g: Vec3, now: Wrench6, drag_b: Vec3 | None, vel: Vec3 | None, vel_t: float
+        self, t: float, R: Mat3, a: Vec3, g: Vec3, now: Wrench6, drag_b: Vec3 | None, vel: Vec3 | None, vel_t: float
     ) -> None:
         raise NotImplementedError
 
@@ -239,17 +239,18 @@ class StreamingEstimator:
         t = s.t_s
         vx, vy, vz = s.vel_ned
         px, py, pz = s.pos_ned
-        if not (math.isfinite(t) and math.isfinite(vx + vy + vz) and math.isfinite(px + py + pz)):
-            # a sum of huge finite values can overflow: look closer before calling it non-finite
-            if not all(math.isfinite(v) for v in (t, vx, vy, vz, px, py, pz)):
-                return self._reject_input(RejectReason.NON_FINITE)
+        # (a sum of huge finite values can overflow: look closer before calling it non-finite)
+        if not (math.isfinite(t) and math.isfinite(vx + vy + vz) and math.isfinite(px + py + pz)) and not all(
+            math.isfinite(v) for v in (t, vx, vy, vz, px, py, pz)
+        ):
+            return self._reject_input(RejectReason.NON_FINITE)
         if not vx * vx + vy * vy + vz * vz <= self._max_v2:
             return self._reject_input(RejectReason.OUT_OF_RANGE)
         self._pos.push(t, s.vel_ned)
         return None
 
     # ------------------------------------------------------------------- step
-    def _reject(self, reason: RejectReason) -> None:
+    def _reject(self, reason: RejectReason) -> WrenchEstimate | None:
         self._rej_steps[reason] += 1
         self.last_reject = reason
         return None
@@ -259,6 +260,7 @@ class StreamingEstimator:
             self._resets += 1
             log.info("%s estimator reset", self.kind.value)
         self._running = False
+        self._calib_dt = 0.0
         self._core_reset()
         if self._calib is not None:
             self._calib.reset_phase()
@@ -324,7 +326,7 @@ class StreamingEstimator:
         att.advance_to(t)
         if not 0.0 <= t - att.held_t <= self._age_att:
             return self._reject(RejectReason.GAP if gap else RejectReason.STALE_ATTITUDE)
-        q, R = att.held  # type: ignore[misc]
+        q, R = att.held
         ch_m = self._motors
         if ch_m is not None and not 0.0 <= t - ch_m.time_at(t) <= self._age_in:
             return self._reject(RejectReason.GAP if gap else RejectReason.STALE_INPUT)
@@ -334,7 +336,7 @@ class StreamingEstimator:
         pos = self._pos
         pos.advance_to(t)
         vel_t = pos.held_t
-        vel: Vec3 | None = pos.held if 0.0 <= t - vel_t <= self._age_pos else None  # type: ignore[assignment]
+        vel: Vec3 | None = pos.held if 0.0 <= t - vel_t <= self._age_pos else None
         if vel is None and self.needs_velocity:
             return self._reject(RejectReason.GAP if gap else RejectReason.STALE_VELOCITY)
 
@@ -358,7 +360,7 @@ class StreamingEstimator:
                 ns = ch_s.start(t)
                 now = (now[0] + ns[0], now[1] + ns[1], now[2] + ns[2], now[3], now[4], now[5])
             a_cm = self._lever(a, g, 0.0, 0.0, 0.0) if self.lever_arm else a
-            self._core_start(R, a_cm, g, now, drag_b, vel, vel_t)
+            self._core_start(t, R, a_cm, g, now, drag_b, vel, vel_t)
             self._pos_seq = pos.seq
             self._running = True
             self._t_start = self._t_prev = t
@@ -392,10 +394,14 @@ class StreamingEstimator:
         self._t_prev = t
         self._g_prev = g
         self._R_prev = R
-        if self._calib is not None:
-            self._calib.update(
-                t, dt, a_cm, g, R, -avg[2], None if vel is None else vel[0] * vel[0] + vel[1] * vel[1] + vel[2] * vel[2]
-            )
+        calib = self._calib
+        if calib is not None:
+            # The phase detector needs ~100 Hz, not the IMU rate: decimate (dt-weighted, so exact sums).
+            self._calib_dt += dt
+            if self._calib_dt >= _CALIB_PERIOD_S:
+                speed2 = None if vel is None else vel[0] * vel[0] + vel[1] * vel[1] + vel[2] * vel[2]
+                calib.update(t, self._calib_dt, a_cm, g, R, -avg[2], speed2)
+                self._calib_dt = 0.0
         return self._emit(t, dt, q, R)
 
     def _lever(self, a: Vec3, g: Vec3, wdx: float, wdy: float, wdz: float) -> Vec3:
@@ -420,7 +426,7 @@ class StreamingEstimator:
         self._accepted += 1
         self.last_reject = None
         calib = self._calib
-        return WrenchEstimate(
+        return make_wrench_estimate(
             t,
             self._f,
             (R[0] * tx + R[1] * ty + R[2] * tz, R[3] * tx + R[4] * ty + R[5] * tz, R[6] * tx + R[7] * ty + R[8] * tz),

@@ -1,0 +1,500 @@
+"""Simulator benchmark: real-time factor of ``sim/`` against RotorPy, and cost per physics step.
+
+Everything is measured in one run on one machine, so compare the ratios, not the absolute figures (the
+machines are shared and noisy). Three parts:
+
+1. Our real-time factor (simulated s per wall s) on a 60 s hover-and-collision scenario at 1 kHz physics
+   (hover, fly at 1 m/s into a polycarbonate plane, the default autopilot keeps pushing, ICM-42688 IMU at
+   250 Hz), and on the shipped ``hover`` and ``wall`` scenarios, through ``sim.runner.run_headless`` (the
+   numba kernel is compiled before the timing starts).
+2. RotorPy (PyPI ``rotorpy``, the ``bench`` extra) hovering its Hummingbird at 1 m with its SE3 controller
+   at 1 kHz: wall time of ``rotorpy.simulate.simulate`` only (objects built and one short warm-up run
+   before the timing). RotorPy is slow, so by default it flies a shorter span; a real-time factor does not
+   depend on the span, and the 60 s wall time is extrapolated linearly (reported as such).
+3. Our cost per physics step (median, microseconds) in free flight and in contact, with the sub-steps
+   counted, split into the compiled kernel and the Python around it.
+
+Repetitions are interleaved (ours, RotorPy, ours, ...) so that a slow patch of the machine hits both.
+A machine reference that needs only scipy (one ``solve_ivp`` RK45 1 ms step of a rigid-body ODE) is
+measured in the same run too, so a run without RotorPy still has a baseline.
+
+Usage (from the repository root)::
+
+    .venv/bin/python bench/bench_sim.py [--repeats 3] [--rotorpy-span 5] [--json out.json] [--profile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import importlib.metadata
+import io
+import json
+import math
+import os
+import platform
+import pstats
+import shlex
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim import kernel as K
+from sim.runner import run_headless
+from sim.scenario import Scenario, load_scenario, parse_scenario
+from sim.simulator import Simulator
+
+PHYSICS_RATE_HZ = 1000.0
+WALL_X_M = 1.0  # the plane x = 1 m (NED), outward normal -x; the paper quad's arm tip is 0.27 m from the CoM
+START_X_M = -1.0
+ALTITUDE_M = 1.0
+ROTORPY_WARMUP_S = 0.05  # first calls pay scipy's and RotorPy's lazy set-up; not part of the loop's cost
+
+
+# --------------------------------------------------------------------------------------------- scenarios
+def collision_scenario(duration_s: float, hover_s: float) -> Scenario:
+    """Hover ``hover_s``, then fly +x at 1 m/s into a polycarbonate plane; the last waypoint lies behind it."""
+    z = -ALTITUDE_M
+    t1 = hover_s
+    data = {
+        "name": "bench-hover-collision",
+        "description": f"Hover {hover_s:g} s, fly +x at 1 m/s into a polycarbonate plane at x = {WALL_X_M:g} m; "
+                       "the waypoint lies behind the plane, so the default autopilot keeps pushing.",
+        "vehicle": "paper-quad",
+        "duration_s": duration_s,
+        "seed": 1,
+        "initial": {"state": "hover", "pos_ned_m": [START_X_M, 0.0, z]},
+        "reference": {"waypoints": [
+            {"t_s": 0.0, "pos_ned_m": [START_X_M, 0.0, z]},
+            {"t_s": t1, "pos_ned_m": [START_X_M, 0.0, z]},
+            {"t_s": t1 + 1.0, "pos_ned_m": [START_X_M + 0.5, 0.0, z], "vel_ned_m_s": [1.0, 0.0, 0.0]},
+            {"t_s": t1 + 3.5, "pos_ned_m": [WALL_X_M + 1.0, 0.0, z], "vel_ned_m_s": [1.0, 0.0, 0.0]},
+            {"t_s": t1 + 4.0, "pos_ned_m": [WALL_X_M + 1.25, 0.0, z], "vel_ned_m_s": [0.0, 0.0, 0.0]},
+        ]},
+        "obstacles": [{"name": "wall", "type": "plane", "point_ned_m": [WALL_X_M, 0.0, 0.0],
+                       "normal_ned": [-1.0, 0.0, 0.0], "material": "polycarbonate"}],
+        "imu": {"profile": "icm42688", "rate_hz": 250.0},
+        "physics": {"rate_hz": PHYSICS_RATE_HZ},
+    }
+    return parse_scenario(data, source="bench_sim.collision_scenario")
+
+
+# ------------------------------------------------------------------------------------------------ stats
+def spread(xs: Sequence[float]) -> dict[str, float]:
+    return {"median": statistics.median(xs), "min": min(xs), "max": max(xs)}
+
+
+def percentile(xs: np.ndarray, q: float) -> float:
+    return float(np.percentile(xs, q)) if xs.size else math.nan
+
+
+# ------------------------------------------------------------------------------------------ part 1: ours
+def run_ours(scenario: Scenario) -> dict[str, Any]:
+    _, s = run_headless(scenario)
+    return {"rtf": s.real_time_factor, "wall_s": s.wall_time_s, "sim_time_s": s.sim_time_s, "steps": s.steps,
+            "max_substeps": s.max_substeps, "contact_episodes": len(s.episodes)}
+
+
+# --------------------------------------------------------------------------------------- part 2: RotorPy
+class RotorPyHover:
+    """RotorPy's Hummingbird hovering at 1 m (z up) with SE3Control, wired as ``Environment.run`` does."""
+
+    def __init__(self) -> None:
+        # imported here: rotorpy is only in the bench extra, and its import time is not part of the loop
+        from rotorpy.controllers.quadrotor_control import SE3Control
+        from rotorpy.environments import Environment
+        from rotorpy.simulate import simulate
+        from rotorpy.trajectories.hover_traj import HoverTraj
+        from rotorpy.vehicles.hummingbird_params import quad_params
+        from rotorpy.vehicles.multirotor import Multirotor
+
+        self._simulate = simulate
+        self._Environment = Environment
+        self._SE3Control = SE3Control
+        self._HoverTraj = HoverTraj
+        self._Multirotor = Multirotor
+        self.params = quad_params
+        # start trimmed (rotor speeds at hover), as our hover scenario does
+        w_hover_rad_s = math.sqrt(quad_params["mass"] * 9.81 / (quad_params["num_rotors"] * quad_params["k_eta"]))
+        self.x0 = {"x": np.array([0.0, 0.0, ALTITUDE_M]), "v": np.zeros(3), "q": np.array([0.0, 0.0, 0.0, 1.0]),
+                   "w": np.zeros(3), "wind": np.zeros(3),
+                   "rotor_speeds": np.full(quad_params["num_rotors"], w_hover_rad_s)}
+
+    def run(self, span_s: float, seed: int = 0) -> dict[str, Any]:
+        # RotorPy's IMU and mocap noise draw from numpy's global RNG; seed it so runs are comparable
+        np.random.seed(seed)  # noqa: NPY002
+        env = self._Environment(vehicle=self._Multirotor(self.params, initial_state=self.x0),
+                                controller=self._SE3Control(self.params),
+                                trajectory=self._HoverTraj(x0=np.array([0.0, 0.0, ALTITUDE_M])),
+                                sim_rate=PHYSICS_RATE_HZ)
+        t_step = 1.0 / PHYSICS_RATE_HZ
+        t0 = time.perf_counter()
+        out = self._simulate(env.world, env.vehicle.initial_state, env.vehicle, env.controller, env.trajectory,
+                             env.wind_profile, env.imu, env.mocap, env.estimator, span_s, t_step, env.safety_margin,
+                             False, terminate=False)
+        wall = time.perf_counter() - t0
+        t_arr, state, exit_status = out[0], out[1], out[8]
+        sim_time = float(t_arr[-1])
+        return {"rtf": sim_time / wall, "wall_s": wall, "sim_time_s": sim_time, "steps": len(t_arr) - 1,
+                "exit": exit_status.name, "final_pos_m": [float(x) for x in state["x"][-1]]}
+
+
+def rotorpy_or_reason() -> tuple[RotorPyHover | None, str]:
+    try:
+        rp = RotorPyHover()
+    except ImportError as e:
+        return None, f"rotorpy is not importable ({e}); install the bench extra: pip install -e '.[bench]'"
+    try:
+        version = importlib.metadata.version("rotorpy")
+    except importlib.metadata.PackageNotFoundError:
+        version = "?"
+    return rp, version
+
+
+# -------------------------------------------------------------------------------- baseline without RotorPy
+def _rigid_body_rhs(params: tuple[float, np.ndarray, np.ndarray, np.ndarray]) -> Callable[..., np.ndarray]:
+    """A 17-state quadrotor ODE (pos, vel, quat, rates, rotor speeds) in numpy: the per-call cost that a
+    ``solve_ivp`` simulator pays (numpy on 3-vectors, DESIGN.md's "Costs measured")."""
+    mass, inertia, inertia_inv, w_cmd = params
+    kf, km, arm, tau = 8.5e-6, 1.4e-7, 0.2, 0.03
+
+    def f(_t: float, s: np.ndarray) -> np.ndarray:
+        v, q, w, rot = s[3:6], s[6:10], s[10:13], s[13:17]
+        qw, qx, qy, qz = q
+        thrust = kf * rot**2
+        R_z = np.array([2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy)])
+        acc = np.array([0.0, 0.0, 9.81]) - R_z * thrust.sum() / mass - 0.1 * v
+        m_b = np.array([arm * (thrust[1] - thrust[3]), arm * (thrust[2] - thrust[0]),
+                        km * (rot[0] ** 2 - rot[1] ** 2 + rot[2] ** 2 - rot[3] ** 2)])
+        wdot = inertia_inv @ (m_b - np.cross(w, inertia @ w))
+        qdot = 0.5 * np.array([-qx * w[0] - qy * w[1] - qz * w[2], qw * w[0] + qy * w[2] - qz * w[1],
+                               qw * w[1] + qz * w[0] - qx * w[2], qw * w[2] + qx * w[1] - qy * w[0]])
+        return np.concatenate([v, acc, qdot, wdot, (w_cmd - rot) / tau])
+
+    return f
+
+
+def machine_reference_us(n: int = 300) -> float:
+    """Median wall time of one ``scipy.integrate.solve_ivp`` RK45 step over 1 ms of a quadrotor ODE."""
+    from scipy.integrate import solve_ivp
+
+    inertia = np.diag([0.015, 0.015, 0.03])
+    w_hover = math.sqrt(1.0 * 9.81 / (4 * 8.5e-6))
+    f = _rigid_body_rhs((1.0, inertia, np.linalg.inv(inertia), np.full(4, w_hover)))
+    s = np.zeros(17)
+    s[6] = 1.0
+    s[13:] = w_hover
+    dt = 1.0 / PHYSICS_RATE_HZ
+    times = []
+    for i in range(n + 10):
+        t0 = time.perf_counter_ns()
+        sol = solve_ivp(f, (0.0, dt), s, method="RK45")
+        t1 = time.perf_counter_ns()
+        s = sol.y[:, -1]
+        if i >= 10:  # the first calls warm scipy's caches
+            times.append((t1 - t0) / 1e3)
+    return statistics.median(times)
+
+
+# ------------------------------------------------------------------------------ part 3: cost per step
+def step_costs(scenario: Scenario) -> dict[str, Any]:
+    """Time every ``Simulator.step`` and the kernel call inside it; classify steps by sub-steps and contact."""
+    sim = Simulator(scenario)
+    sim.step()  # compile / load the kernel
+    n = round((scenario.duration_s - sim.dt_s) / sim.dt_s)
+    step_ns = np.empty(n)
+    kern_ns = np.empty(n)
+    nsub = np.empty(n, dtype=np.int64)
+    contact = np.empty(n, dtype=bool)
+    last_kernel_ns = [0]
+    real_step = K.step
+
+    def timed_kernel(*args: Any) -> None:
+        t0 = time.perf_counter_ns()
+        real_step(*args)
+        last_kernel_ns[0] = time.perf_counter_ns() - t0
+
+    # the Simulator looks K.step up on the module at every call; swap it for the timing wrapper, then restore
+    K.step = timed_kernel
+    try:
+        Y = sim.Y
+        for i in range(n):
+            t0 = time.perf_counter_ns()
+            sim.step()
+            step_ns[i] = time.perf_counter_ns() - t0
+            kern_ns[i] = last_kernel_ns[0]
+            nsub[i] = int(Y[K.Y_NSUB])
+            contact[i] = bool(np.any(Y[K.Y_FCONTACT : K.Y_FCONTACT + 3] != 0.0))
+        sim.finish()
+    finally:
+        K.step = real_step
+
+    step_us, kern_us = step_ns / 1e3, kern_ns / 1e3
+    classes = {
+        "free flight": (nsub == 1) & ~contact,
+        "near a surface, no contact": (nsub > 1) & ~contact,
+        "in contact": contact,
+    }
+    out: dict[str, Any] = {"scenario": scenario.name, "steps": n, "classes": {}}
+    for name, m in classes.items():
+        if not m.any():
+            out["classes"][name] = {"steps": 0}
+            continue
+        ns = nsub[m]
+        out["classes"][name] = {
+            "steps": int(m.sum()),
+            "step_us_median": percentile(step_us[m], 50), "step_us_p90": percentile(step_us[m], 90),
+            "kernel_us_median": percentile(kern_us[m], 50),
+            "python_us_median": percentile(step_us[m] - kern_us[m], 50),
+            "substeps_median": float(np.median(ns)), "substeps_max": int(ns.max()),
+            "kernel_us_per_substep_median": percentile(kern_us[m] / ns, 50),
+        }
+    # marginal cost of a sub-step: least squares kernel_us = a + b * nsub over all steps
+    if np.ptp(nsub) > 0:
+        b, a = np.polyfit(nsub.astype(float), kern_us, 1)
+        out["kernel_fit_us"] = {"per_step": float(a), "per_substep": float(b)}
+    return out
+
+
+# -------------------------------------------------------------------------------------------- profiling
+def profile_hover(top: int = 15) -> tuple[str, list[dict[str, Any]]]:
+    """cProfile of one shipped ``hover`` run (kernel compiled beforehand); top functions by own time."""
+    sc = load_scenario("hover")
+    sim = Simulator(sc)
+    sim.step()
+    pr = cProfile.Profile()
+    pr.enable()
+    sim.run(sc.duration_s - sim.dt_s)
+    pr.disable()
+    buf = io.StringIO()
+    st = pstats.Stats(pr, stream=buf)
+    st.sort_stats("tottime").print_stats(top)
+    rows = []
+    total = st.total_tt  # type: ignore[attr-defined]
+    stats = st.stats  # type: ignore[attr-defined]
+    for (file, line, fn), (_cc, nc, tt, ct, _callers) in sorted(stats.items(), key=lambda kv: -kv[1][2])[:top]:
+        rows.append({"function": f"{Path(file).name}:{line}({fn})", "calls": nc, "tottime_s": tt, "cumtime_s": ct,
+                     "share": tt / total if total else math.nan})
+    return buf.getvalue(), rows
+
+
+# ---------------------------------------------------------------------------------------------- machine
+def machine_info() -> dict[str, Any]:
+    model, cores = None, None
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True, timeout=10).stdout
+        kv = dict(line.split(":", 1) for line in out.splitlines() if ":" in line)
+        kv = {k.strip(): v.strip() for k, v in kv.items()}
+        model = kv.get("Model name")
+        if "Core(s) per socket" in kv and "Socket(s)" in kv:
+            cores = int(kv["Core(s) per socket"]) * int(kv["Socket(s)"])
+    except (OSError, subprocess.SubprocessError, ValueError):
+        pass
+    versions = {}
+    for pkg in ("numpy", "numba", "scipy", "rotorpy"):
+        try:
+            versions[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            versions[pkg] = None
+    return {"cpu_model": model or platform.processor() or "?", "cores": cores, "logical_cpus": os.cpu_count(),
+            "python": platform.python_version(), "platform": platform.platform(), **versions}
+
+
+# ------------------------------------------------------------------------------------------------ output
+class Printer:
+    """A rich table, or aligned plain text with ``--plain`` (or when rich is missing)."""
+
+    def __init__(self, plain: bool) -> None:
+        self.console = None
+        if not plain:
+            try:
+                from rich.console import Console
+
+                # wide enough for the tables when piped to a file (rich would fall back to 80 columns)
+                self.console = Console(width=None if sys.stdout.isatty() else 140)
+            except ImportError:
+                pass
+
+    def table(self, title: str, header: Sequence[str], rows: Sequence[Sequence[str]]) -> None:
+        if self.console is not None:
+            from rich.table import Table
+
+            t = Table(title=title)
+            for i, h in enumerate(header):
+                t.add_column(h, justify="left" if i == 0 else "right")
+            for r in rows:
+                t.add_row(*r)
+            self.console.print(t)
+            return
+        widths = [max(len(str(x)) for x in col) for col in zip(header, *rows)]
+        print(f"\n{title}")
+        print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
+        print("  ".join("-" * w for w in widths))
+        for r in rows:
+            print("  ".join(str(x).ljust(w) if i == 0 else str(x).rjust(w) for i, (x, w) in enumerate(zip(r, widths))))
+
+    def text(self, s: str) -> None:
+        if self.console is not None:
+            self.console.print(s, highlight=False, markup=False)
+        else:
+            print(s)
+
+
+def fmt(x: float | None, digits: int = 2) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    return f"{x:.{digits}f}"
+
+
+# -------------------------------------------------------------------------------------------------- main
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--repeats", type=int, default=3, help="runs of each scenario (median, min, max reported)")
+    ap.add_argument("--duration", type=float, default=60.0, help="simulated time of the collision scenario, s")
+    ap.add_argument("--hover-time", type=float, default=10.0, help="hover before flying at the plane, s")
+    ap.add_argument("--rotorpy-span", type=float, default=5.0,
+                    help="simulated time RotorPy flies per repeat, s (its 60 s wall time is scaled from it)")
+    ap.add_argument("--no-rotorpy", action="store_true", help="skip RotorPy")
+    ap.add_argument("--no-step-costs", action="store_true", help="skip the per-step timing (part 3)")
+    ap.add_argument("--profile", action="store_true", help="print a cProfile summary of one shipped hover run")
+    ap.add_argument("--json", type=Path, metavar="FILE", help="write the results as JSON")
+    ap.add_argument("--plain", action="store_true", help="plain-text tables instead of rich")
+    a = ap.parse_args(argv)
+    if a.repeats < 1:
+        ap.error("--repeats must be >= 1")
+    if not 0 < a.hover_time < a.duration - 5.0:
+        ap.error("--hover-time must be positive and leave >= 5 s for the flight into the plane")
+    if not 0 < a.rotorpy_span <= a.duration:
+        ap.error("--rotorpy-span must be in (0, --duration]")
+    return a
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = parse_args(argv)
+    out = Printer(a.plain)
+    started = datetime.now(UTC)
+    load0 = os.getloadavg()
+    collision = collision_scenario(a.duration, a.hover_time)
+    scenarios = {"collision-60s" if a.duration == 60.0 else f"collision-{a.duration:g}s": collision,
+                 "hover": load_scenario("hover"), "wall": load_scenario("wall")}
+
+    rp: RotorPyHover | None = None
+    rp_note = "skipped (--no-rotorpy)"
+    if not a.no_rotorpy:
+        rp, rp_note = rotorpy_or_reason()
+        if rp is None:
+            out.text(f"RotorPy part skipped: {rp_note}")
+        else:
+            rp.run(ROTORPY_WARMUP_S)
+
+    out.text(f"measuring: {a.repeats} interleaved repeats of {', '.join(scenarios)}"
+             + (f" and RotorPy hover ({a.rotorpy_span:g} s each)" if rp else ""))
+    ours: dict[str, list[dict[str, Any]]] = {k: [] for k in scenarios}
+    theirs: list[dict[str, Any]] = []
+    for _ in range(a.repeats):
+        for name, sc in scenarios.items():
+            ours[name].append(run_ours(sc))
+        if rp is not None:
+            theirs.append(rp.run(a.rotorpy_span))
+    ref_us = machine_reference_us()
+
+    results: dict[str, Any] = {
+        "v": 1, "bench": "sim", "date_utc": started.strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "command": shlex.join([".venv/bin/python", "bench/bench_sim.py",
+                               *(argv if argv is not None else sys.argv[1:])]),
+        "machine": machine_info(), "load_avg_1_5_15_start": load0,
+        "params": {"repeats": a.repeats, "physics_rate_hz": PHYSICS_RATE_HZ, "collision_duration_s": a.duration,
+                   "hover_time_s": a.hover_time, "rotorpy_span_s": a.rotorpy_span if rp else None},
+        "ours": {}, "rotorpy": None, "ratios": {},
+        "machine_reference": {"what": "scipy solve_ivp RK45, one 1 ms step of a 17-state quadrotor ODE in numpy",
+                              "us_median": ref_us},
+    }
+    rows = []
+    for name, runs in ours.items():
+        rtf = spread([r["rtf"] for r in runs])
+        first = runs[0]
+        results["ours"][name] = {"rtf": rtf, "runs": runs}
+        rows.append([f"ours: {name}", fmt(first["sim_time_s"], 1), fmt(rtf["median"], 1), fmt(rtf["min"], 1),
+                     fmt(rtf["max"], 1), f"{1e6 / (rtf['median'] * PHYSICS_RATE_HZ):.1f}",
+                     str(max(r["max_substeps"] for r in runs)), str(first["contact_episodes"])])
+    if rp is not None:
+        rtf = spread([r["rtf"] for r in theirs])
+        scale = a.duration / a.rotorpy_span
+        wall_scaled_s = statistics.median(r["wall_s"] for r in theirs) * scale
+        results["rotorpy"] = {"version": rp_note, "vehicle": "hummingbird_params", "controller": "SE3Control",
+                              "rtf": rtf, "runs": theirs, "span_s": a.rotorpy_span,
+                              "wall_s_for_duration_extrapolated": wall_scaled_s,
+                              "extrapolated": scale != 1.0}
+        rows.append([f"RotorPy {rp_note}: Hummingbird hover", fmt(theirs[0]["sim_time_s"], 1),
+                     fmt(rtf["median"], 3), fmt(rtf["min"], 3), fmt(rtf["max"], 3),
+                     f"{1e6 / (rtf['median'] * PHYSICS_RATE_HZ):.0f}", "-", "-"])
+        for name, runs in ours.items():
+            # pair the i-th repeats (they ran back to back) so the range reflects the machine's drift
+            pair = [o["rtf"] / t["rtf"] for o, t in zip(runs, theirs)]
+            results["ratios"][f"{name} / rotorpy hover"] = {
+                "of_medians": results["ours"][name]["rtf"]["median"] / rtf["median"], **{
+                    f"paired_{k}": v for k, v in spread(pair).items()}}
+    else:
+        results["rotorpy"] = {"skipped": rp_note}
+    for name in ours:
+        us_step = 1e6 / (results["ours"][name]["rtf"]["median"] * PHYSICS_RATE_HZ)
+        results["ratios"][f"{name}: reference solve_ivp step / our physics step"] = ref_us / us_step
+
+    out.table(f"Real-time factor at {PHYSICS_RATE_HZ:g} Hz physics ({a.repeats} repeats)",
+              ["run", "sim s", "RTF median", "min", "max", "µs/step", "max sub", "contacts"], rows)
+    ratio_rows = [[k, fmt(v["of_medians"], 1), fmt(v["paired_min"], 1), fmt(v["paired_max"], 1)]
+                  for k, v in results["ratios"].items() if isinstance(v, dict)]
+    if ratio_rows:
+        out.table("Ratio of real-time factors, ours / RotorPy (same run)",
+                  ["ours / baseline", "of medians", "paired min", "paired max"], ratio_rows)
+    else:
+        out.text(f"no RotorPy ratio: {rp_note}")
+    if rp is not None and results["rotorpy"]["extrapolated"]:
+        out.text(f"RotorPy flew {a.rotorpy_span:g} s per repeat; its {a.duration:g} s wall time is extrapolated: "
+                 f"{results['rotorpy']['wall_s_for_duration_extrapolated']:.0f} s")
+    out.text(f"machine reference (same run): {results['machine_reference']['what']}: {ref_us:.0f} µs")
+
+    if not a.no_step_costs:
+        sc = step_costs(collision)
+        results["step_costs"] = sc
+        srows = []
+        for name, c in sc["classes"].items():
+            if c["steps"] == 0:
+                srows.append([name, "0", "-", "-", "-", "-", "-", "-"])
+                continue
+            srows.append([name, str(c["steps"]), fmt(c["step_us_median"], 1), fmt(c["step_us_p90"], 1),
+                          fmt(c["kernel_us_median"], 1), fmt(c["python_us_median"], 1),
+                          f"{c['substeps_median']:g} / {c['substeps_max']}", fmt(c["kernel_us_per_substep_median"], 2)])
+        out.table(f"Cost per physics step, {sc['scenario']} ({sc['steps']} steps, one instrumented run)",
+                  ["steps", "n", "step µs median", "p90", "kernel µs", "python µs", "sub-steps med/max",
+                   "kernel µs/sub"], srows)
+        if "kernel_fit_us" in sc:
+            f = sc["kernel_fit_us"]
+            out.text(f"kernel fit over all steps: {f['per_step']:.1f} µs + {f['per_substep']:.2f} µs × sub-steps")
+
+    if a.profile:
+        _, prof_rows = profile_hover()
+        results["profile_hover"] = prof_rows
+        out.table("cProfile, one shipped hover run (10 s, kernel precompiled), by own time",
+                  ["function", "calls", "own s", "cum s", "own share"],
+                  [[r["function"], str(r["calls"]), fmt(r["tottime_s"], 3), fmt(r["cumtime_s"], 3),
+                    f"{100 * r['share']:.0f} %"] for r in prof_rows])
+
+    results["load_avg_1_5_15_end"] = os.getloadavg()
+    if a.json is not None:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps(results, indent=2) + "\n")
+        out.text(f"wrote {a.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,82 @@
+"""The one pipeline every driver runs (daemon, replay, ``companion evaluate``):
+samples in, wrench estimate and supervision events out.
+
+Two estimators see the same inputs:
+
+- the *user* estimator (kind and gains from the config: what interaction
+  control and the published wrench stream use);
+- a *per-sample* hybrid estimator whose gains are so high (``1 - e^{-K dt} = 1``)
+  that each step returns the mean external wrench over its IMU interval; the
+  supervisor filters it itself, with identical dynamics for force and torque,
+  as collision isolation (19) requires.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from companion.core.estimation import (
+    CalibrationEvent,
+    EstimatorKind,
+    EstimatorParams,
+    StreamingEstimator,
+    WrenchEstimate,
+    make_estimator,
+)
+from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs, ThrustSetpoint
+from companion.core.supervision.events import Event
+from companion.core.supervision.supervisor import Supervisor, SupervisorParams
+from companion.core.vehicle import VehicleParams
+
+PER_SAMPLE_GAIN_RAD_S = 1.0e6  # 1 - exp(-K dt) == 1 for any dt above 40 us
+
+
+@dataclass(frozen=True, slots=True)
+class PipelineConfig:
+    estimator: EstimatorKind = EstimatorKind.HYBRID
+    estimator_params: EstimatorParams = field(default_factory=lambda: EstimatorParams(k_i_force_rad_s=3.0,
+                                                                                         k_i_torque_rad_s=12.0))
+    supervisor: SupervisorParams = field(default_factory=SupervisorParams)
+
+
+@dataclass(frozen=True, slots=True)
+class PipelineOutput:
+    t_s: float
+    estimate: WrenchEstimate | None  # the user estimator's (None: rejected or warming up)
+    per_sample: WrenchEstimate | None
+    events: list[Event]
+    calibration: list[CalibrationEvent]
+
+
+class Pipeline:
+    def __init__(self, vehicle: VehicleParams, config: PipelineConfig | None = None) -> None:
+        self.vehicle = vehicle
+        self.config = config or PipelineConfig()
+        self.estimator: StreamingEstimator = make_estimator(self.config.estimator, vehicle,
+                                                            self.config.estimator_params)
+        ep = self.config.estimator_params
+        raw_params = EstimatorParams(
+            k_i_force_rad_s=PER_SAMPLE_GAIN_RAD_S, k_i_torque_rad_s=PER_SAMPLE_GAIN_RAD_S,
+            input_model=ep.input_model, motor_lag=ep.motor_lag, thrust_scale=ep.thrust_scale,
+            lever_arm=ep.lever_arm, drag=ep.drag, warmup_s=0.0, gating=ep.gating,
+        )
+        self.raw = make_estimator(EstimatorKind.HYBRID, vehicle, raw_params)
+        self.supervisor = Supervisor(vehicle, self.config.supervisor)
+        self._pos: LocalPosition | None = None
+
+    def push(self, sample: AttitudeSample | MotorOutputs | LocalPosition | ThrustSetpoint) -> None:
+        self.estimator.push(sample)
+        self.raw.push(sample)
+        if isinstance(sample, LocalPosition):
+            self._pos = sample
+
+    def step(self, imu: ImuSample) -> PipelineOutput:
+        est = self.estimator.step(imu)
+        raw = self.raw.step(imu)
+        events: list[Event] = []
+        if raw is not None and raw.valid and raw.dt_s > 0.0:
+            pos = self._pos
+            events = self.supervisor.step(raw.t_s, raw.dt_s, raw.force_ned, raw.torque_b, raw.q_ned_b,
+                                          pos.pos_ned if pos is not None else None,
+                                          pos.vel_ned if pos is not None else None)
+        return PipelineOutput(imu.t_s, est, raw, events, self.estimator.drain_events())

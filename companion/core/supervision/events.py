@@ -1,0 +1,136 @@
+"""Supervision events: frozen records with frames in their field names.
+
+Serialised with :func:`event_to_dict` (JSON-ready, schema ``"v": 1``, documented
+in docs/EVENTS.md) for the journal, ``events.jsonl`` and the Zenoh bus.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from enum import Enum
+from typing import Any
+
+from companion.core.frames import Vec3
+
+EVENT_SCHEMA_VERSION = 1
+
+
+class EventType(Enum):
+    COLLISION = "collision"
+    CONTACT_START = "contact"
+    CONTACT_END = "contact_end"
+    TAKEOFF = "takeoff"
+    LANDING = "landing"
+    FAULT = "fault"
+
+
+class SurfaceClass(Enum):
+    RIGID = "rigid"
+    COMPLIANT = "compliant"
+    SOFT = "soft"
+    UNKNOWN = "unknown"
+
+
+class FaultKind(Enum):
+    LANDING_INCONSISTENT = "landing_inconsistent"  # the wrench on the ground is not that of resting on it
+    ISOLATION_FAILED = "isolation_failed"  # the line of action misses the hull
+    STALE_INPUT = "stale_input"
+    BAD_INPUT = "bad_input"
+
+
+@dataclass(frozen=True, slots=True)
+class SupervisorSettings:
+    """The settings that produced an event (carried by every event)."""
+
+    f_c_n: tuple[float, float, float]
+    k_detect_rad_s: float
+    k_baseline_rad_s: float
+    f_contact_n: float
+    isolation_window_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class CollisionEvent:
+    t_s: float  # vehicle time of detection (the IMU sample whose signal crossed f_c)
+    t_onset_s: float  # first IMU sample of the impact (may precede detection by one sample)
+    force_ned: Vec3  # mean collision force over the first impact sample, N (baseline removed)
+    torque_ned: Vec3  # N m
+    impulse_ned: Vec3  # collision impulse over the isolation window, N s
+    contact_point_b: Vec3  # where the line of action enters the hull, body axes, m
+    plane_point_ned: Vec3  # that point in NED, m
+    plane_normal_ned: Vec3  # unit, out of the surface (the direction of the collision force)
+    confidence: float  # 0..1
+    surface_class: SurfaceClass
+    surface_stiffness_n_m15: float  # fitted Hunt-Crossley stiffness (nan if not fitted)
+    restitution: float  # estimated coefficient of restitution (nan without velocity)
+    approach_speed_m_s: float  # normal approach speed before the impact (nan without velocity)
+    pulse_duration_s: float
+    hull_miss_m: float  # 0 when the line of action meets the hull
+    detection_signal_n: float  # peak band-passed force at detection
+    settings: SupervisorSettings
+    type: EventType = EventType.COLLISION
+
+
+@dataclass(frozen=True, slots=True)
+class ContactEvent:
+    """A sustained contact (a push, a lean on a surface): start (``type=CONTACT_START``) or end."""
+
+    t_s: float
+    force_ned: Vec3  # low-passed external force at the event, N
+    torque_ned: Vec3
+    contact_point_b: Vec3 | None
+    duration_s: float  # 0 at the start
+    settings: SupervisorSettings
+    type: EventType = EventType.CONTACT_START
+
+
+@dataclass(frozen=True, slots=True)
+class TakeoffEvent:
+    t_s: float  # when the ground stopped carrying the weight
+    t_detected_s: float  # when the take-off was confirmed
+    settings: SupervisorSettings
+    type: EventType = EventType.TAKEOFF
+
+
+@dataclass(frozen=True, slots=True)
+class LandingEvent:
+    t_s: float  # touchdown (first ground reaction)
+    t_detected_s: float  # when the landing was confirmed
+    consistent: bool  # the wrench is that of resting on level ground (vertical, balanced)
+    ground_force_ned: Vec3  # N, at confirmation
+    tilt_deg: float
+    settings: SupervisorSettings
+    type: EventType = EventType.LANDING
+
+
+@dataclass(frozen=True, slots=True)
+class FaultEvent:
+    t_s: float
+    fault: FaultKind
+    detail: str
+    type: EventType = EventType.FAULT
+
+
+Event = CollisionEvent | ContactEvent | TakeoffEvent | LandingEvent | FaultEvent
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, Enum):
+        return v.value
+    if isinstance(v, float):
+        return None if not math.isfinite(v) else float(f"{v:.9g}")
+    if isinstance(v, tuple | list):
+        return [_plain(x) for x in v]
+    if hasattr(v, "__dataclass_fields__"):
+        return {f.name: _plain(getattr(v, f.name)) for f in fields(v)}
+    return v
+
+
+def event_to_dict(ev: Event) -> dict[str, Any]:
+    """JSON-ready dict: ``v``, ``type`` first, non-finite floats as null."""
+    d: dict[str, Any] = {"v": EVENT_SCHEMA_VERSION, "type": ev.type.value}
+    for f in fields(ev):
+        if f.name != "type":
+            d[f.name] = _plain(getattr(ev, f.name))
+    return d

@@ -1,0 +1,68 @@
+"""Collision isolation, paper (19) in docs/MATH.md's form.
+
+A single contact force ``f`` (body axes) at ``r_c`` produces ``m = r_c x f``;
+the points that satisfy it lie on the line ``r(a) = (f x m)/|f|^2 + a f``. The
+force points into the body, so the contact is where the line ENTERS the convex
+hull ``{x : A x <= b}``: the smallest ``a`` of the intersection.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core.frames import FloatArray, Vec3
+from companion.core.vehicle import ConvexHullModel
+
+
+@dataclass(frozen=True, slots=True)
+class Isolation:
+    contact_point_b: Vec3  # m
+    line_point_b: Vec3  # (f x m)/|f|^2, the line's point nearest the centre of mass
+    direction_b: Vec3  # unit force direction
+    miss_m: float  # 0 if the line meets the hull, else its distance to the hull (approximate)
+    face: int  # index of the entry face (-1 when missed)
+
+
+def isolate(force_b: Vec3 | FloatArray, torque_b: Vec3 | FloatArray, hull: ConvexHullModel) -> Isolation | None:
+    """Entry point of the line of action into the hull, or None for a (near) zero force."""
+    f = np.asarray(force_b, dtype=float)
+    m = np.asarray(torque_b, dtype=float)
+    ff = float(f @ f)
+    if not (ff > 1e-18) or not np.all(np.isfinite(f)) or not np.all(np.isfinite(m)):
+        return None
+    p0 = np.cross(f, m) / ff
+    d = f / math.sqrt(ff)
+    A, b = hull.A, hull.b
+    ad = A @ d
+    slack = b - A @ p0
+    lo, hi = -math.inf, math.inf
+    entry_face = -1
+    for i in range(A.shape[0]):
+        if abs(ad[i]) < 1e-12:
+            if slack[i] < 0:
+                lo, hi = math.inf, -math.inf  # parallel and outside this face: no intersection
+                break
+            continue
+        t = slack[i] / ad[i]
+        if ad[i] > 0:
+            hi = min(hi, t)
+        elif t > lo:
+            lo, entry_face = t, i
+    if lo <= hi and math.isfinite(lo):
+        pc = p0 + lo * d
+        return Isolation(_v(pc), _v(p0), _v(d), 0.0, entry_face)
+    # The line misses the hull (noise, or a contact outside the model): take the point of the line
+    # nearest the hull's vertices, projected onto the hull, and report how far the line passes.
+    V = hull.vertices_b
+    s = (V - p0) @ d
+    closest_on_line = p0 + np.outer(s, d)
+    dist = np.linalg.norm(V - closest_on_line, axis=1)
+    j = int(np.argmin(dist))
+    return Isolation(_v(V[j]), _v(p0), _v(d), float(dist[j]), -1)
+
+
+def _v(a: FloatArray) -> Vec3:
+    return (float(a[0]), float(a[1]), float(a[2]))

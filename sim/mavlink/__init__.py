@@ -1,0 +1,21 @@
+"""The simulator as a MAVLink autopilot: PX4 or ArduPilot Copter personality.
+
+``companion sim --scenario NAME --mavlink URL`` serves the simulated vehicle so
+that MAVSDK, pymavlink tools and the companion daemon can fly it. Everything
+here runs on the simulator's clock: each MAVLink timestamp is simulated time.
+See docs/MAVLINK_SIM.md for the contract (URLs, modes, streams, commands,
+parameters, offboard semantics, signing, tlog, counters).
+"""
+
+from __future__ import annotations
+
+import os
+
+# pymavlink reads this at import time: MAVLink 2 framing for mavutil users in this process.
+os.environ["MAVLINK20"] = "1"
+
+from sim.mavlink.personalities import AutopilotKind  # noqa: E402
+from sim.mavlink.server import MavlinkSimServer, ServerConfig  # noqa: E402
+from sim.mavlink.urls import LinkKind, LinkUrl, parse_url  # noqa: E402
+
+__all__ = ["AutopilotKind", "LinkKind", "LinkUrl", "MavlinkSimServer", "ServerConfig", "parse_url"]

@@ -1,0 +1,176 @@
+"""Framing: pack outgoing messages (sequence numbers, signing) and parse incoming bytes
+with pymavlink's parser in robust mode, counting everything that is dropped and why.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, fields
+
+from sim.mavlink._mav import MAVLink, Message, mav
+from sim.mavlink.signing import signing_timestamp_now
+
+log = logging.getLogger(__name__)
+
+MAX_DATAGRAM_BYTES = 1400  # frames are bundled into UDP datagrams up to this size, as PX4 does
+
+
+@dataclass(slots=True)
+class LinkCounters:
+    """Traffic and drop counters (docs/MAVLINK_SIM.md, "Counters")."""
+
+    rx_bytes: int = 0
+    rx_datagrams: int = 0  # datagrams (UDP) or reads (TCP) accepted for parsing
+    rx_frames: int = 0  # valid frames decoded
+    rx_bad_crc: int = 0  # frames failing the checksum
+    rx_junk: int = 0  # runs of bytes with no frame start ("bad prefix")
+    rx_truncated: int = 0  # a datagram ended inside a frame
+    rx_malformed: int = 0  # bad length, bad flags, undecodable payload
+    rx_unknown_id: int = 0  # message ids the dialect does not know
+    rx_bad_signature: int = 0  # signed frames whose signature or timestamp is wrong
+    rx_unsigned: int = 0  # unsigned frames while signing is required
+    rx_flood: int = 0  # datagrams dropped by the per-peer rate limit
+    rx_overflow: int = 0  # datagrams dropped because the receive queue was full
+    rx_rejected_setpoints: int = 0  # setpoints with non-finite / out-of-range fields
+    rx_not_for_us: int = 0  # addressed to another system or component
+    rx_own_echo: int = 0  # our own frames coming back (sysid 1, compid 1)
+    tx_frames: int = 0
+    tx_bytes: int = 0
+    tx_dropped: int = 0  # frames not sent: TCP client not reading (back-pressure)
+    tx_errors: int = 0  # socket errors on send (e.g. ICMP port unreachable)
+
+    # short names used in STATUSTEXT and log lines
+    DROP_KEYS = {  # noqa: RUF012 - a class-level constant mapping
+        "rx_bad_crc": "crc", "rx_junk": "junk", "rx_truncated": "trunc", "rx_malformed": "bad",
+        "rx_unknown_id": "unk", "rx_bad_signature": "sig", "rx_unsigned": "unsig", "rx_flood": "flood",
+        "rx_overflow": "ovf", "rx_rejected_setpoints": "sp",
+    }
+
+    def drops(self) -> dict[str, int]:
+        return {short: getattr(self, name) for name, short in self.DROP_KEYS.items()}
+
+    def total_drops(self) -> int:
+        return sum(getattr(self, name) for name in self.DROP_KEYS)
+
+    def as_dict(self) -> dict[str, int]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+class MavCodec:
+    """One packer for everything we send; one parser per peer for what we receive."""
+
+    def __init__(self, sysid: int, compid: int, counters: LinkCounters, signing_key: bytes | None = None) -> None:
+        self.sysid = sysid
+        self.compid = compid
+        self.counters = counters
+        self.signing_key = signing_key
+        self._tx = MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        if signing_key is not None:
+            s = self._tx.signing
+            s.secret_key = signing_key
+            s.sign_outgoing = True
+            s.link_id = 0
+            s.timestamp = signing_timestamp_now()
+        self._frames: list[bytes] = []
+        self._stamps: list[int] = []
+
+    # --------------------------------------------------------------------- tx
+    @property
+    def mav(self) -> MAVLink:
+        """The packer; use its ``*_encode`` methods to build messages."""
+        return self._tx
+
+    def send(self, msg: Message, t_unix_us: int) -> None:
+        """Pack ``msg`` into the pending batch (stamped ``t_unix_us`` for the tlog)."""
+        buf = msg.pack(self._tx)
+        self._tx.seq = (self._tx.seq + 1) & 0xFF
+        self._frames.append(buf)
+        self._stamps.append(t_unix_us)
+
+    def take(self) -> tuple[list[bytes], list[int]]:
+        """The pending frames and their stamps; empties the batch."""
+        frames, stamps = self._frames, self._stamps
+        self._frames, self._stamps = [], []
+        if self.signing_key is not None:
+            # never behind the wall clock (peers reject streams far behind their own time)
+            s = self._tx.signing
+            s.timestamp = max(s.timestamp, signing_timestamp_now())
+        return frames, stamps
+
+    # --------------------------------------------------------------------- rx
+    def new_parser(self) -> MAVLink:
+        p = MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
+        p.robust_parsing = True
+        if self.signing_key is not None:
+            s = p.signing
+            s.secret_key = self.signing_key
+            s.sign_outgoing = False
+            s.timestamp = signing_timestamp_now()
+            s.allow_unsigned_callback = _reject_unsigned
+        return p
+
+    def decode(self, parser: MAVLink, data: bytes, datagram: bool) -> list[Message]:
+        """Valid messages in ``data``; everything else is counted and dropped.
+
+        ``datagram``: a UDP datagram holds whole frames, so a partial frame left at its end
+        is truncated (counted, discarded) instead of swallowing the next datagram's bytes.
+        """
+        c = self.counters
+        c.rx_bytes += len(data)
+        c.rx_datagrams += 1
+        if self.signing_key is not None:
+            parser.signing.timestamp = max(parser.signing.timestamp, signing_timestamp_now())
+        msgs = parser.parse_buffer(data) or []
+        out: list[Message] = []
+        for m in msgs:
+            mid = m.get_msgId()
+            if mid == mav.MAVLINK_MSG_ID_BAD_DATA:
+                self._count_bad(m)
+            elif mid == mav.MAVLINK_MSG_ID_UNKNOWN:
+                c.rx_unknown_id += 1
+            else:
+                c.rx_frames += 1
+                out.append(m)
+        if datagram and parser.buf_len() > 0:
+            c.rx_truncated += 1
+            parser.buf = bytearray()
+            parser.buf_index = 0
+            parser.expected_length = mav.HEADER_LEN_V1 + 2
+        return out
+
+    def _count_bad(self, m: Message) -> None:
+        c = self.counters
+        reason = str(getattr(m, "reason", ""))
+        if reason.startswith("Bad prefix"):
+            c.rx_junk += 1
+        elif reason.startswith("invalid MAVLink CRC"):
+            c.rx_bad_crc += 1
+        elif reason.startswith("Invalid signature"):
+            data = getattr(m, "data", b"")
+            signed = len(data) > 2 and data[0] == mav.PROTOCOL_MARKER_V2 and bool(data[2] & mav.MAVLINK_IFLAG_SIGNED)
+            if signed:
+                c.rx_bad_signature += 1
+            else:
+                c.rx_unsigned += 1
+        else:
+            c.rx_malformed += 1
+        log.debug("rx dropped: %s", reason)
+
+
+def _reject_unsigned(_mav: MAVLink, _msg_id: int) -> bool:
+    """With signing on, every unsigned (or badly signed) frame is refused."""
+    return False
+
+
+def bundle(frames: list[bytes], limit: int = MAX_DATAGRAM_BYTES) -> list[bytes]:
+    """Concatenate frames into datagrams of at most ``limit`` bytes (a frame is never split)."""
+    out: list[bytes] = []
+    cur = bytearray()
+    for f in frames:
+        if cur and len(cur) + len(f) > limit:
+            out.append(bytes(cur))
+            cur = bytearray()
+        cur += f
+    if cur:
+        out.append(bytes(cur))
+    return out

@@ -515,28 +515,36 @@ def _substeps_needed(P: np.ndarray, X: np.ndarray, pts: np.ndarray, O: np.ndarra
         vy = X[4] + R[1, 0] * cxb + R[1, 1] * cyb + R[1, 2] * czb
         vz = X[5] + R[2, 0] * cxb + R[2, 1] * cyb + R[2, 2] * czb
         speed = math.sqrt(vx * vx + vy * vy + vz * vz)
-        margin = 3.0 * speed * dt + 1e-3
         for j in range(O.shape[0]):
             typ = int(O[j, O_TYPE])
             if typ == 0:
                 nx, ny, nz = O[j, O_N], O[j, O_N + 1], O[j, O_N + 2]
                 dist = (px - O[j, 1]) * nx + (py - O[j, 2]) * ny + (pz - O[j, 3]) * nz
-                vn = -(vx * nx + vy * ny + vz * nz)
+                vn = -(vx * nx + vy * ny + vz * nz)  # approach speed (> 0: closing)
             else:
                 dx, dy, dz = px - O[j, 1], py - O[j, 2], pz - O[j, 3]
-                dist = 0.0
+                dist = -1e30
                 for a in range(3):
                     loc = dx * O[j, O_R + a] + dy * O[j, O_R + 3 + a] + dz * O[j, O_R + 6 + a]
                     out = abs(loc) - O[j, O_HALF + a]
                     if out > dist:
                         dist = out
                 vn = speed
-            if dist > margin:
-                continue
-            v_imp = max(abs(vn), 0.02)
             k = O[j, O_K]
-            tc = 3.22 * (m_eff / k) ** 0.4 * v_imp ** (-0.2)
-            d = tc / 50.0
+            nexp = O[j, O_NEXP]
+            if dist < 0.0:
+                # in contact: resolve the linearised contact oscillation, and an impact still closing
+                depth = -dist
+                klin = nexp * k * depth ** (nexp - 1.0)
+                d = 0.3 / math.sqrt(klin / m_eff) if klin > 0.0 else dt
+                if abs(vn) > 0.05:  # closing or separating: an impact under way
+                    d = min(d, 3.22 * (m_eff / k) ** 0.4 * abs(vn) ** (-0.2) / 50.0)
+            elif vn > 0.0 and dist < 3.0 * vn * dt + 1e-4:
+                # may touch during this step: resolve the impact it would start
+                tc = 3.22 * (m_eff / k) ** 0.4 * max(vn, 0.05) ** (-0.2)
+                d = tc / 50.0
+            else:
+                continue
             if d < best_dt:
                 best_dt = d
     n = math.ceil(dt / best_dt - 1e-9)

@@ -138,6 +138,7 @@ class Obstacle(_Strict):
     center_ned_m: Vec3 | None = None  # box
     size_m: Vec3 | None = None  # box edge lengths
     yaw_deg: float = 0.0  # box rotation about NED z
+    friction: float | None = Field(None, ge=0, le=2, description="override the material's Coulomb coefficient")
 
     @field_validator("material")
     @classmethod

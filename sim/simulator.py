@@ -93,6 +93,8 @@ class Simulator:
             else:
                 assert ob.center_ned_m is not None and ob.size_m is not None
                 rows.append(self._box_row(ob.center_ned_m, ob.size_m, ob.yaw_deg, ob.material))
+            if ob.friction is not None:
+                rows[-1][K.O_MU] = ob.friction
         self.O = np.ascontiguousarray(np.array(rows))
         self.CS = np.zeros((self.pts.shape[0], self.O.shape[0], 4))
         self.E = np.zeros((self.O.shape[0], K.E_LEN))

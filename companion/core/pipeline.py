@@ -13,7 +13,7 @@ Two estimators see the same inputs:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from companion.core.estimation import (
     CalibrationEvent,
@@ -29,6 +29,7 @@ from companion.core.supervision.supervisor import Supervisor, SupervisorParams
 from companion.core.vehicle import VehicleParams
 
 PER_SAMPLE_GAIN_RAD_S = 1.0e6  # 1 - exp(-K dt) == 1 for any dt above 40 us
+IMPACT_ACCEL_LIMIT_M_S2 = 5.0e4
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,7 +59,11 @@ class Pipeline:
         raw_params = EstimatorParams(
             k_i_force_rad_s=PER_SAMPLE_GAIN_RAD_S, k_i_torque_rad_s=PER_SAMPLE_GAIN_RAD_S,
             input_model=ep.input_model, motor_lag=ep.motor_lag, thrust_scale=ep.thrust_scale,
-            lever_arm=ep.lever_arm, drag=ep.drag, warmup_s=0.0, gating=ep.gating,
+            # slow forces (drag among them) are the supervisor's baseline; a stale velocity right after an
+            # impact would only add error to the impulse
+            lever_arm=ep.lever_arm, drag=False, warmup_s=0.0,
+            # a rigid impact at 2 m/s averages ~4000 m/s^2 over a 1 ms IMU sample: plausible here
+            gating=replace(ep.gating, max_accel_m_s2=max(ep.gating.max_accel_m_s2, IMPACT_ACCEL_LIMIT_M_S2)),
         )
         self.raw = make_estimator(EstimatorKind.HYBRID, vehicle, raw_params)
         self.supervisor = Supervisor(vehicle, self.config.supervisor)
@@ -78,5 +83,6 @@ class Pipeline:
             pos = self._pos
             events = self.supervisor.step(raw.t_s, raw.dt_s, raw.force_ned, raw.torque_b, raw.q_ned_b,
                                           pos.pos_ned if pos is not None else None,
-                                          pos.vel_ned if pos is not None else None)
+                                          pos.vel_ned if pos is not None else None,
+                                          pos.t_s if pos is not None else None)
         return PipelineOutput(imu.t_s, est, raw, events, self.estimator.drain_events())

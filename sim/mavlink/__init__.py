@@ -14,8 +14,8 @@ import os
 # pymavlink reads this at import time: MAVLink 2 framing for mavutil users in this process.
 os.environ["MAVLINK20"] = "1"
 
-from sim.mavlink.personalities import AutopilotKind  # noqa: E402
-from sim.mavlink.server import MavlinkSimServer, ServerConfig  # noqa: E402
-from sim.mavlink.urls import LinkKind, LinkUrl, parse_url  # noqa: E402
+from sim.mavlink.personalities import AutopilotKind
+from sim.mavlink.server import MavlinkSimServer, ServerConfig
+from sim.mavlink.urls import LinkKind, LinkUrl, parse_url
 
 __all__ = ["AutopilotKind", "LinkKind", "LinkUrl", "MavlinkSimServer", "ServerConfig", "parse_url"]

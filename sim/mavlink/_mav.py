@@ -6,7 +6,7 @@ import os
 
 os.environ["MAVLINK20"] = "1"  # before pymavlink is imported anywhere in the process
 
-from pymavlink.dialects.v20 import common as mav  # noqa: E402
+from pymavlink.dialects.v20 import common as mav
 
 MAVLink = mav.MAVLink
 Message = mav.MAVLink_message

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, fields
+from typing import ClassVar
 
 from sim.mavlink._mav import MAVLink, Message, mav
 from sim.mavlink.signing import signing_timestamp_now
@@ -40,7 +41,7 @@ class LinkCounters:
     tx_errors: int = 0  # socket errors on send (e.g. ICMP port unreachable)
 
     # short names used in STATUSTEXT and log lines
-    DROP_KEYS = {  # noqa: RUF012 - a class-level constant mapping
+    DROP_KEYS: ClassVar[dict[str, str]] = {
         "rx_bad_crc": "crc", "rx_junk": "junk", "rx_truncated": "trunc", "rx_malformed": "bad",
         "rx_unknown_id": "unk", "rx_bad_signature": "sig", "rx_unsigned": "unsig", "rx_flood": "flood",
         "rx_overflow": "ovf", "rx_rejected_setpoints": "sp",

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,7 +39,8 @@ IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 REASONS: tuple[RejectReason, ...] = tuple(RejectReason)
 _CODE = {r: i for i, r in enumerate(REASONS)}
-ACCEPTED = -1  # reject_code of a sample that produced an estimate
+ACCEPTED = -1
+_LAG_ITERS: list[int] = []  # reject_code of a sample that produced an estimate
 _E3 = np.array([0.0, 0.0, 1.0])
 
 
@@ -180,53 +181,74 @@ def _held(stream_t: FloatArray, t: FloatArray, max_age: float) -> tuple[IntArray
 
 
 def _channel_mean(
-    T: FloatArray, s_t: FloatArray, cmd: FloatArray, B: FloatArray, lag: bool, tau_up: float, tau_down: float
+    T: FloatArray,
+    s_t: FloatArray,
+    cmd: FloatArray,
+    B: FloatArray,
+    lag: bool,
+    tau_up: float,
+    tau_down: float,
+    om0: FloatArray,
 ) -> tuple[FloatArray, FloatArray]:
-    """Mean control wrench over each ``(T_{k-1}, T_k]`` (M-1, 6) and the wrench at ``T_0`` (6,).
+    """Mean control wrench over each ``(T_{k-1}, T_k]`` (len(T)-1, 6) and the rotor speeds at ``T[-1]``.
 
-    ``cmd`` (S, n) commanded speeds stamped ``s_t``; ZOH; optional exact motor lag
-    with the rotors settled on the command in effect at ``T_0``.
+    ``cmd`` (S, n) commanded speeds stamped ``s_t``, zero-order held; ``om0`` the
+    rotor speeds at ``T[0]`` (used with the exact motor lag only).
     """
-    j_start = int(np.searchsorted(s_t, T[0], side="right") - 1)
-    w_start = B @ (cmd[j_start] ** 2)
-    if T.shape[0] < 2:
-        return np.zeros((0, 6)), w_start
-    lag = lag and (tau_up > 0.0 or tau_down > 0.0)
     inner = s_t[(s_t > T[0]) & (s_t <= T[-1])]
-    G = np.union1d(T, inner) if inner.size else T
-    pos = np.searchsorted(G, T)
+    G = T
+    if inner.size:  # sub-interval boundaries: IMU times plus command times between them
+        at = np.minimum(np.searchsorted(T, inner), T.shape[0] - 1)
+        extra = inner[T[at] != inner]  # a command stamped at an IMU time adds no boundary
+        if extra.size:
+            G = np.union1d(T, extra)
     h = np.diff(G)
     jc = np.searchsorted(s_t, G[:-1], side="right") - 1
     oc = cmd[jc]  # (L, n) command on each sub-interval
-    if not lag:
+    single = G is T  # one piece per IMU interval
+    if not (lag and (tau_up > 0.0 or tau_down > 0.0)):
+        if single:  # the held command's wrench, exactly as the streaming form returns it
+            return (oc * oc) @ B.T, oc[-1]
         U = oc * oc * h[:, None]
+        om_end = oc[-1]
     else:
-        om0 = cmd[j_start]
-        up = np.ones(oc.shape, dtype=bool)  # first guess: spinning up everywhere
-        tu = tau_up if tau_up > 0.0 else 0.0
-        td = tau_down if tau_down > 0.0 else 0.0
+        # first guess of the spin direction: up where the command rose (exact on the first piece)
+        up = np.empty(oc.shape, dtype=bool)
+        up[0] = om0 < oc[0]
+        up[1:] = oc[1:] > oc[:-1]
+        tu = max(tau_up, 0.0)
+        td = max(tau_down, 0.0)
+        hh = h[:, None]
+        # per-direction decay and factor, shared by all rotors (tau = 0: no lag)
+        dec_u = hh / tu if tu > 0.0 else np.full_like(hh, 1e3)
+        dec_d = hh / td if td > 0.0 else np.full_like(hh, 1e3)
+        a_u = np.exp(-dec_u)
+        a_d = np.exp(-dec_d)
+        span = np.maximum(dec_u, dec_d)[:, 0]
+        om = np.empty_like(oc)
+        om[0] = om0
         for _ in range(60):
-            tau = np.where(up, tu, td)
-            dec = np.where(tau > 0.0, h[:, None] / np.where(tau > 0.0, tau, 1.0), 1e3)
-            a_end = np.exp(-dec)
-            om_end = linear_recurrence(dec, (1.0 - a_end) * oc, om0)  # Omega at G[1:]
-            om = np.vstack([om0[None, :], om_end[:-1]])  # Omega at the start of each sub-interval
+            a_end = np.where(up, a_u, a_d)
+            om_next = linear_recurrence(np.where(up, dec_u, dec_d), (1.0 - a_end) * oc, om0, a_end, span)
+            om[1:] = om_next[:-1]  # Omega at the start of each piece
             d = om - oc
-            new_up = d < 0.0
+            new_up = d < 0.0  # below the command: spinning up (the streaming rule)
+            if np.array_equal(new_up, up):
+                break
+            # rounding can flip pieces where the rotor sits on its command; those do not matter
             flip = (new_up != up) & (np.abs(d) > 1e-9 * (1.0 + np.abs(oc)))
             up = new_up
             if not flip.any():
                 break
         tau = np.where(up, tu, td)
-        d = om - oc
-        safe = np.where(tau > 0.0, tau, 1.0)
-        q = -np.expm1(-h[:, None] / safe)
-        e = 1.0 - q
-        U_lag = oc * oc * h[:, None] + 2.0 * oc * d * tau * q + 0.5 * d * d * tau * q * (1.0 + e)
-        U = np.where((tau > 0.0) & (d != 0.0), U_lag, oc * oc * h[:, None])
-    U_int = np.add.reduceat(U, pos[:-1], axis=0)  # (M-1, n)
-    dt = np.diff(T)
-    return (U_int @ B.T) / dt[:, None], w_start
+        q = -np.expm1(-hh / np.where(tau > 0.0, tau, 1.0))
+        U_lag = oc * oc * hh + 2.0 * oc * d * tau * q + 0.5 * d * d * tau * q * (2.0 - q)
+        U = np.where((tau > 0.0) & (d != 0.0), U_lag, oc * oc * hh)
+        om_end = om_next[-1]
+    if not single:
+        pos = np.searchsorted(G, T)
+        U = np.add.reduceat(U, pos[:-1], axis=0)
+    return (U @ B.T) / np.diff(T)[:, None], om_end
 
 
 # ---------------------------------------------------------------- estimate
@@ -251,6 +273,19 @@ def _rot_t(R: FloatArray, v: FloatArray) -> FloatArray:
     return np.einsum("nji,nj->ni", R, v)
 
 
+@dataclass(frozen=True)
+class _Channel:
+    """An input-wrench stream: timestamps, raw values, allocation, raw -> commanded speeds."""
+
+    t: FloatArray
+    raw: FloatArray
+    B: FloatArray
+    to_cmd: Callable[[FloatArray], FloatArray]
+
+    def cmd(self, i0: int, i1: int) -> FloatArray:
+        return self.to_cmd(self.raw[i0:i1])
+
+
 class _Streams:
     """Cleaned, validated input streams (rejected input samples removed and counted)."""
 
@@ -272,10 +307,9 @@ class _Streams:
         self.att_t = t[good]
         self.q = qn[good]
         _check_sorted(self.att_t, "attitude")
-        self.R = quat_to_rot_batch(self.q) if self.q.shape[0] else np.zeros((0, 3, 3))
 
         B_m, B_s = allocations(vehicle, p.input_model, p.thrust_scale)
-        self.channels: list[tuple[FloatArray, FloatArray, FloatArray]] = []  # (t, cmd, B)
+        self.channels: list[_Channel] = []
         if B_m is not None:
             mt = np.asarray(inp.motor_t_s if inp.motor_t_s is not None else np.zeros(0), dtype=float)
             mo = np.asarray(inp.motor_outputs, dtype=float) if mt.size else np.zeros((0, vehicle.n_rotors))
@@ -286,18 +320,22 @@ class _Streams:
                 else np.full(mt.size, width, dtype=np.int64)
             )
             # streaming: NON_FINITE if the timestamp or any given channel is, then WRONG_SIZE if too few
-            in_row = np.arange(width)[None, :] < given[:, None]
-            fin = np.isfinite(mt) & np.all(np.isfinite(mo) | ~in_row, axis=1)
+            fin = np.isfinite(mt) & np.isfinite(mo.sum(axis=1))  # fast path; a NaN/Inf poisons the sum
+            if not fin.all():  # look closer: padding beyond a row's length, or overflowing huge values
+                in_row = np.arange(width)[None, :] < given[:, None]
+                fin = np.isfinite(mt) & np.all(np.isfinite(mo) | ~in_row, axis=1)
             need = (max(vehicle.motor_order) + 1) if vehicle.motor_order else vehicle.n_rotors
             wide = given >= need
             self._count(RejectReason.NON_FINITE, ~fin)
             self._count(RejectReason.WRONG_SIZE, fin & ~wide)
             keep = fin & wide
-            mt = mt[keep]
-            mo = np.nan_to_num(mo[keep][:, : max(width, need)]) if width >= need else np.zeros((0, need))
+            if not keep.all():
+                mt, mo = mt[keep], mo[keep]
+            if width < need:
+                mo = np.zeros((0, need))
             _check_sorted(mt, "motor output")
-            cmd = motor_commands_batch(vehicle, mo) if mt.size else np.zeros((0, vehicle.n_rotors))
-            self.channels.append((mt, cmd, B_m))
+            # commanded speeds are computed per block (Channel.cmd): no stream-sized temporaries
+            self.channels.append(_Channel(mt, mo, B_m, lambda o: motor_commands_batch(vehicle, o)))
         if B_s is not None:
             st = np.asarray(inp.setpoint_t_s if inp.setpoint_t_s is not None else np.zeros(0), dtype=float)
             th = np.asarray(inp.thrust_n if st.size else np.zeros(0), dtype=float)
@@ -307,7 +345,7 @@ class _Streams:
             self._count(RejectReason.OUT_OF_RANGE, fin & ~rng)
             st, th = st[rng], th[rng]
             _check_sorted(st, "setpoint")
-            self.channels.append((st, setpoint_command_batch(vehicle, th), B_s))
+            self.channels.append(_Channel(st, th, B_s, lambda x: setpoint_command_batch(vehicle, x)))
         # position
         pt = np.asarray(inp.pos_t_s if inp.pos_t_s is not None else np.zeros(0), dtype=float)
         pv = np.asarray(inp.vel_ned if pt.size else np.zeros((0, 3)), dtype=float).reshape(-1, 3)
@@ -322,6 +360,9 @@ class _Streams:
 
     def _count(self, reason: RejectReason, mask: BoolArray) -> None:
         self.rej_inputs[reason] += int(np.count_nonzero(mask))
+
+
+_BLOCK = 8192  # samples per vectorised block: temporaries stay small and reused (fresh pages are slow)
 
 
 def estimate_batch(
@@ -344,12 +385,13 @@ def estimate_batch(
     code = np.full(N, ACCEPTED, dtype=np.int64)
 
     # 1. IMU values (the chained comparison of the streaming form: NaN fails it)
-    a2 = np.sum(acc * acc, axis=1)
-    g2 = np.sum(gyr * gyr, axis=1)
-    in_range = (a2 <= g.max_accel_m_s2**2) & (g2 <= g.max_gyro_rad_s**2)
-    vals_finite = np.all(np.isfinite(acc), axis=1) & np.all(np.isfinite(gyr), axis=1)
-    code[~in_range & vals_finite] = _CODE[RejectReason.OUT_OF_RANGE]
-    code[~in_range & ~vals_finite] = _CODE[RejectReason.NON_FINITE]
+    in_range = (np.einsum("ij,ij->i", acc, acc) <= g.max_accel_m_s2**2) & (
+        np.einsum("ij,ij->i", gyr, gyr) <= g.max_gyro_rad_s**2
+    )
+    if not in_range.all():
+        vals_finite = np.all(np.isfinite(acc), axis=1) & np.all(np.isfinite(gyr), axis=1)
+        code[~in_range & vals_finite] = _CODE[RejectReason.OUT_OF_RANGE]
+        code[~in_range & ~vals_finite] = _CODE[RejectReason.NON_FINITE]
     tfin = np.isfinite(t)
     code[in_range & ~tfin] = _CODE[RejectReason.NON_FINITE]
     ok = in_range & tfin
@@ -357,110 +399,82 @@ def estimate_batch(
     to = t[io]
     _check_sorted(to, "IMU")
 
-    # 2. freshness of every stream at each IMU time, first failing reason as the streaming form checks them
-    ja, fa = _held(st.att_t, to, g.max_age_attitude_s)
-    fresh = fa.copy()
+    # 2. freshness of each stream at each IMU time; the first failing one names the reason
+    ja, fresh = _held(st.att_t, to, g.max_age_attitude_s)
     stale = np.full(io.shape[0], _CODE[RejectReason.STALE_ATTITUDE])
-    for ct, _, _ in st.channels:
-        _, fc = _held(ct, to, g.max_age_input_s)
-        stale = np.where(fresh & ~fc, _CODE[RejectReason.STALE_INPUT], stale)
+    for ch in st.channels:
+        _, fc = _held(ch.t, to, g.max_age_input_s)
+        stale[fresh & ~fc] = _CODE[RejectReason.STALE_INPUT]
         fresh &= fc
     jp, fp = _held(st.pos_t, to, g.max_age_position_s)
     needs_vel = k is EstimatorKind.MOMENTUM
     if needs_vel:
-        stale = np.where(fresh & ~fp, _CODE[RejectReason.STALE_VELOCITY], stale)
+        stale[fresh & ~fp] = _CODE[RejectReason.STALE_VELOCITY]
         fresh &= fp
 
-    # 3. the dt / gap / run logic (see streaming.py), vectorised for non-decreasing time
+    # 3. the dt / gap / run logic of StreamingEstimator.step, vectorised for non-decreasing time:
+    # a sample is compared with the last fresh one; a stale sample more than max_gap_s after it
+    # ends the run (GAP), so the next fresh sample starts a new run without a GAP of its own.
     n = io.shape[0]
     idx = np.arange(n)
-    last_fresh = np.maximum.accumulate(np.where(fresh, idx, -1)) if n else np.zeros(0, dtype=np.int64)
-    prev_fresh = np.concatenate([[-1], last_fresh[:-1]]) if n else last_fresh
+    last_fresh = np.maximum.accumulate(np.where(fresh, idx, -1))
+    prev_fresh = np.empty(n, dtype=np.int64)
+    prev_fresh[:1] = -1
+    prev_fresh[1:] = last_fresh[:-1]
     has_prev = prev_fresh >= 0
     dtp = np.where(has_prev, to - to[np.maximum(prev_fresh, 0)], 0.0)
     gapc = has_prev & (dtp > g.max_gap_s)
-    prev_in_stretch = np.concatenate([[False], (idx[:-1] > prev_fresh[1:])]) if n else has_prev
-    prev_gapc = np.concatenate([[False], gapc[:-1]]) if n else gapc
-    running = has_prev & ~(prev_in_stretch & prev_gapc)
+    stale_gap_before = np.zeros(n, dtype=bool)
+    stale_gap_before[1:] = (idx[:-1] > prev_fresh[1:]) & gapc[:-1]
+    running = has_prev & ~stale_gap_before
     npd = running & (dtp <= 0.0)
     gap = running & ~npd & gapc
     start = fresh & (~running | gap)
     update = fresh & running & ~npd & ~gap
-    rc = np.full(n, ACCEPTED, dtype=np.int64)
-    rc[~fresh] = stale[~fresh]
+    rc = np.where(fresh, ACCEPTED, stale)
     rc[npd] = _CODE[RejectReason.NON_POSITIVE_DT]
     rc[gap] = _CODE[RejectReason.GAP]
     code[io] = rc
 
-    core = start | update  # samples that touch the estimator state
-    ci = np.flatnonzero(core)
-    seg = np.cumsum(start[ci]) - 1
     force = np.zeros((N, 3))
     torque_b = np.zeros((N, 3))
-    drag_used = np.zeros(N, dtype=bool)
+    torque_ned = np.zeros((N, 3))
+    force_b = np.zeros((N, 3))
     valid = np.zeros(N, dtype=bool)
-    R_all = np.tile(np.eye(3), (N, 1, 1))
-    d_drag = np.asarray(vehicle.drag_lin_b, dtype=float)
-    use_drag = p.drag and bool(np.any(d_drag != 0.0))
-    r_imu = np.asarray(vehicle.imu_pos_b, dtype=float)
-    lever = bool(np.any(r_imu != 0.0)) if p.lever_arm is None else p.lever_arm
-    I = np.asarray(vehicle.inertia_kg_m2, dtype=float)
-    m = vehicle.mass_kg
-    bounds = np.flatnonzero(np.diff(seg)) + 1 if ci.size else np.zeros(0, dtype=np.int64)
-    for a_, b_ in zip([0, *bounds.tolist()], [*bounds.tolist(), ci.size]):
-        if b_ <= a_:
-            continue
-        sel = ci[a_:b_]  # positions in the IMU-ok list
-        rows = io[sel]
-        T = to[sel]
-        R = st.R[ja[sel]]
-        a = acc[rows]
-        w = gyr[rows]
-        dt = np.diff(T)
-        vel = st.vel[jp[sel]] if st.vel.shape[0] else np.zeros((sel.size, 3))
-        vfresh = fp[sel]
-        drag_b = np.zeros((sel.size, 3))
-        if use_drag:
-            drag_b = np.where(vfresh[:, None], -d_drag * _rot_t(R, vel), 0.0)
-        # lever arm: a_cm = a - w' x r - w x (w x r), w' from the gyro's backward difference
-        if lever:
-            wd = np.zeros_like(w)
-            wd[1:] = np.diff(w, axis=0) / dt[:, None]
-            rr = np.broadcast_to(r_imu, w.shape)
-            a = a - _cross(wd, rr) - _cross(w, _cross(w, rr))
-        avg = np.zeros((max(sel.size - 1, 0), 6))
-        w0 = np.zeros(6)
-        for ct, cmd, B in st.channels:
-            mean, ws = _channel_mean(T, ct, cmd, B, p.motor_lag, vehicle.tau_up_s, vehicle.tau_down_s)
-            avg += mean
-            w0 += ws
-        f_seg, t_seg = _core(k, p, m, I, T, dt, R, a, w, avg, w0, drag_b, vel, st.pos_t[jp[sel]] if needs_vel else T)
-        force[rows] = f_seg
-        torque_b[rows] = t_seg
-        drag_used[rows] = vfresh & use_drag
-        R_all[rows] = R
-        valid[rows] = T - T[0] >= p.warmup_effective_s
+    drag_used = np.zeros(N, dtype=bool)
+    ctx = _Ctx(k, vehicle, p, st, acc, gyr)
+    ci = np.flatnonzero(start | update)  # samples that touch the estimator state
+    starts = np.flatnonzero(start[ci])
+    for s0, s1 in zip(starts.tolist(), [*starts[1:].tolist(), ci.size]):
+        sel = ci[s0:s1]  # one run, positions in the IMU-ok list
+        run = _Run(ctx, to[sel], ja[sel], jp[sel], fp[sel])
+        for b0 in range(0, sel.size, _BLOCK):
+            b1 = min(b0 + _BLOCK, sel.size)
+            lo = max(b0 - 1, 0)  # one sample of overlap for the differences
+            rows_i = io[sel[b0:b1]]
+            rows: IntArray | slice = rows_i
+            if rows_i[-1] - rows_i[0] == rows_i.size - 1:  # contiguous: slices are much cheaper
+                rows = slice(int(rows_i[0]), int(rows_i[-1]) + 1)
+            f_blk, m_blk, R_blk = run.block(lo, b0, b1, io[sel[lo:b1]])
+            force[rows] = f_blk
+            torque_b[rows] = m_blk
+            torque_ned[rows] = _rot(R_blk, m_blk)
+            force_b[rows] = _rot_t(R_blk, f_blk)
+            valid[rows] = run.T[b0:b1] - run.T[0] >= p.warmup_effective_s
+            drag_used[rows] = run.vfresh[b0:b1] & ctx.use_drag
         if gap[sel[0]]:  # a gap restart yields no estimate
-            force[rows[0]] = 0.0
-            torque_b[rows[0]] = 0.0
-            valid[rows[0]] = False
-            drag_used[rows[0]] = False
+            r0 = io[sel[0]]
+            force[r0] = torque_b[r0] = torque_ned[r0] = force_b[r0] = 0.0
+            valid[r0] = drag_used[r0] = False
     accepted = code == ACCEPTED
-    force[~accepted] = 0.0
-    torque_b[~accepted] = 0.0
-    drag_used &= accepted
-    valid &= accepted
     nonfinite = accepted & ~(np.all(np.isfinite(force), axis=1) & np.all(np.isfinite(torque_b), axis=1))
     if nonfinite.any():  # cannot happen with gated inputs; never hand out non-finite values
-        force[nonfinite] = 0.0
-        torque_b[nonfinite] = 0.0
+        for arr in (force, torque_b, torque_ned, force_b):
+            arr[nonfinite] = 0.0
         code[nonfinite] = _CODE[RejectReason.NUMERIC]
         accepted &= ~nonfinite
-        valid &= ~nonfinite
-    torque_ned = _rot(R_all, torque_b)
-    force_b = _rot_t(R_all, force)
-    torque_ned[~accepted] = 0.0
-    force_b[~accepted] = 0.0
+    valid &= accepted
+    drag_used &= accepted
     rej_steps = dict.fromkeys(RejectReason, 0)
     for c, cnt in zip(*np.unique(code[code != ACCEPTED], return_counts=True)):
         rej_steps[REASONS[int(c)]] = int(cnt)
@@ -477,93 +491,178 @@ def estimate_batch(
     return BatchResult(k, t.copy(), force, torque_ned, torque_b, force_b, accepted, valid, drag_used, code, stats)
 
 
-def _core(
-    kind: EstimatorKind,
-    p: EstimatorParams,
-    m: float,
-    I: FloatArray,
-    T: FloatArray,
-    dt: FloatArray,
-    R: FloatArray,
-    a: FloatArray,
-    w: FloatArray,
-    avg: FloatArray,
-    w0: FloatArray,
-    drag_b: FloatArray,
-    vel: FloatArray,
-    vel_t: FloatArray,
-) -> tuple[FloatArray, FloatArray]:
-    """Force (NED) and body torque of one run (first row: the start), vectorised per kind."""
-    M = T.shape[0]
-    force = np.zeros((M, 3))
-    torque = np.zeros((M, 3))
-    if M < 2:
-        return force, torque
-    kf, km = p.k_i_force_rad_s, p.k_i_torque_rad_s
-    mom = w @ I.T  # p = I w
-    cor = _cross(w, mom)  # w x (I w)
-    if kind in (EstimatorKind.HYBRID, EstimatorKind.MOMENTUM):
-        # (12) exact: mean external torque over each interval, then the exact low-pass
-        ebar = np.diff(mom, axis=0) / dt[:, None] - avg[:, 3:] + 0.5 * (cor[1:] + cor[:-1])
-        torque[1:] = lowpass_batch(km, dt, ebar, np.zeros(3))
-    if kind is EstimatorKind.HYBRID:
-        # (11): f_raw = R (m a - f_b - f_drag_b)
-        f_raw = _rot(R[1:], m * a[1:] - avg[:, :3] - drag_b[1:])
-        force[1:] = lowpass_batch(kf, dt, f_raw, np.zeros(3))
-    elif kind is EstimatorKind.MOMENTUM:
-        force = _momentum_force(p, m, T, dt, R, avg, drag_b, vel, vel_t)
-    elif kind is EstimatorKind.ACCELERATION:
-        # (10) with filtered accelerations; start where the force estimate is zero
-        acc0 = (R[0] @ (w0[:3] + drag_b[0])) / m + G_M_S2 * _E3
-        rdd = _rot(R[1:], a[1:]) + G_M_S2 * _E3
-        acc_f = lowpass_batch(kf, dt, rdd, acc0)
-        force[1:] = m * acc_f - m * G_M_S2 * _E3 - _rot(R[1:], avg[:, :3] + drag_b[1:])
-        wd = lowpass_batch(km, dt, np.diff(w, axis=0) / dt[:, None], np.zeros(3))
-        torque[1:] = wd @ I.T + 0.5 * (cor[1:] + cor[:-1]) - avg[:, 3:]
-    return force, torque
+class _Ctx:
+    """What every run of one batch call shares."""
+
+    def __init__(
+        self,
+        kind: EstimatorKind,
+        vehicle: VehicleParams,
+        p: EstimatorParams,
+        st: _Streams,
+        acc: FloatArray,
+        gyr: FloatArray,
+    ) -> None:
+        self.kind = kind
+        self.p = p
+        self.st = st
+        self.acc = acc
+        self.gyr = gyr
+        self.m = vehicle.mass_kg
+        self.I = np.asarray(vehicle.inertia_kg_m2, dtype=float)
+        self.tau_up = vehicle.tau_up_s
+        self.tau_down = vehicle.tau_down_s
+        self.d_drag = np.asarray(vehicle.drag_lin_b, dtype=float)
+        self.use_drag = p.drag and bool(np.any(self.d_drag != 0.0))
+        self.r_imu = np.asarray(vehicle.imu_pos_b, dtype=float)
+        self.lever = bool(np.any(self.r_imu != 0.0)) if p.lever_arm is None else p.lever_arm
 
 
-def _momentum_force(
-    p: EstimatorParams,
-    m: float,
-    T: FloatArray,
-    dt: FloatArray,
-    R: FloatArray,
-    avg: FloatArray,
-    drag_b: FloatArray,
-    vel: FloatArray,
-    vel_t: FloatArray,
-) -> FloatArray:
-    """Translational momentum residual (momentum.py), updated at each new velocity sample."""
-    M = T.shape[0]
-    # known force rate per interval: trapezoid of R f_b, gravity, drag at the newest attitude
-    kr = 0.5 * _rot(R[1:] + R[:-1], avg[:, :3]) + m * G_M_S2 * _E3 + _rot(R[1:], drag_b[1:])
-    span = dt.copy()
-    span[0] += T[0] - vel_t[0]
-    contrib = kr * span[:, None]  # (M-1, 3), interval k -> row k-1
-    new = np.flatnonzero(vel_t[1:] != vel_t[:-1]) + 1  # samples (>= 1) that see a new velocity sample
-    force = np.zeros((M, 3))
-    if new.size == 0:
-        return force
-    over = T[new] - vel_t[new]
-    carry_out = kr[new - 1] * over[:, None]
-    carry_in = np.vstack([np.zeros((1, 3)), carry_out[:-1]])
-    starts = np.concatenate([[0], new[:-1]])  # interval rows (k - 1) from the previous update
-    # rows starts[j] .. new[j]-1 (a zero row closes the last group: reduceat runs to the end)
-    sums = np.add.reduceat(np.vstack([contrib, np.zeros((1, 3))]), np.concatenate([starts, [new[-1]]]), axis=0)[:-1]
-    A = carry_in + sums - carry_out
-    t_ref = np.concatenate([[vel_t[0]], vel_t[new[:-1]]])
-    v_ref = np.vstack([vel[0:1], vel[new[:-1]]])
-    window = vel_t[new] - t_ref
-    pos_w = window > 0.0
-    fbar = np.where(pos_w[:, None], (m * (vel[new] - v_ref) - A) / np.where(pos_w, window, 1.0)[:, None], 0.0)
-    dec = np.where(pos_w, p.k_i_force_rad_s * window, 0.0)
-    alpha = -np.expm1(-dec)
-    rho = linear_recurrence(dec, alpha[:, None] * fbar, np.zeros(3))
-    # ZOH between updates
-    which = np.searchsorted(new, np.arange(M), side="right") - 1
-    force[which >= 0] = rho[which[which >= 0]]
-    return force
+class _Run:
+    """One run (start .. next reset) processed block by block with the filter states carried."""
+
+    def __init__(self, ctx: _Ctx, T: FloatArray, ja: IntArray, jp: IntArray, vfresh: BoolArray) -> None:
+        self.c = ctx
+        self.T = T
+        self.ja = ja
+        self.jp = jp
+        self.vfresh = vfresh
+        st = ctx.st
+        self.vel_t = st.pos_t[jp] if st.pos_t.size else np.zeros(T.shape[0])
+        # rotors settled on the command in effect at the start (InputChannel.start)
+        self.om: list[FloatArray] = []
+        self.w0 = np.zeros(6)
+        for ch in st.channels:
+            j0 = int(np.searchsorted(ch.t, T[0], side="right") - 1)
+            c0 = ch.cmd(j0, j0 + 1)[0]
+            self.om.append(c0)
+            self.w0 += ch.B @ (c0**2)
+        self.f = np.zeros(3)  # low-pass states: force (or LPF(r'')) and torque (or LPF(w'))
+        self.tq = np.zeros(3)
+        # momentum observer, translational: the window state of momentum.py
+        self.carry = np.zeros(3)
+        self.t_ref = float(self.vel_t[0])
+        self.v_ref = st.vel[jp[0]].copy() if st.vel.shape[0] else np.zeros(3)
+        self.pre = float(T[0] - self.vel_t[0])
+
+    def block(self, lo: int, b0: int, b1: int, rows: IntArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Force (NED), body torque and R of samples ``b0..b1-1``; ``lo`` is ``b0 - 1`` except at the start."""
+        c = self.c
+        st = c.st
+        kind = c.kind
+        m = c.m
+        T = self.T[lo:b1]
+        R = quat_to_rot_batch(st.q[self.ja[lo:b1]])
+        a = c.acc[rows]
+        w = c.gyr[rows]
+        dt = np.diff(T)
+        nb = b1 - lo
+        drag_b = np.zeros((nb, 3))
+        vel = st.vel[self.jp[lo:b1]] if st.vel.shape[0] else np.zeros((nb, 3))
+        if c.use_drag:
+            drag_b = np.where(self.vfresh[lo:b1, None], -c.d_drag * _rot_t(R, vel), 0.0)
+        if c.lever:  # a_cm = a - w' x r - w x (w x r), w' from the gyro's backward difference
+            wd = np.zeros_like(w)
+            wd[1:] = np.diff(w, axis=0) / dt[:, None]
+            if lo == b0:
+                wd[0] = 0.0  # the start of a run has no previous sample
+            rr = np.broadcast_to(c.r_imu, w.shape)
+            a = a - _cross(wd, rr) - _cross(w, _cross(w, rr))
+        avg = np.zeros((nb - 1, 6))
+        for i, ch in enumerate(st.channels):
+            if nb > 1:  # only the stream samples in effect during the block
+                i0 = max(int(np.searchsorted(ch.t, T[0], side="right")) - 1, 0)
+                i1 = int(np.searchsorted(ch.t, T[-1], side="right"))
+                mean, self.om[i] = _channel_mean(
+                    T, ch.t[i0:i1], ch.cmd(i0, i1), ch.B, c.p.motor_lag, c.tau_up, c.tau_down, self.om[i]
+                )
+                avg += mean
+        force = np.zeros((nb, 3))
+        torque = np.zeros((nb, 3))
+        first = lo == b0  # the block starts the run: row 0 is the start (zero estimate)
+        if nb > 1:
+            kf, km = c.p.k_i_force_rad_s, c.p.k_i_torque_rad_s
+            mom = w @ c.I.T  # p = I w
+            cor = _cross(w, mom)  # w x (I w)
+            if kind in (EstimatorKind.HYBRID, EstimatorKind.MOMENTUM):
+                # (12) exact: mean external torque over each interval, then the exact low-pass
+                ebar = np.diff(mom, axis=0) / dt[:, None] - avg[:, 3:] + 0.5 * (cor[1:] + cor[:-1])
+                torque[1:] = lowpass_batch(km, dt, ebar, self.tq)
+                self.tq = torque[-1].copy()
+            if kind is EstimatorKind.HYBRID:
+                f_raw = _rot(R[1:], m * a[1:] - avg[:, :3] - drag_b[1:])  # (11)
+                force[1:] = lowpass_batch(kf, dt, f_raw, self.f)
+                self.f = force[-1].copy()
+            elif kind is EstimatorKind.MOMENTUM:
+                force[1:] = self._momentum(T, dt, R, avg, drag_b, vel, lo, b1, first)
+            elif kind is EstimatorKind.ACCELERATION:
+                if first:  # start where the force estimate is zero
+                    self.f = (R[0] @ (self.w0[:3] + drag_b[0])) / m + G_M_S2 * _E3
+                rdd = _rot(R[1:], a[1:]) + G_M_S2 * _E3
+                acc_f = lowpass_batch(kf, dt, rdd, self.f)
+                self.f = acc_f[-1].copy()
+                force[1:] = m * acc_f - m * G_M_S2 * _E3 - _rot(R[1:], avg[:, :3] + drag_b[1:])
+                wd_f = lowpass_batch(km, dt, np.diff(w, axis=0) / dt[:, None], self.tq)
+                self.tq = wd_f[-1].copy()
+                torque[1:] = wd_f @ c.I.T + 0.5 * (cor[1:] + cor[:-1]) - avg[:, 3:]
+        if not first:
+            return force[1:], torque[1:], R[1:]
+        force[0] = 0.0
+        torque[0] = 0.0
+        return force, torque, R
+
+    def _momentum(
+        self,
+        T: FloatArray,
+        dt: FloatArray,
+        R: FloatArray,
+        avg: FloatArray,
+        drag_b: FloatArray,
+        vel: FloatArray,
+        lo: int,
+        b1: int,
+        first: bool,
+    ) -> FloatArray:
+        """Translational momentum residual (momentum.py) over the block's intervals, state carried."""
+        m = self.c.m
+        vt = self.vel_t[lo:b1]
+        # known force rate per interval: trapezoid of R f_b, gravity, drag at the newest attitude
+        kr = 0.5 * _rot(R[1:] + R[:-1], avg[:, :3]) + m * G_M_S2 * _E3 + _rot(R[1:], drag_b[1:])
+        span = dt.copy()
+        if first:
+            span[0] += self.pre  # the first interval of a run also covers (t_ref, t_start]
+        contrib = kr * span[:, None]  # row i: interval ending at block sample i + 1
+        nrow = contrib.shape[0]
+        new = np.flatnonzero(vt[1:] != vt[:-1])  # rows whose end sample sees a new velocity sample
+        out = np.empty((nrow, 3))
+        if new.size == 0:
+            self.carry = self.carry + contrib.sum(axis=0)
+            out[:] = self.f
+            return out
+        over = (T[1:][new] - vt[1:][new])[:, None]
+        carry_out = kr[new] * over
+        carry_in = np.vstack([self.carry[None, :], carry_out[:-1]])
+        lo_rows = np.concatenate([[0], new[:-1] + 1])
+        padded = np.vstack([contrib, np.zeros((1, 3))])
+        sums = np.add.reduceat(padded, np.concatenate([lo_rows, [new[-1] + 1]]), axis=0)[:-1]
+        A = carry_in + sums - carry_out
+        t_ref = np.concatenate([[self.t_ref], vt[1:][new[:-1]]])
+        v_ref = np.vstack([self.v_ref[None, :], vel[1:][new[:-1]]])
+        window = vt[1:][new] - t_ref
+        pos_w = window > 0.0
+        fbar = (m * (vel[1:][new] - v_ref) - A) / np.where(pos_w, window, 1.0)[:, None]
+        dec = np.where(pos_w, self.c.p.k_i_force_rad_s * window, 0.0)
+        alpha = -np.expm1(-dec)
+        rho = linear_recurrence(dec, alpha[:, None] * np.where(pos_w[:, None], fbar, 0.0), self.f)
+        which = np.searchsorted(new, np.arange(nrow), side="right") - 1  # ZOH between updates
+        out[:] = self.f
+        out[which >= 0] = rho[which[which >= 0]]
+        tail = contrib[new[-1] + 1 :].sum(axis=0)
+        self.carry = carry_out[-1] + tail
+        self.t_ref = float(vt[1:][new[-1]])
+        self.v_ref = vel[1:][new[-1]].copy()
+        self.f = rho[-1].copy()
+        return out
 
 
 def _tup(a: npt.ArrayLike) -> tuple[float, ...]:

@@ -23,7 +23,7 @@ import numpy as np
 
 from companion.core.frames import FloatArray
 
-_SPAN = 200.0  # max accumulated decay K*t inside one vectorised chunk (e^200 ~ 1e87, far from overflow)
+_SPAN = 500.0  # max accumulated decay K*t inside one vectorised chunk (e^500 ~ 1e217: no overflow)
 
 
 def lowpass_alpha(k_rad_s: float, dt_s: float) -> float:
@@ -48,32 +48,46 @@ def lag_piece(omega0: float, omega_cmd: float, h_s: float, tau_up_s: float, tau_
 # ---------------------------------------------------------------- vectorised
 
 
-def linear_recurrence(decay: FloatArray, b: FloatArray, x0: FloatArray) -> FloatArray:
-    """``x_k = exp(-decay_k) x_{k-1} + b_k`` for all k, vectorised; ``x_{-1} = x0``.
+def linear_recurrence(
+    decay: FloatArray,
+    b: FloatArray,
+    x0: FloatArray,
+    a: FloatArray | None = None,
+    span_decay: FloatArray | None = None,
+) -> FloatArray:
+    """``x_k = a_k x_{k-1} + b_k`` with ``a_k = exp(-decay_k)``, vectorised; ``x_{-1} = x0``.
 
-    ``decay`` (N,) or (N, d), >= 0; ``b`` (N, d); ``x0`` (d,) -> (N, d). Solved in
-    chunks by prefix sums: inside a chunk starting at f, with
-    ``c_k = sum_{i<=k} decay_i``,
-    ``x_k = e^{-(c_k - c_f)} (e^{-decay_f} x_{f-1} + sum_{i=f..k} b_i e^{c_i - c_f})``.
-    The rounding error stays ~eps relative to ``|x| / alpha``; the chunk span
-    only guards against overflow.
+    ``decay`` (N,) or (N, d), >= 0; ``b`` (N, d); ``x0`` (d,) -> (N, d); ``a`` may
+    be passed precomputed (same shape as ``decay``), and ``span_decay`` (N,) an
+    upper bound of every column's decay (default: the row maximum). Solved in chunks by prefix
+    products: inside a chunk [f, l), ``P_k = prod_{i=f+1..k} a_i`` and
+    ``x_k = P_k (x_f + sum_{i=f+1..k} b_i / P_i)``. The rounding error stays
+    ~eps relative to ``|x| / alpha``; a chunk ends before its accumulated decay
+    exceeds _SPAN so that ``P`` never underflows.
     """
     n = b.shape[0]
     out = np.empty(b.shape)
     if n == 0:
         return out
     dec = decay if decay.ndim == 2 else decay[:, None]
-    c = np.cumsum(dec, axis=0)
-    span = c.sum(axis=1) if c.shape[1] > 1 else c[:, 0]  # bounds every column's growth in a chunk
+    av = np.exp(-dec) if a is None else (a if a.ndim == 2 else a[:, None])
+    av = np.broadcast_to(av, b.shape)
+    # cumulative max-over-columns decay bounds every column's decay inside a chunk
+    if span_decay is not None:
+        span = np.cumsum(span_decay)
+    else:
+        span = np.cumsum(dec.max(axis=1)) if dec.shape[1] > 1 else np.cumsum(dec[:, 0])
     x_prev = np.asarray(x0, dtype=float)
     f = 0
     while f < n:
         last = max(int(np.searchsorted(span, span[f] + _SPAN, side="right")), f + 1)  # exclusive end
-        grow = np.exp(c[f:last] - c[f])
-        s = np.cumsum(b[f:last] * grow, axis=0)
-        s += np.exp(-dec[f]) * x_prev
-        out[f:last] = s / grow
-        x_prev = out[last - 1]
+        seg = out[f:last]
+        seg[0] = av[f] * x_prev + b[f]
+        if last - f > 1:
+            P = np.cumprod(av[f + 1 : last], axis=0)
+            np.divide(b[f + 1 : last], P, out=seg[1:])
+            seg[1:] = P * (seg[0] + np.cumsum(seg[1:], axis=0))
+        x_prev = seg[-1]
         f = last
     return out
 
@@ -82,4 +96,4 @@ def lowpass_batch(k_rad_s: float, dt_s: FloatArray, u: FloatArray, x0: FloatArra
     """Exact first-order low-pass of ``u`` (N, d) held over each ``dt_s`` (N,); state before: ``x0``."""
     decay = k_rad_s * dt_s
     alpha = -np.expm1(-decay)
-    return linear_recurrence(decay, alpha[:, None] * u, x0)
+    return linear_recurrence(decay, alpha[:, None] * u, x0, 1.0 - alpha)

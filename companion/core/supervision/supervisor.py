@@ -29,6 +29,8 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
+import numpy as np
+
 from companion.core.frames import G_M_S2, Quat, Vec3, mat_t_vec_f, mat_vec_f, rot_f
 from companion.core.supervision.classify import classify, pulse_features
 from companion.core.supervision.contact_map import ContactMap
@@ -59,11 +61,14 @@ class FlightPhase(Enum):
 @dataclass(frozen=True, slots=True)
 class SupervisorParams:
     f_c_n: tuple[float, float, float] = (0.6, 0.6, 0.6)  # paper: 0.6 N
-    k_detect_rad_s: float = 50.0  # the estimate the detector looks at (paper Fig. 12: K_I^f = 50)
+    k_detect_rad_s: float = 100.0  # the estimate the detector looks at (paper Fig. 12 used K_I^f = 50)
     k_baseline_rad_s: float = 20.0  # high-pass corner: a push slower than f_c * K_base N/s is a contact
     rearm_s: float = 0.05
     freeze_max_s: float = 0.15  # the baseline stays frozen at most this long after a detection
-    isolation_window_s: float = 0.012
+    # the impulse is summed from the impact's first sample to the one after detection (the gyro's
+    # interval average spreads the momentum jump over two samples); longer windows collect drag and
+    # control-model error with it
+    isolation_window_s: float = 0.001
     pulse_window_max_s: float = 0.2
     f_contact_n: float = 0.4  # sustained contact threshold on |f| low-passed at k_contact
     k_contact_rad_s: float = 5.0
@@ -120,6 +125,14 @@ class _Impact:
     event_fields: dict | None = None
 
 
+def _nlerp(a: Quat, b: Quat) -> Quat:
+    """Normalised mid-way quaternion (same hemisphere)."""
+    sgn = 1.0 if a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3] >= 0.0 else -1.0
+    w, x, y, z = a[0] + sgn * b[0], a[1] + sgn * b[1], a[2] + sgn * b[2], a[3] + sgn * b[3]
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    return (w / n, x / n, y / n, z / n)
+
+
 def _lp(x: Vec3, y: Vec3, a: float) -> Vec3:
     return (x[0] + a * (y[0] - x[0]), x[1] + a * (y[1] - x[1]), x[2] + a * (y[2] - x[2]))
 
@@ -133,6 +146,8 @@ class Supervisor:
         self.settings = SupervisorSettings(self.p.f_c_n, self.p.k_detect_rad_s, self.p.k_baseline_rad_s,
                                            self.p.f_contact_n, self.p.isolation_window_s)
         self.mg = vehicle.weight_n
+        inv = np.linalg.inv(vehicle.inertia_kg_m2)
+        self._inertia_inv = [[float(inv[i, j]) for j in range(3)] for i in range(3)]
         self.counters = {t: 0 for t in EventType}
         self.reset()
 
@@ -164,9 +179,17 @@ class Supervisor:
 
     # --------------------------------------------------------------- main step
     def step(self, t_s: float, dt_s: float, force_ned: Vec3, torque_b: Vec3, q_ned_b: Quat,
-             pos_ned: Vec3 | None = None, vel_ned: Vec3 | None = None) -> list[Event]:
-        """One IMU sample of per-sample mean external wrench. Returns the events it completes."""
+             pos_ned: Vec3 | None = None, vel_ned: Vec3 | None = None, pos_t_s: float | None = None) -> list[Event]:
+        """One IMU sample of per-sample mean external wrench. Returns the events it completes.
+
+        ``pos_ned``/``vel_ned`` are the latest local position and velocity, taken at ``pos_t_s``
+        (default ``t_s``); the position is extrapolated to the sample time with that velocity.
+        """
         out: list[Event] = []
+        if pos_ned is not None and vel_ned is not None and pos_t_s is not None:
+            lag = t_s - pos_t_s
+            if 0.0 < lag < 0.5:
+                pos_ned = (pos_ned[0] + vel_ned[0] * lag, pos_ned[1] + vel_ned[1] * lag, pos_ned[2] + vel_ned[2] * lag)
         vals = (*force_ned, *torque_b, *q_ned_b, t_s, dt_s)
         if not all(math.isfinite(v) for v in vals) or dt_s <= 0.0:
             out.append(FaultEvent(t_s if math.isfinite(t_s) else math.nan, FaultKind.BAD_INPUT,
@@ -325,7 +348,7 @@ class Supervisor:
         imp = _Impact(t_detect=t_s, t_onset=onset, signal=sig, base_f_ned=base_f, base_m_b=base_m,
                       imp_f_b=[0.0, 0.0, 0.0], imp_m_b=[0.0, 0.0, 0.0], imp_f_ned=[0.0, 0.0, 0.0],
                       first_f_ned=(0.0, 0.0, 0.0), first_m_b=(0.0, 0.0, 0.0), q=q, pos_ned=pos, vel_ned=vel,
-                      window_end=t_s + p.isolation_window_s - 1e-9, pulse=[], pulse_dir_ned=None,
+                      window_end=t_s + max(p.isolation_window_s, dt_s) - 1e-9, pulse=[], pulse_dir_ned=None,
                       pulse_end=t_s + p.pulse_window_max_s)
         # the impact may have begun in the previous sample (its share was below f_c): include it
         if began_before and prev is not None:
@@ -334,14 +357,20 @@ class Supervisor:
             self._accumulate(imp, pf, pm, rot_f(pq), t_s - pt if t_s > pt else dt_s)
         self._impact = imp
 
-    def _accumulate(self, imp: _Impact, f_ned: Vec3, m_b: Vec3, R: tuple, dt: float) -> None:
+    def _accumulate(self, imp: _Impact, f_ned: Vec3, m_b: Vec3, R: tuple, dt: float,
+                    q: Quat | None = None, q_prev: Quat | None = None) -> None:
         df = (f_ned[0] - imp.base_f_ned[0], f_ned[1] - imp.base_f_ned[1], f_ned[2] - imp.base_f_ned[2])
         dm = (m_b[0] - imp.base_m_b[0], m_b[1] - imp.base_m_b[1], m_b[2] - imp.base_m_b[2])
         dfb = mat_t_vec_f(R, df)
+        # the sample's force is a mean over its interval, in body axes: the mid-interval attitude
+        # points it in NED better than the end-of-interval one when the body turns during an impact
+        dfn = df
+        if q is not None and q_prev is not None:
+            dfn = mat_vec_f(rot_f(_nlerp(q_prev, q)), dfb)
         for i in range(3):
             imp.imp_f_b[i] += dfb[i] * dt
             imp.imp_m_b[i] += dm[i] * dt
-            imp.imp_f_ned[i] += df[i] * dt
+            imp.imp_f_ned[i] += dfn[i] * dt
         if imp.first_f_ned == (0.0, 0.0, 0.0):
             imp.first_f_ned = df
             imp.first_m_b = dm
@@ -353,7 +382,8 @@ class Supervisor:
                         out: list[Event]) -> None:
         p = self.p
         if not imp.emitted:
-            self._accumulate(imp, f_ned, m_b, R, dt_s)
+            q_prev = self._prev_raw[3] if self._prev_raw is not None else None
+            self._accumulate(imp, f_ned, m_b, R, dt_s, q, q_prev)
             if t_s >= imp.window_end:
                 self._isolate_and_emit(imp, t_s, dt_s, out)
             return
@@ -411,7 +441,7 @@ class Supervisor:
     def _finish_classification(self, imp: _Impact, dt_s: float, out: list[Event]) -> None:
         assert imp.event_fields is not None
         approach = imp.event_fields["approach_speed_m_s"]
-        feats = pulse_features(imp.pulse, dt_s, self.vehicle.mass_kg, approach)
+        feats = pulse_features(imp.pulse, dt_s, self._effective_mass(imp), approach)
         cls = classify(feats, dt_s)
         ev = CollisionEvent(**imp.event_fields, surface_class=cls, surface_stiffness_n_m15=feats.stiffness_n_m15,
                             restitution=feats.restitution, pulse_duration_s=feats.duration_s,
@@ -422,6 +452,16 @@ class Supervisor:
         log.info("t=%.3f collision: normal %s, point_b %s, %s", ev.t_s, tuple(round(x, 3) for x in ev.plane_normal_ned),
                  tuple(round(x, 3) for x in ev.contact_point_b), cls.value)
         self._impact = None
+
+    def _effective_mass(self, imp: _Impact) -> float:
+        """Mass seen at the contact point along the normal: 1/m_eff = 1/m + (r x n)^T I^-1 (r x n)."""
+        assert imp.event_fields is not None
+        r = imp.event_fields["contact_point_b"]
+        n_b = mat_t_vec_f(rot_f(imp.q), imp.event_fields["plane_normal_ned"])
+        c = (r[1] * n_b[2] - r[2] * n_b[1], r[2] * n_b[0] - r[0] * n_b[2], r[0] * n_b[1] - r[1] * n_b[0])
+        Ii = self._inertia_inv
+        q = sum(c[i] * (Ii[i][0] * c[0] + Ii[i][1] * c[1] + Ii[i][2] * c[2]) for i in range(3))
+        return 1.0 / (1.0 / self.vehicle.mass_kg + q)
 
     # ------------------------------------------------------- sustained contact
     def _step_contact(self, t_s: float, out: list[Event]) -> None:

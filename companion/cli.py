@@ -37,6 +37,16 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return run_cli(args)
 
 
+def _cmd_report(args: argparse.Namespace) -> int:
+    if args.which == "supervision":
+        from companion.evaluate.report_supervision import build
+    else:
+        from companion.evaluate.report_estimation import build  # type: ignore[no-redef]
+    path = build(Path(args.out), seeds=args.seeds, workers=args.workers)
+    print(f"wrote {path}")
+    return 0
+
+
 def _print_summary(summary, truth_dir: str | None) -> None:  # type: ignore[no-untyped-def]
     from rich.console import Console
     from rich.table import Table
@@ -90,6 +100,13 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=None)
     e.add_argument("--duration", type=float, default=None)
     e.set_defaults(func=_cmd_evaluate)
+
+    r = sub.add_parser("report", help="regenerate a results page (docs/ESTIMATION.md, docs/SUPERVISION.md)")
+    r.add_argument("which", choices=["estimation", "supervision"])
+    r.add_argument("--out", default="docs", metavar="DIR")
+    r.add_argument("--seeds", type=int, default=10, help="seeds per cell of the sweeps")
+    r.add_argument("--workers", type=int, default=2)
+    r.set_defaults(func=_cmd_report)
     return p
 
 

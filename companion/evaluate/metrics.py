@@ -185,12 +185,27 @@ def collision_metrics(sim: Simulator, events: list[Event], imu_period_s: float, 
                             "normal_error_deg": ang, "plane_distance_error_m": d,
                             "impact_speed_m_s": ep.impact_speed_m_s, "surface_class": c.surface_class.value,
                             "confidence": c.confidence})
+    # an unmatched event inside a contact episode with an obstacle is a real impulsive change of an
+    # ongoing contact (a tumbling vehicle knocking the wall it leans on), not a false alarm
+    obstacle_eps = [e for e in sim.episodes if e.obstacle != "ground"]
+    during, extra = [], []
+    for i, c in enumerate(cols):
+        if i in used:
+            continue
+        inside = any(e.t_start_s - imu_period_s <= c.t_s <= e.t_end_s + 2 * imu_period_s for e in obstacle_eps)
+        (during if inside else extra).append(c.t_s)
+    missed = [imp.t_start_s for imp in impacts if not any(abs(m["t_truth_s"] - imp.t_start_s) < 1e-12
+                                                          for m in matches)]
     return {
         "truth_impacts": len(impacts),
         "collision_events": len(cols),
         "detected": len(matches),
-        "missed": len(impacts) - len(matches),
-        "extra": len(cols) - len(used),
+        "missed": len(missed),
+        "missed_t_s": missed,
+        "extra": len(extra),
+        "extra_t_s": extra,
+        "during_contact": len(during),
+        "during_contact_t_s": during,
         "matches": matches,
     }
 

@@ -507,6 +507,7 @@ class ArduPilotPersonality(Personality):
             return mav.MAV_RESULT_FAILED
         if cm is self.mode:
             return mav.MAV_RESULT_ACCEPTED  # ArduPilot does not re-initialise the current mode
+        old = self.mode
         flying = ap.armed and not ap.landed
         r: CommandResult
         if cm in (CopterMode.STABILIZE, CopterMode.ACRO):
@@ -529,7 +530,7 @@ class ArduPilotPersonality(Personality):
             r = CommandResult.DENIED  # RTL, CIRCLE, ...: not simulated
         if r is not CommandResult.ACCEPTED:
             return mav.MAV_RESULT_FAILED
-        log.info("t=%.3f ArduPilot mode %s -> %s", t, self.mode.name, cm.name)
+        log.info("t=%.3f ArduPilot mode %s -> %s", t, old.name, cm.name)
         self.mode = cm
         return mav.MAV_RESULT_ACCEPTED
 
@@ -591,10 +592,10 @@ class ArduPilotPersonality(Personality):
         ap.engage_guided(self.sim.t_s)
 
     def tick(self, t_s: float) -> None:
-        if self._timed_out or t_s - self._last_ext_sp_t <= self.params.get("GUID_TIMEOUT"):
-            return
         ap = self.ap
-        if ap.mode is not FlightMode.OFFBOARD or self.mode not in GUIDED_MODES:
+        if self._timed_out or ap.mode is not FlightMode.OFFBOARD:
+            return
+        if t_s - self._last_ext_sp_t <= self.params.get("GUID_TIMEOUT") or self.mode not in GUIDED_MODES:
             return
         self._timed_out = True
         sp = ap.offboard

@@ -15,6 +15,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import cast
 
 from sim.mavlink._mav import MAVLink
 from sim.mavlink.codec import LinkCounters, bundle
@@ -179,8 +180,7 @@ class _TcpProtocol(asyncio.Protocol):
         self.peer: Peer | None = None
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.Transport)
-        self.transport = transport
+        self.transport = cast(asyncio.Transport, transport)
         addr = transport.get_extra_info("peername")
         name = f"tcp:{addr[0]}:{addr[1]}" if addr else "tcp:?"
         self.peer = Peer(name=name, parser=self._link._new_parser(), datagram=False)

@@ -9,8 +9,7 @@ and the gyro / attitude / velocity *point-sampled* at the sample time. The
 motor command computed at ``t_k`` is applied on ``(t_k, t_{k+1}]`` and reported
 as a MotorOutputs sample stamped ``t_k``.
 
-Other test modules import this one (pytest's default "prepend" import mode
-puts tests/unit on sys.path).
+Other test modules import it as ``tests.unit.test_estimation_synth``.
 """
 
 from __future__ import annotations

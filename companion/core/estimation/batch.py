@@ -224,12 +224,13 @@ def _channel_mean(
         dec_d = hh / td if td > 0.0 else np.full_like(hh, 1e3)
         a_u = np.exp(-dec_u)
         a_d = np.exp(-dec_d)
+        b_u = (1.0 - a_u) * oc
+        b_d = (1.0 - a_d) * oc
         span = np.maximum(dec_u, dec_d)[:, 0]
         om = np.empty_like(oc)
         om[0] = om0
         for _ in range(60):
-            a_end = np.where(up, a_u, a_d)
-            om_next = linear_recurrence(np.where(up, dec_u, dec_d), (1.0 - a_end) * oc, om0, a_end, span)
+            om_next = linear_recurrence(span, np.where(up, b_u, b_d), om0, np.where(up, a_u, a_d), span)
             om[1:] = om_next[:-1]  # Omega at the start of each piece
             d = om - oc
             new_up = d < 0.0  # below the command: spinning up (the streaming rule)
@@ -362,7 +363,7 @@ class _Streams:
         self.rej_inputs[reason] += int(np.count_nonzero(mask))
 
 
-_BLOCK = 8192  # samples per vectorised block: temporaries stay small and reused (fresh pages are slow)
+_BLOCK = 65536  # samples per vectorised block: bounded temporaries, reused between blocks (fresh pages are slow)
 
 
 def estimate_batch(

@@ -58,8 +58,9 @@ def linear_recurrence(
     """``x_k = a_k x_{k-1} + b_k`` with ``a_k = exp(-decay_k)``, vectorised; ``x_{-1} = x0``.
 
     ``decay`` (N,) or (N, d), >= 0; ``b`` (N, d); ``x0`` (d,) -> (N, d); ``a`` may
-    be passed precomputed (same shape as ``decay``), and ``span_decay`` (N,) an
-    upper bound of every column's decay (default: the row maximum). Solved in chunks by prefix
+    be passed precomputed (broadcastable to ``b``; ``decay`` is then only used
+    when ``span_decay`` is not given), and ``span_decay`` (N,) an upper bound of
+    every column's decay (default: the row maximum). Solved in chunks by prefix
     products: inside a chunk [f, l), ``P_k = prod_{i=f+1..k} a_i`` and
     ``x_k = P_k (x_f + sum_{i=f+1..k} b_i / P_i)``. The rounding error stays
     ~eps relative to ``|x| / alpha``; a chunk ends before its accumulated decay
@@ -75,8 +76,10 @@ def linear_recurrence(
     # cumulative max-over-columns decay bounds every column's decay inside a chunk
     if span_decay is not None:
         span = np.cumsum(span_decay)
+    elif dec.shape[1] > 1:
+        span = np.cumsum(dec.max(axis=1))
     else:
-        span = np.cumsum(dec.max(axis=1)) if dec.shape[1] > 1 else np.cumsum(dec[:, 0])
+        span = np.cumsum(dec[:, 0])
     x_prev = np.asarray(x0, dtype=float)
     f = 0
     while f < n:

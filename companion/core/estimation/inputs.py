@@ -82,6 +82,42 @@ def motor_commands(vehicle: VehicleParams, outputs: tuple[float, ...]) -> tuple[
     return tuple(0.0 if s < 0.0 else vehicle.omega_from_output(s) for s in vals)
 
 
+class MotorMap:
+    """:func:`motor_commands` with the vehicle's constants bound (the per-sample push path).
+
+    Same arithmetic as ``VehicleParams.omega_from_output`` (tests check equality).
+    """
+
+    __slots__ = ("_fac", "_n", "_need", "_om_max", "_om_min", "_order")
+
+    def __init__(self, vehicle: VehicleParams) -> None:
+        self._fac = float(vehicle.thrust_model_factor)
+        self._om_max = float(vehicle.omega_max_rad_s)
+        self._om_min = float(vehicle.omega_min_rad_s)
+        self._n = vehicle.n_rotors
+        self._order = tuple(vehicle.motor_order) if vehicle.motor_order else None
+        self._need = (max(self._order) + 1) if self._order else self._n
+
+    def commands(self, outputs: tuple[float, ...]) -> tuple[float, ...] | None:
+        if len(outputs) < self._need:
+            return None
+        vals = [outputs[j] for j in self._order] if self._order else outputs[: self._n]
+        f = self._fac
+        g = 1.0 - f
+        om_max = self._om_max
+        om_min = self._om_min
+        sqrt = math.sqrt
+        out = []
+        for s in vals:
+            if s < 0.0:
+                out.append(0.0)  # stopped (e.g. a disarmed channel)
+                continue
+            s = min(1.0, max(0.0, s))
+            om = om_max * sqrt(f * s * s + g * s)
+            out.append(om if om > om_min else om_min)
+        return tuple(out)
+
+
 def setpoint_command(vehicle: VehicleParams, thrust_n: float) -> tuple[float]:
     """Speed (rad/s) of the virtual collective rotor for a thrust in N (>= 0)."""
     return (math.sqrt(max(0.0, thrust_n) / (vehicle.n_rotors * vehicle.k_f)),)

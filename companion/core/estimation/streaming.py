@@ -37,9 +37,9 @@ from companion.core.estimation.inputs import (
     ZERO6,
     HeldStream,
     InputChannel,
+    MotorMap,
     Wrench6,
     allocations,
-    motor_commands,
     setpoint_command,
 )
 from companion.core.estimation.outputs import CalibrationEvent, EstimatorStats, WrenchEstimate, make_wrench_estimate
@@ -122,6 +122,7 @@ class StreamingEstimator:
         tau_up, tau_down = vehicle.tau_up_s, vehicle.tau_down_s
         self._motors = InputChannel(B_m, tau_up, tau_down, p.motor_lag, g.max_pending) if B_m is not None else None
         self._setpoint = InputChannel(B_s, tau_up, tau_down, p.motor_lag, g.max_pending) if B_s is not None else None
+        self._motor_map = MotorMap(vehicle)
         self.torque_known = p.input_model is not InputModel.SETPOINT
         _identity: Quat = (1.0, 0.0, 0.0, 0.0)
         self._att: HeldStream[tuple[Quat, Mat3]] = HeldStream(g.max_pending, (_identity, rot_f(_identity)))
@@ -217,7 +218,7 @@ class StreamingEstimator:
         for v in s.outputs:
             if not math.isfinite(v):
                 return self._reject_input(RejectReason.NON_FINITE)
-        cmd = motor_commands(self.vehicle, s.outputs)
+        cmd = self._motor_map.commands(s.outputs)
         if cmd is None:
             return self._reject_input(RejectReason.WRONG_SIZE)
         ch.push(t, cmd)

@@ -65,6 +65,7 @@ class SupervisorParams:
     k_baseline_rad_s: float = 20.0  # high-pass corner: a push slower than f_c * K_base N/s is a contact
     rearm_s: float = 0.05
     freeze_max_s: float = 0.15  # the baseline stays frozen at most this long after a detection
+    retrigger_ratio: float = math.inf  # without re-arming, a new impact must exceed this multiple of f_c (off)
     # the impulse is summed from the impact's first sample to the one after detection (the gyro's
     # interval average spreads the momentum jump over two samples); longer windows collect drag and
     # control-model error with it
@@ -87,6 +88,8 @@ class SupervisorParams:
     warmup_s: float = 0.05
 
     def __post_init__(self) -> None:
+        if not self.retrigger_ratio >= 1.0:
+            raise ValueError(f"SupervisorParams.retrigger_ratio must be >= 1, got {self.retrigger_ratio!r}")
         for name in ("k_detect_rad_s", "k_baseline_rad_s", "rearm_s", "isolation_window_s", "f_contact_n",
                      "k_contact_rad_s", "contact_on_s", "contact_off_s", "takeoff_confirm_s",
                      "landing_confirm_s", "ground_gate_m", "pulse_window_max_s", "freeze_max_s"):
@@ -166,6 +169,7 @@ class Supervisor:
         self._frozen_since = -1.0
         self._armed = True
         self._below_since = -1.0
+        self._last_detect_t = -math.inf
         self._prev_raw: tuple[float, Vec3, Vec3, Quat] | None = None
         self._impact: _Impact | None = None
         self._z_ground: float | None = None
@@ -266,6 +270,11 @@ class Supervisor:
                 self._touch_t = -1.0
                 self._armed = True
                 self._frozen_since = -1.0
+                # the ground's load is gone: restart the detection and contact filters from here, so
+                # its disappearance is not taken for a force
+                self._f_base = self._f_slow = self._f_det
+                self._m_base = self._m_slow
+                self._base_hist = ((self._f_det, self._m_base), (self._f_det, self._m_base))
         elif load > 2.0 * p.takeoff_load_frac * self.mg:
             self._takeoff_t = -1.0
             if pos_ned is not None:
@@ -319,10 +328,11 @@ class Supervisor:
                 self._armed = True
         else:
             self._below_since = -1.0
-        if self._armed and ratio >= 1.0 and self._impact is None:
+        # a strong new impact while a contact still chatters (never quiet long enough to re-arm)
+        strong = (ratio >= p.retrigger_ratio and t_s - self._last_detect_t >= p.rearm_s)
+        if (self._armed or strong) and ratio >= 1.0 and self._impact is None:
+            self._last_detect_t = t_s
             self._start_impact(t_s, dt_s, f_ned, m_b, q, pos, vel, sig)
-        elif ratio >= 0.5 and self._frozen_since < 0.0 and self._impact is None and self._armed:
-            pass
         imp = self._impact
         if imp is not None:
             self._measure_impact(imp, t_s, dt_s, f_ned, m_b, q, R, out)

@@ -25,7 +25,7 @@ from companion.core.estimation import (
 )
 from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs, ThrustSetpoint
 from companion.core.supervision.events import Event
-from companion.core.supervision.supervisor import Supervisor, SupervisorParams
+from companion.core.supervision.supervisor import Detection, Supervisor, SupervisorParams
 from companion.core.vehicle import VehicleParams
 
 PER_SAMPLE_GAIN_RAD_S = 1.0e6  # 1 - exp(-K dt) == 1 for any dt above 40 us
@@ -47,6 +47,7 @@ class PipelineOutput:
     per_sample: WrenchEstimate | None
     events: list[Event]
     calibration: list[CalibrationEvent]
+    detections: list[Detection] = field(default_factory=list)
 
 
 class Pipeline:
@@ -85,4 +86,5 @@ class Pipeline:
                                           pos.pos_ned if pos is not None else None,
                                           pos.vel_ned if pos is not None else None,
                                           pos.t_s if pos is not None else None)
-        return PipelineOutput(imu.t_s, est, raw, events, self.estimator.drain_events())
+        return PipelineOutput(imu.t_s, est, raw, events, self.estimator.drain_events(),
+                              self.supervisor.drain_detections())

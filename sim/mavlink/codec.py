@@ -35,6 +35,7 @@ class LinkCounters:
     rx_rejected_setpoints: int = 0  # setpoints with non-finite / out-of-range fields
     rx_not_for_us: int = 0  # addressed to another system or component
     rx_own_echo: int = 0  # our own frames coming back (sysid 1, compid 1)
+    rx_handler_errors: int = 0  # valid frames whose handling raised (logged; the link keeps running)
     tx_frames: int = 0
     tx_bytes: int = 0
     tx_dropped: int = 0  # frames not sent: TCP client not reading (back-pressure)
@@ -44,7 +45,7 @@ class LinkCounters:
     DROP_KEYS: ClassVar[dict[str, str]] = {
         "rx_bad_crc": "crc", "rx_junk": "junk", "rx_truncated": "trunc", "rx_malformed": "bad",
         "rx_unknown_id": "unk", "rx_bad_signature": "sig", "rx_unsigned": "unsig", "rx_flood": "flood",
-        "rx_overflow": "ovf", "rx_rejected_setpoints": "sp",
+        "rx_overflow": "ovf", "rx_rejected_setpoints": "sp", "rx_handler_errors": "err",
     }
 
     def drops(self) -> dict[str, int]:
@@ -121,7 +122,13 @@ class MavCodec:
         c.rx_datagrams += 1
         if self.signing_key is not None:
             parser.signing.timestamp = max(parser.signing.timestamp, signing_timestamp_now())
-        msgs = parser.parse_buffer(data) or []
+        try:
+            msgs = parser.parse_buffer(data) or []
+        except Exception:  # robust mode should never raise; if it does, drop this input, keep serving
+            log.exception("parser failed on %d bytes", len(data))
+            c.rx_malformed += 1
+            msgs = []
+            datagram = True  # reset the parser state below
         out: list[Message] = []
         for m in msgs:
             mid = m.get_msgId()

@@ -180,7 +180,12 @@ class MavlinkSimServer:
             for m in self.codec.decode(peer.parser, data, peer.datagram):
                 if tlog is not None:
                     tlog.record(self._t_unix_us(), m.get_msgbuf())
-                self.dispatcher.handle(m, peer)
+                try:
+                    self.dispatcher.handle(m, peer)
+                except Exception:  # bad input never stops the simulator
+                    self.counters.rx_handler_errors += 1
+                    if self.counters.rx_handler_errors <= 10:
+                        log.exception("t=%.3f handling %s from %s failed", self.sim.t_s, m.get_type(), peer.name)
 
     def _flush(self) -> None:
         frames, stamps = self.codec.take()

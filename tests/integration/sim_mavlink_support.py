@@ -22,7 +22,7 @@ from typing import Any, cast
 
 os.environ["MAVLINK20"] = "1"
 
-from pymavlink.dialects.v20 import common as mav  # noqa: E402
+from pymavlink.dialects.v20 import common as mav
 
 REPO = Path(__file__).resolve().parents[2]
 # the first start after a change to sim/kernel.py recompiles the physics kernel (numba): be patient
@@ -75,16 +75,16 @@ class SimProcess:
                     self.t_ready_wall = time.monotonic()
                     return self.url
 
-    async def wait(self, timeout: float = STOP_TIMEOUT_S) -> int:
+    async def wait(self, timeout_s: float = STOP_TIMEOUT_S) -> int:
         assert self.proc is not None
-        async with asyncio.timeout(timeout):
+        async with asyncio.timeout(timeout_s):
             return await self.proc.wait()
 
-    async def stop(self, sig: int = signal.SIGINT, timeout: float = STOP_TIMEOUT_S) -> int:
+    async def stop(self, sig: int = signal.SIGINT, timeout_s: float = STOP_TIMEOUT_S) -> int:
         assert self.proc is not None
         if self.proc.returncode is None:
             self.proc.send_signal(sig)
-        return await self.wait(timeout)
+        return await self.wait(timeout_s)
 
     def kill(self) -> None:
         """Last resort, by our child's PID only."""
@@ -108,7 +108,7 @@ class SimProcess:
         try:
             if self.proc is not None and self.proc.returncode is None:
                 try:
-                    await self.stop(timeout=10.0)
+                    await self.stop(timeout_s=10.0)
                 except TimeoutError:
                     self.kill()
                     await self.proc.wait()
@@ -171,7 +171,7 @@ class MavClient(asyncio.DatagramProtocol):
     def mark(self) -> int:
         return len(self.history)
 
-    async def wait_msg(self, pred: Pred, timeout: float, since: int | None = None) -> Message:
+    async def wait_msg(self, pred: Pred, timeout_s: float, since: int | None = None) -> Message:
         """The first message (at or after history index ``since``, default: from now) matching ``pred``."""
         if since is not None:
             for m in self.history[since:]:
@@ -181,44 +181,44 @@ class MavClient(asyncio.DatagramProtocol):
         entry = (pred, fut)
         self._waiters.append(entry)
         try:
-            async with asyncio.timeout(timeout):
+            async with asyncio.timeout(timeout_s):
                 return await fut
         finally:
             if entry in self._waiters:
                 self._waiters.remove(entry)
 
-    async def wait_type(self, mtype: str, timeout: float, pred: Pred | None = None,
+    async def wait_type(self, mtype: str, timeout_s: float, pred: Pred | None = None,
                         since: int | None = None) -> Message:
-        return await self.wait_msg(lambda m: m.get_type() == mtype and (pred is None or pred(m)), timeout, since)
+        return await self.wait_msg(lambda m: m.get_type() == mtype and (pred is None or pred(m)), timeout_s, since)
 
-    async def command(self, command: int, *params: float, timeout: float = 3.0) -> int:
+    async def command(self, command: int, *params: float, timeout_s: float = 3.0) -> int:
         p = list(params) + [0.0] * (7 - len(params))
         mark = self.mark()
         self.mav.command_long_send(1, 1, command, 0, *p)
-        ack = await self.wait_type("COMMAND_ACK", timeout, lambda m: m.command == command, since=mark)
+        ack = await self.wait_type("COMMAND_ACK", timeout_s, lambda m: m.command == command, since=mark)
         return int(ack.result)
 
     async def set_rate(self, msg_id: int, hz: float) -> int:
         return await self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
 
-    async def hello(self, timeout: float = 10.0) -> Message:
+    async def hello(self, timeout_s: float = 10.0) -> Message:
         """Announce ourselves (udpin needs a first datagram) and wait for the autopilot's heartbeat."""
         self.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-        return await self.wait_type("HEARTBEAT", timeout, lambda m: m.get_srcComponent() == 1)
+        return await self.wait_type("HEARTBEAT", timeout_s, lambda m: m.get_srcComponent() == 1)
 
     async def param_set(self, name: str, value: float, ptype: int = mav.MAV_PARAM_TYPE_REAL32,
-                        timeout: float = 3.0) -> float:
+                        timeout_s: float = 3.0) -> float:
         mark = self.mark()
         self.mav.param_set_send(1, 1, name.encode(), value, ptype)
-        pv = await self.wait_type("PARAM_VALUE", timeout, lambda m: m.param_id == name, since=mark)
+        pv = await self.wait_type("PARAM_VALUE", timeout_s, lambda m: m.param_id == name, since=mark)
         return float(pv.param_value)
 
-    async def status_counters(self, timeout: float = 3.0) -> dict[str, int]:
+    async def status_counters(self, timeout_s: float = 3.0) -> dict[str, int]:
         """Ask for the status STATUSTEXT report (REQUEST_MESSAGE 253) and parse its ``key=value`` drops."""
         mark = self.mark()
-        result = await self.command(mav.MAV_CMD_REQUEST_MESSAGE, 253, timeout=timeout)
+        result = await self.command(mav.MAV_CMD_REQUEST_MESSAGE, 253, timeout_s=timeout_s)
         assert result == mav.MAV_RESULT_ACCEPTED
-        first = await self.wait_type("STATUSTEXT", timeout, lambda m: m.text.startswith("rx drop"), since=mark)
+        first = await self.wait_type("STATUSTEXT", timeout_s, lambda m: m.text.startswith("rx drop"), since=mark)
         idx = self.history.index(first)
         counters: dict[str, int] = {}
         for m in self.history[idx:]:
@@ -226,7 +226,7 @@ class MavClient(asyncio.DatagramProtocol):
                 for tok in m.text.split()[2:]:
                     k, _, v = tok.partition("=")
                     counters[k] = int(v)
-            if set(counters) >= {"crc", "junk", "trunc", "bad", "unk", "sig", "unsig", "flood", "ovf", "sp"}:
+            if set(counters) >= {"crc", "junk", "trunc", "bad", "unk", "sig", "unsig", "flood", "ovf", "sp", "err"}:
                 break
         return counters
 

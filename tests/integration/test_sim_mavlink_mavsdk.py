@@ -31,9 +31,9 @@ PATTERN_DEG = [(10.0, 0.0), (-10.0, 0.0), (0.0, 10.0), (0.0, 0.0)]  # (roll, pit
 DWELL_S = 0.8  # hold each attitude this long once reached (a flight pattern, not a synchronisation)
 
 
-async def first(gen: AsyncIterator[T], pred: Callable[[T], bool], timeout: float) -> T:
+async def first(gen: AsyncIterator[T], pred: Callable[[T], bool], timeout_s: float) -> T:
     """The first item of a MAVSDK subscription that satisfies ``pred`` (TimeoutError otherwise)."""
-    async with asyncio.timeout(timeout):
+    async with asyncio.timeout(timeout_s):
         async for v in gen:
             if pred(v):
                 return v
@@ -49,7 +49,9 @@ def tilt_thrust(hover_norm: float, roll_deg: float, pitch_deg: float, vehicle: A
 async def fly(autopilot: str, tmp_path: Path) -> Path:
     port = free_udp_port()
     truth = tmp_path / "truth"
-    sim = SimProcess(tmp_path / "sim.log", mavlink=f"udpout:127.0.0.1:{port}", speed=1.0, autopilot=autopilot,
+    # PX4 at real time (the everyday setup); ArduPilot twice as fast, as with SITL's --speedup
+    speed = 1.0 if autopilot == "px4" else 2.0
+    sim = SimProcess(tmp_path / "sim.log", mavlink=f"udpout:127.0.0.1:{port}", speed=speed, autopilot=autopilot,
                      extra=["--duration", "90", "--truth", str(truth)])
     vehicle = load_vehicle("paper-quad")
     async with sim:

@@ -16,7 +16,7 @@ import pytest
 from tests.integration.sim_mavlink_support import MavClient, SimProcess, mav, px4_mode, roll_pitch_deg, url_port
 
 os.environ["MAVLINK20"] = "1"
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
 
@@ -62,15 +62,15 @@ async def with_px4_in_air(tmp_path: Path, body: Callable[[MavClient, SimProcess,
 
 
 async def enter_offboard(client: MavClient, hover: float) -> asyncio.Task[None]:
-    """Offboard refused without a stream, refused after one setpoint, accepted after >= 1 s of stream."""
+    """OFFBOARD refused without a stream and 0.5 s into one; accepted once it has run >= 1 s (sim clock)."""
     set_offboard = (mav.MAV_CMD_DO_SET_MODE, 129, 6, 0)
     assert await client.command(*set_offboard) == mav.MAV_RESULT_TEMPORARILY_REJECTED
-    client.mav.set_attitude_target_send(0, 1, 1, ATT_ONLY, level_q(), 0.0, 0.0, 0.0, hover)
-    assert await client.command(*set_offboard) == mav.MAV_RESULT_TEMPORARILY_REJECTED
+    t0_ms = (await client.wait_type("ATTITUDE", 2.0)).time_boot_ms  # the simulator's time, just before
     task = asyncio.create_task(stream_setpoints(client, hover, lambda: 0.0), name="setpoint-stream")
-    async with asyncio.timeout(8.0):
-        while await client.command(*set_offboard) != mav.MAV_RESULT_ACCEPTED:
-            await asyncio.sleep(0.1)  # retry pacing while the stream builds up
+    await client.wait_type("ATTITUDE", 5.0, lambda m: m.time_boot_ms >= t0_ms + 500)
+    assert await client.command(*set_offboard) == mav.MAV_RESULT_TEMPORARILY_REJECTED
+    await client.wait_type("ATTITUDE", 5.0, lambda m: m.time_boot_ms >= t0_ms + 1100)
+    assert await client.command(*set_offboard) == mav.MAV_RESULT_ACCEPTED
     await client.wait_type("HEARTBEAT", 3.0, lambda m: px4_mode(m.custom_mode) == OFFBOARD)
     return task
 
@@ -109,8 +109,7 @@ def test_px4_offboard_needs_stream_and_fails_safe_after_com_of_loss_t(tmp_path: 
             and m.result == mav.MAV_RESULT_ACCEPTED]
     failsafe = [t for t, m in msgs if m.get_type() == "STATUSTEXT" and m.text.startswith("Failsafe")]
     # the prior-stream rule on the simulator's clock: accepted only after >= 1 s of setpoints
-    # (the lone setpoint was followed within 0.5 s by the stream, so the stream counts from it)
-    assert 1.0 - 0.01 <= acks[0] - sp_t[0] < 2.0
+    assert 1.0 - 0.01 <= acks[0] - sp_t[0] < 1.5
     # the failsafe fired COM_OF_LOSS_T after the last setpoint (simulator clock, 1 ms steps)
     assert failsafe[0] - sp_t[-1] == pytest.approx(loss_t, abs=0.02)
 

@@ -19,7 +19,7 @@ from sim.simulator import SimImuSample, Simulator
 from tests.integration.sim_mavlink_support import MavClient, SimProcess, mav, url_port
 
 os.environ["MAVLINK20"] = "1"
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
@@ -38,7 +38,7 @@ async def record(tmp_path: Path, speed: float, duration_s: float) -> tuple[Path,
         try:
             await client.hello()
             assert await client.set_rate(mav.MAVLINK_MSG_ID_HIGHRES_IMU, IMU_HZ) == mav.MAV_RESULT_ACCEPTED
-            code = await sim.wait(timeout=duration_s / speed + 30.0)
+            code = await sim.wait(timeout_s=duration_s / speed + 30.0)
             wall = time.monotonic() - sim.t_ready_wall
         finally:
             client.close()

@@ -21,10 +21,11 @@ from companion.core.estimation import (
 )
 from companion.core.estimation.discrete import lag_piece, lowpass_alpha
 from companion.core.estimation.inputs import InputChannel, MotorMap, motor_allocation, motor_commands
-from companion.core.frames import G_M_S2, euler_to_quat
+from companion.core.frames import G_M_S2, euler_to_quat, quat_to_rot
 from companion.core.vehicle import VehicleParams
 
 QUAD = load_vehicle("paper-quad")
+QUAD_NO_DRAG = dataclasses.replace(QUAD, drag_lin_b=np.zeros(3))  # drag has its own test
 F_STEP = (1.0, -0.5, 0.3)  # N, NED
 M_STEP = (0.02, -0.01, 0.005)  # N m, body
 T0 = 0.1  # s, on a sample boundary for every dt below
@@ -43,7 +44,12 @@ def _arrays(results: list[object]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _step_data(dt: float, t_end: float) -> SynthData:
     return simulate(
         Scenario(
-            QUAD, dt_s=dt, t_end_s=t_end, f_ext_ned=step_fn(T0, F_STEP), m_ext_b=step_fn(T0, M_STEP), motor_lag=True
+            QUAD_NO_DRAG,
+            dt_s=dt,
+            t_end_s=t_end,
+            f_ext_ned=step_fn(T0, F_STEP),
+            m_ext_b=step_fn(T0, M_STEP),
+            motor_lag=True,
         )
     )
 
@@ -63,18 +69,19 @@ def _fit_time_constant(t: np.ndarray, y: np.ndarray, final: float) -> float:
 )
 def test_step_response_is_first_order_lag_with_time_constant_1_over_k(dt: float, k: float) -> None:
     # GIVEN a hovering vehicle (attitude loop, motor lag) hit by a force and torque step at T0
-    t_end = T0 + 12.0 / k + 0.05
+    t_end = T0 + max(12.0 / k, 0.7)  # also long enough for the attitude loop to settle
     d = _step_data(dt, round(t_end / dt) * dt)
-    est = HybridEstimator(QUAD, EstimatorParams(k_i_force_rad_s=k, k_i_torque_rad_s=k, calibration=NO_CAL))
+    est = HybridEstimator(QUAD_NO_DRAG, EstimatorParams(k_i_force_rad_s=k, k_i_torque_rad_s=k, calibration=NO_CAL))
     # WHEN every sample is fed in time order
     f, m, _ = _arrays(run(est, d))
     # THEN each component follows F (1 - exp(-K (t - T0))) to within 1 % of the step
     lag = np.where(d.t > T0, -np.expm1(-k * (d.t - T0)), 0.0)[:, None]
     np.testing.assert_allclose(f, lag * np.array(F_STEP), rtol=0, atol=0.01 * np.abs(F_STEP).max())
     np.testing.assert_allclose(m, lag * np.array(M_STEP), rtol=0, atol=0.01 * np.abs(M_STEP).max())
-    # AND the steady state is exact (12 time constants later)
-    np.testing.assert_allclose(f[-1], F_STEP, rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(m[-1], M_STEP, rtol=1e-6, atol=1e-9)
+    # AND once the vehicle has (nearly) stopped turning the estimate is exact: the lag curve to 1e-6
+    np.testing.assert_allclose(f[-1], lag[-1] * np.array(F_STEP), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(m[-1], lag[-1] * np.array(M_STEP), rtol=0, atol=1e-11)
+    assert lag[-1, 0] > 1 - 1e-5  # ... which is the steady state
     if k * dt < 1.0:  # enough samples on the rise to fit a time constant: 1/K within 1 %
         assert _fit_time_constant(d.t, f[:, 0], F_STEP[0]) == pytest.approx(1.0 / k, rel=0.01)
         assert _fit_time_constant(d.t, m[:, 0], M_STEP[0]) == pytest.approx(1.0 / k, rel=0.01)
@@ -88,15 +95,9 @@ def test_forward_euler_would_diverge_where_the_exact_form_does_not() -> None:
 
 def test_torque_ned_is_rotated_body_torque() -> None:
     d = _step_data(1e-3, 0.3)
-    results = run(HybridEstimator(QUAD, EstimatorParams(calibration=NO_CAL)), d)
+    results = run(HybridEstimator(QUAD_NO_DRAG, EstimatorParams(calibration=NO_CAL)), d)
     for r in results[::50]:
         assert isinstance(r, WrenchEstimate)
-        R = np.array(
-            [[1 - 2 * (r.q_ned_b[2] ** 2 + r.q_ned_b[3] ** 2), 0, 0], [0, 0, 0], [0, 0, 0]]
-        )  # only R[0,0] is needed to spot a transpose mix-up on a near-identity attitude
-        del R
-        from companion.core.frames import quat_to_rot
-
         Rm = quat_to_rot(r.q_ned_b)
         np.testing.assert_allclose(r.torque_ned, Rm @ np.array(r.torque_b), atol=1e-15)
         np.testing.assert_allclose(r.force_b, Rm.T @ np.array(r.force_ned), atol=1e-15)
@@ -110,15 +111,18 @@ def test_landed_force_is_minus_weight(roll_deg: float, how: str) -> None:
     outputs = 0.0 if how == "motors_idle" else -1.0
     d = at_rest(QUAD, t_end_s=1.5, q=q, outputs=outputs)  # type: ignore[arg-type]
     model = InputModel.SETPOINT if how == "setpoint_zero" else InputModel.MOTOR_OUTPUTS
-    est = HybridEstimator(QUAD, EstimatorParams(input_model=model, calibration=NO_CAL))
-    # WHEN
+    est = HybridEstimator(QUAD, EstimatorParams(k_i_force_rad_s=30.0, input_model=model, calibration=NO_CAL))
+    # WHEN (1.5 s = 45 time constants)
     f, m, _ = _arrays(run(est, d, setpoint=True))
-    # THEN the estimate is the ground's reaction: -m g e3 (less the idle thrust when the rotors spin)
+    # THEN the estimate is the ground's reaction: -m g e3 (less the idle thrust when the rotors spin:
+    # static balance m g e3 + R f_b + f_e = 0 with f_b = (0, 0, -T_idle))
     idle = QUAD.n_rotors * QUAD.k_f * QUAD.omega_min_rad_s**2 if how == "motors_idle" else 0.0
-    expected = np.array([0.0, 0.0, -QUAD.weight_n + idle])
+    R = quat_to_rot(q)
+    expected = -QUAD.weight_n * np.array([0.0, 0.0, 1.0]) - R @ np.array([0.0, 0.0, -idle])
     np.testing.assert_allclose(f[-1], expected, atol=1e-6 * QUAD.weight_n)
     np.testing.assert_allclose(m[-1], 0.0, atol=1e-12)
-    assert np.linalg.norm(expected) == pytest.approx(QUAD.weight_n - idle)
+    if how != "motors_idle":
+        np.testing.assert_allclose(f[-1], [0.0, 0.0, -QUAD.mass_kg * G_M_S2], atol=1e-9)
 
 
 def test_motor_output_model_reproduces_the_control_wrench() -> None:
@@ -228,6 +232,7 @@ def test_lever_arm_compensation() -> None:
             torque_cmd_b=lambda t: np.array([0.0, 0.0, 0.004 * math.sin(10 * t)]),
             f_ext_ned=lambda t: np.array([0.4, 0.0, 0.0]),
             drag=False,
+            motor_lag=True,
         )
     )
     errs = {}
@@ -237,7 +242,8 @@ def test_lever_arm_compensation() -> None:
         f, _, _ = _arrays(run(est, d))
         lag_ref = -np.expm1(-30.0 * d.t)[:, None] * np.array([0.4, 0.0, 0.0])
         errs[lever] = np.abs(f - lag_ref)[300:].max()
-    # centripetal 6^2 x 1 cm x 0.68 kg ~ 0.25 N without compensation
+    # centripetal 6^2 x 1 cm x 0.68 kg ~ 0.25 N without compensation; what is left with it is the
+    # attitude turning 6 mrad within each (interval-averaged) IMU sample: ~0.4 N x 3 mrad
     assert errs[None] < 2e-3
     assert errs[False] > 0.1
 
@@ -264,13 +270,14 @@ def test_drag_is_removed_when_velocity_is_known() -> None:
 def test_setpoint_model_force_and_unknown_torque() -> None:
     d = _step_data(1e-3, 0.6)
     est = make_estimator(
-        "hybrid", QUAD, EstimatorParams(input_model=InputModel.SETPOINT, motor_lag=False, calibration=NO_CAL)
+        "hybrid", QUAD_NO_DRAG, EstimatorParams(input_model=InputModel.SETPOINT, motor_lag=False, calibration=NO_CAL)
     )
     res = run(est, d, setpoint=True)
     f, _, _ = _arrays(res)
     lag = np.where(d.t > T0, -np.expm1(-10.0 * (d.t - T0)), 0.0)[:, None]
-    # the collective thrust of the setpoint is the one the motors produce in this scenario (steady state)
-    np.testing.assert_allclose(f[-1], lag[-1] * np.array(F_STEP), atol=0.02)
+    # the setpoint's collective thrust is what the (lagging) rotors produce once the attitude loop is quiet;
+    # what is left is sum(Omega^2) of lagging rotors vs the commanded collective: < 0.1 % of the weight
+    np.testing.assert_allclose(f[-1], lag[-1] * np.array(F_STEP), atol=1e-3 * QUAD.weight_n)
     assert all(not r.torque_valid for r in res)  # type: ignore[union-attr]
 
 
@@ -278,8 +285,8 @@ def test_setpoint_with_motor_torque_matches_the_motor_model() -> None:
     d = _step_data(1e-3, 0.4)
     p_mot = EstimatorParams(calibration=NO_CAL)
     p_mix = EstimatorParams(input_model=InputModel.SETPOINT_WITH_MOTOR_TORQUE, calibration=NO_CAL)
-    _, m_mot, _ = _arrays(run(HybridEstimator(QUAD, p_mot), d))
-    res = run(HybridEstimator(QUAD, p_mix), d, setpoint=True)
+    _, m_mot, _ = _arrays(run(HybridEstimator(QUAD_NO_DRAG, p_mot), d))
+    res = run(HybridEstimator(QUAD_NO_DRAG, p_mix), d, setpoint=True)
     _, m_mix, _ = _arrays(res)
     np.testing.assert_allclose(m_mix, m_mot, atol=1e-15)
     assert all(r.torque_valid for r in res)  # type: ignore[union-attr]

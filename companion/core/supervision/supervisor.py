@@ -102,6 +102,17 @@ class SupervisorParams:
             raise ValueError("SupervisorParams.k_baseline_rad_s must be below k_detect_rad_s")
 
 
+@dataclass(frozen=True, slots=True)
+class Detection:
+    """A collision as soon as it is isolated (two IMU samples after onset), for reflexes; the
+    CollisionEvent with the surface class follows when the force pulse has ended."""
+
+    t_s: float
+    plane_normal_ned: Vec3
+    plane_point_ned: Vec3 | None
+    contact_point_b: Vec3
+
+
 @dataclass(slots=True)
 class _Impact:
     """A collision being measured: the isolation window and the pulse for classification."""
@@ -180,6 +191,11 @@ class Supervisor:
         self._contact_off_since = -1.0
         self._contact_start_t = -1.0
         self.in_contact = False
+        self._detections: list[Detection] = []
+
+    def drain_detections(self) -> list[Detection]:
+        d, self._detections = self._detections, []
+        return d
 
     # --------------------------------------------------------------- main step
     def step(self, t_s: float, dt_s: float, force_ned: Vec3, torque_b: Vec3, q_ned_b: Quat,
@@ -432,6 +448,7 @@ class Supervisor:
         # confidence: the line must meet the hull, and the impulse must stand out of the noise
         conf = max(0.0, 1.0 - iso.miss_m / 0.05) * (1.0 - math.exp(-imp.signal / (3.0 * max(self.p.f_c_n))))
         imp.pulse_dir_ned = n_ned
+        self._detections.append(Detection(imp.t_detect, n_ned, plane_point, iso.contact_point_b))
         # re-express the pulse so far as normal force (it was accumulated as magnitude)
         imp.pulse = [max(0.0, x) for x in imp.pulse]
         imp.emitted = True

@@ -1,0 +1,327 @@
+"""The companion's flight controller: reference tracking, interaction modes and
+collision reflexes (paper Sections IV and V-d), behind the safety envelope.
+
+States (``ControlState``) and why they change (``Reason``):
+
+    MONITOR ──collision──► REFLEX ──settled──► STABILISED ──► HOLD | MONITOR (resume)
+    NORMAL  ──collision──► REFLEX ...                             (NORMAL when flying offboard)
+    any     ──interaction on/off──► INTERACTION / back
+
+- MONITOR: the autopilot flies; the companion streams a benign "hold here" setpoint so that
+  OFFBOARD can be entered at once (PX4 wants a stream for 1 s before the switch).
+- NORMAL: the companion flies the reference (``--offboard``, the paper's set-up).
+- REFLEX: none | stop | bounce | admittance (20) | impedance (21) after a collision; a second
+  collision during a reflex restarts it from the new contact (counted).
+- STABILISED: the reflex has brought the vehicle to rest (speed below ``settle_speed_m_s`` for
+  ``settle_time_s``), then HOLD (hold the position) or back to MONITOR/NORMAL (``after_reflex``).
+- INTERACTION: admittance (14)/(15) or impedance (22) around the reference, for pushing and guiding
+  the vehicle by hand; a collision still triggers the reflex.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+
+from companion.core.control.envelope import AttitudeThrustSetpoint, Envelope, EnvelopeParams
+from companion.core.control.laws import Reference, VirtualSystem, impedance_force, position_control, wrap_pi
+from companion.core.frames import Quat, Vec3
+from companion.core.vehicle import VehicleParams
+
+log = logging.getLogger(__name__)
+
+
+class ReactionKind(Enum):
+    NONE = "none"
+    STOP = "stop"
+    BOUNCE = "bounce"
+    ADMITTANCE = "admittance"
+    IMPEDANCE = "impedance"
+
+
+class InteractionMode(Enum):
+    OFF = "off"
+    ADMITTANCE = "admittance"
+    IMPEDANCE = "impedance"
+
+
+class AfterReflex(Enum):
+    HOLD = "hold"
+    RESUME = "resume"
+
+
+class ControlState(Enum):
+    MONITOR = "monitor"
+    NORMAL = "normal"
+    REFLEX = "reflex"
+    STABILISED = "stabilised"
+    HOLD = "hold"
+    INTERACTION = "interaction"
+
+
+class Reason(Enum):
+    START = "start"
+    COLLISION = "collision"
+    SECOND_COLLISION = "second_collision"
+    SETTLED = "settled"
+    REFLEX_TIMEOUT = "reflex_timeout"
+    RESUMED = "resumed"
+    INTERACTION_ON = "interaction_on"
+    INTERACTION_OFF = "interaction_off"
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerParams:
+    rate_hz: float = 100.0  # the paper ran its position loop at 60 Hz
+    kp: Vec3 = (2.25, 2.25, 5.06)  # Table II, per unit mass
+    kd: Vec3 = (3.0, 3.0, 4.5)
+    reaction: ReactionKind = ReactionKind.IMPEDANCE
+    bounce_distance_m: float = 0.5  # delta_c
+    m_v_kg: float = 0.25  # virtual mass of the reflexes and interaction modes
+    admittance_damping: float = 3.0  # N s/m, the paper's Fig. 8 admittance reflex
+    impedance_damping: float = 0.25  # N s/m, the paper's Fig. 8 impedance reflex
+    k_r: float = 1.0  # collision-force amplification
+    settle_speed_m_s: float = 0.05
+    settle_time_s: float = 0.5
+    reflex_timeout_s: float = 8.0
+    after_reflex: AfterReflex = AfterReflex.HOLD
+    min_reflex_height_m: float = 0.3  # a reflex never drives the reference below this height
+    ground_z_ned_m: float = 0.0
+    # interaction mode (admittance: virtual system; impedance: (22) around the reference)
+    interaction: InteractionMode = InteractionMode.OFF
+    interaction_m_v_kg: float = 0.25
+    interaction_damping: Vec3 = (2.0, 2.0, 2.0)  # N s/m (admittance D_v; impedance d_v)
+    interaction_stiffness: Vec3 = (0.0, 0.0, 2.0)  # N/m (the paper's Fig. 10 keeps altitude with K_v,z = 2)
+    yaw_inertia: float = 0.01  # kg m^2, virtual yaw inertia of the admittance
+    yaw_damping: float = 0.05  # N m s/rad
+    envelope: EnvelopeParams = field(default_factory=EnvelopeParams)
+
+    def __post_init__(self) -> None:
+        for name in ("rate_hz", "bounce_distance_m", "m_v_kg", "admittance_damping", "impedance_damping", "k_r",
+                     "settle_speed_m_s", "settle_time_s", "reflex_timeout_s", "min_reflex_height_m",
+                     "interaction_m_v_kg", "yaw_inertia", "yaw_damping"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"ControllerParams.{name} must be a finite number > 0, got {v!r}")
+        if not 20.0 <= self.rate_hz <= 1000.0:
+            raise ValueError("ControllerParams.rate_hz must be within [20, 1000]")
+        for name in ("kp", "kd", "interaction_damping", "interaction_stiffness"):
+            v = getattr(self, name)
+            if len(v) != 3 or not all(math.isfinite(x) and x >= 0 for x in v):
+                raise ValueError(f"ControllerParams.{name} must be three finite numbers >= 0")
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleState:
+    t_s: float
+    pos_ned: Vec3
+    vel_ned: Vec3
+    q_ned_b: Quat
+    yaw_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class Collision:
+    """What a reflex needs from the supervisor's detection."""
+
+    t_s: float
+    normal_ned: Vec3  # out of the surface
+    plane_point_ned: Vec3 | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Transition:
+    t_s: float
+    old: ControlState
+    new: ControlState
+    reason: Reason
+
+
+@dataclass(frozen=True, slots=True)
+class ControlOutput:
+    setpoint: AttitudeThrustSetpoint
+    state: ControlState
+    engaged: bool  # the companion must be in control (OFFBOARD / GUIDED)
+    transitions: tuple[Transition, ...]
+    reference: Reference
+
+
+class InteractionController:
+    def __init__(self, vehicle: VehicleParams, params: ControllerParams | None = None, *, offboard: bool = False
+                 ) -> None:
+        self.vehicle = vehicle
+        self.p = params or ControllerParams()
+        self.envelope = Envelope(vehicle, self.p.envelope)
+        self.offboard = offboard
+        base = ControlState.NORMAL if offboard else ControlState.MONITOR
+        if self.p.interaction is not InteractionMode.OFF:
+            base = ControlState.INTERACTION
+        self.state = base
+        self._base_state = base
+        self.reflexes = 0
+        self.second_collisions = 0
+        self._ref = Reference((0.0, 0.0, 0.0))
+        self._reflex_t0 = -1.0
+        self._still_since = -1.0
+        self._hold_ref: Reference | None = None
+        self._vs = VirtualSystem((self.p.m_v_kg,) * 3 + (self.p.yaw_inertia,),
+                                 (self.p.admittance_damping,) * 3 + (self.p.yaw_damping,), (0.0, 0.0, 0.0, 0.0))
+        im = self.p.interaction_m_v_kg
+        self._ivs = VirtualSystem((im, im, im, self.p.yaw_inertia), (*self.p.interaction_damping, self.p.yaw_damping),
+                                  (*self.p.interaction_stiffness, 0.0))
+        self._ivs_started = False
+        self._pending: list[Transition] = []
+
+    # ------------------------------------------------------------- transitions
+    def _go(self, t_s: float, new: ControlState, reason: Reason) -> None:
+        if new is not self.state:
+            log.info("t=%.3f control %s -> %s (%s)", t_s, self.state.value, new.value, reason.value)
+            self._pending.append(Transition(t_s, self.state, new, reason))
+            self.state = new
+
+    def collide(self, c: Collision, s: VehicleState) -> None:
+        """A collision was detected: start (or restart) the reflex."""
+        if self.p.reaction is ReactionKind.NONE:
+            return
+        second = self.state is ControlState.REFLEX
+        if second:
+            self.second_collisions += 1
+        self.reflexes += 1
+        self._reflex_t0 = s.t_s
+        self._still_since = -1.0
+        self._collision = c
+        r = s.pos_ned
+        kind = self.p.reaction
+        if kind is ReactionKind.STOP:
+            self._ref = Reference(r, yaw_rad=s.yaw_rad)
+        elif kind is ReactionKind.BOUNCE:
+            n = c.normal_ned
+            d = self.p.bounce_distance_m
+            self._ref = Reference(self._floor((r[0] + d * n[0], r[1] + d * n[1], r[2] + d * n[2])), yaw_rad=s.yaw_rad)
+        elif kind is ReactionKind.ADMITTANCE:
+            self._vs.reset([r[0], r[1], r[2], s.yaw_rad])
+            self._ref = Reference(r, yaw_rad=s.yaw_rad)
+        else:  # IMPEDANCE: damping around the collision point; altitude kept by a z stiffness
+            self._ref = Reference(r, yaw_rad=s.yaw_rad)
+        self._go(s.t_s, ControlState.REFLEX, Reason.SECOND_COLLISION if second else Reason.COLLISION)
+
+    def _floor(self, p: Vec3) -> Vec3:
+        zmax = self.p.ground_z_ned_m - self.p.min_reflex_height_m
+        return (p[0], p[1], min(p[2], zmax))
+
+    def set_interaction(self, mode: InteractionMode, s: VehicleState) -> None:
+        if mode is InteractionMode.OFF:
+            if self.state is ControlState.INTERACTION:
+                self._go(s.t_s, ControlState.HOLD, Reason.INTERACTION_OFF)
+                self._hold_ref = Reference(s.pos_ned, yaw_rad=s.yaw_rad)
+            self.p = _replace(self.p, interaction=mode)
+            return
+        self.p = _replace(self.p, interaction=mode)
+        self._ivs_started = False
+        self._go(s.t_s, ControlState.INTERACTION, Reason.INTERACTION_ON)
+
+    # ------------------------------------------------------------------ step
+    def step(self, s: VehicleState, f_hat_ned: Vec3, m_hat_ned_z: float, ref: Reference | None, dt_s: float
+             ) -> ControlOutput:
+        """One control step. ``ref`` is the mission reference (NORMAL / INTERACTION), if any."""
+        m = self.vehicle.mass_kg
+        p = self.p
+        state = self.state
+        f_hat = f_hat_ned if all(math.isfinite(x) for x in f_hat_ned) else (0.0, 0.0, 0.0)
+        mz = m_hat_ned_z if math.isfinite(m_hat_ned_z) else 0.0
+        if state is ControlState.REFLEX:
+            f_i = self._reflex_force(s, f_hat, dt_s)
+            self._check_settled(s)
+        elif state in (ControlState.HOLD, ControlState.STABILISED):
+            hr = self._hold_ref or Reference(s.pos_ned, yaw_rad=s.yaw_rad)
+            self._hold_ref = hr
+            self._ref = hr
+            f_i = position_control(m, p.kp, p.kd, hr, s.pos_ned, s.vel_ned)
+            if state is ControlState.STABILISED:
+                if p.after_reflex is AfterReflex.HOLD:
+                    self._go(s.t_s, ControlState.HOLD, Reason.SETTLED)
+                else:
+                    self._go(s.t_s, self._base_state, Reason.RESUMED)
+        elif state is ControlState.INTERACTION:
+            f_i = self._interaction_force(s, f_hat, mz, ref, dt_s)
+        elif state is ControlState.NORMAL:
+            r = ref or Reference(s.pos_ned, yaw_rad=s.yaw_rad)
+            self._ref = r
+            f_i = position_control(m, p.kp, p.kd, r, s.pos_ned, s.vel_ned)
+        else:  # MONITOR: hold-here setpoint (tracks the vehicle; harmless until OFFBOARD is entered)
+            self._ref = Reference(s.pos_ned, s.vel_ned, yaw_rad=s.yaw_rad)
+            f_i = position_control(m, p.kp, p.kd, self._ref, s.pos_ned, s.vel_ned)
+        sp = self.envelope.apply(s.t_s, f_i, self._ref.yaw_rad, s.q_ned_b)
+        engaged = self.state not in (ControlState.MONITOR,)
+        transitions, self._pending = tuple(self._pending), []
+        return ControlOutput(sp, self.state, engaged, transitions, self._ref)
+
+    def _reflex_force(self, s: VehicleState, f_hat: Vec3, dt: float) -> Vec3:
+        m = self.vehicle.mass_kg
+        p = self.p
+        kind = p.reaction
+        if kind is ReactionKind.ADMITTANCE:
+            # (20): M_v x'' + D_v x' = K_r tau_hat; z keeps a spring to the collision height
+            tau = (p.k_r * f_hat[0], p.k_r * f_hat[1], 0.0, 0.0)
+            self._vs.step(tau, dt)
+            x, v, a = self._vs.x, self._vs.v, self._vs.a
+            self._ref = Reference(self._floor((x[0], x[1], self._ref.pos_ned[2])), (v[0], v[1], 0.0), (a[0], a[1], 0.0),
+                                  self._ref.yaw_rad)
+            return position_control(m, p.kp, p.kd, self._ref, s.pos_ned, s.vel_ned)
+        if kind is ReactionKind.IMPEDANCE:
+            # (21): impedance damping (K_v = 0) on x, y driven by K_r f_hat; z regulated as (5) does
+            mv = p.m_v_kg
+            d = (p.impedance_damping, p.impedance_damping, mv * p.kd[2])
+            k = (0.0, 0.0, mv * p.kp[2])
+            zref = self._floor(self._ref.pos_ned)
+            ref = Reference(zref, (0.0, 0.0, 0.0), yaw_rad=self._ref.yaw_rad)
+            self._ref = ref
+            return impedance_force(m, mv, d, k, ref, s.pos_ned, s.vel_ned, (f_hat[0], f_hat[1], 0.0), p.k_r)
+        return position_control(m, p.kp, p.kd, self._ref, s.pos_ned, s.vel_ned)
+
+    def _check_settled(self, s: VehicleState) -> None:
+        p = self.p
+        speed = math.sqrt(sum(v * v for v in s.vel_ned))
+        ref_speed = math.sqrt(sum(v * v for v in self._ref.vel_ned))
+        if speed < p.settle_speed_m_s and ref_speed < p.settle_speed_m_s:
+            if self._still_since < 0.0:
+                self._still_since = s.t_s
+            if s.t_s - self._still_since >= p.settle_time_s:
+                # stop / bounce keep their target; the interaction reflexes hold where they came to rest
+                keep = p.reaction in (ReactionKind.STOP, ReactionKind.BOUNCE)
+                self._hold_ref = self._ref if keep else Reference(s.pos_ned, yaw_rad=s.yaw_rad)
+                self._go(s.t_s, ControlState.STABILISED, Reason.SETTLED)
+        else:
+            self._still_since = -1.0
+        if s.t_s - self._reflex_t0 > p.reflex_timeout_s and self.state is ControlState.REFLEX:
+            self._hold_ref = Reference(s.pos_ned, yaw_rad=s.yaw_rad)
+            self._go(s.t_s, ControlState.STABILISED, Reason.REFLEX_TIMEOUT)
+
+    def _interaction_force(self, s: VehicleState, f_hat: Vec3, mz: float, ref: Reference | None, dt: float) -> Vec3:
+        m = self.vehicle.mass_kg
+        p = self.p
+        home = ref or self._hold_ref or Reference(s.pos_ned, yaw_rad=s.yaw_rad)
+        if self._hold_ref is None:
+            self._hold_ref = home
+        if p.interaction is InteractionMode.ADMITTANCE:
+            if not self._ivs_started:
+                self._ivs.reset([s.pos_ned[0], s.pos_ned[1], s.pos_ned[2], s.yaw_rad],
+                                x_star=[home.pos_ned[0], home.pos_ned[1], home.pos_ned[2], home.yaw_rad])
+                self._ivs_started = True
+            # (14): the virtual system driven by the estimated force and yaw torque
+            self._ivs.step((f_hat[0], f_hat[1], f_hat[2], mz), dt)
+            x, v, a = self._ivs.x, self._ivs.v, self._ivs.a
+            self._ref = Reference((x[0], x[1], x[2]), (v[0], v[1], v[2]), (a[0], a[1], a[2]), wrap_pi(x[3]))
+            return position_control(m, p.kp, p.kd, self._ref, s.pos_ned, s.vel_ned)
+        # impedance (22) around the home reference
+        self._ref = home
+        return impedance_force(m, p.interaction_m_v_kg, p.interaction_damping, p.interaction_stiffness, home,
+                               s.pos_ned, s.vel_ned, f_hat, 1.0)
+
+
+def _replace(p: ControllerParams, **kw: object) -> ControllerParams:
+    from dataclasses import replace
+
+    return replace(p, **kw)  # type: ignore[arg-type]

@@ -1,0 +1,174 @@
+"""The companion flying the simulator in one process (the paper's Fig. 1): the
+pipeline and the interaction controller at ``rate_hz`` sending attitude + thrust
+setpoints to the simulated autopilot's 1 kHz attitude loop, as SET_ATTITUDE_TARGET
+would carry them.
+
+Monitor mode (default): the autopilot flies the scenario; the companion streams
+hold-here setpoints and takes over (OFFBOARD) on a collision. ``offboard=True``:
+the companion flies the scenario's reference from the start.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from companion.core.control.controller import (
+    Collision,
+    ControllerParams,
+    ControlOutput,
+    InteractionController,
+    Reference,
+    Transition,
+    VehicleState,
+)
+from companion.core.pipeline import PipelineConfig, PipelineOutput
+from companion.evaluate.harness import EvaluationResult, Harness
+from sim.autopilot import FlightMode, OffboardSetpoint, SetpointKind
+from sim.scenario import Scenario
+
+OFFBOARD_STREAM_BEFORE_S = 1.1  # PX4: setpoints for > 1 s before OFFBOARD is accepted
+
+
+@dataclass(slots=True)
+class ClosedLoopResult:
+    evaluation: EvaluationResult
+    transitions: list[Transition]
+    setpoints: np.ndarray  # t, q (4), thrust_n, thrust_norm, engaged
+    controller: InteractionController
+
+
+class ClosedLoop:
+    def __init__(self, scenario: Scenario, config: PipelineConfig | None = None,
+                 params: ControllerParams | None = None, *, offboard: bool = False, seed: int | None = None) -> None:
+        self.params = params or ControllerParams()
+        self.h = Harness(scenario, config, seed=seed, position_rate_hz=self.params.rate_hz)
+        self.sim = self.h.sim
+        self.ctrl = InteractionController(self.sim.vehicle, self.params, offboard=offboard)
+        self.offboard = offboard
+        self._period = 1.0 / self.params.rate_hz
+        self._next_t = 0.0
+        self._last_t: float | None = None
+        self._f_hat = (0.0, 0.0, 0.0)
+        self._m_hat_z = 0.0
+        self._att = (1.0, 0.0, 0.0, 0.0)
+        self._pending_collisions: list[Collision] = []
+        self.transitions: list[Transition] = []
+        self._sp_rows: list[tuple[float, ...]] = []
+        self._t_start_stream = -1.0
+        self.h.output_listeners.append(self._on_output)
+        self.last: ControlOutput | None = None
+
+    def _on_output(self, out: PipelineOutput) -> None:
+        e = out.estimate
+        if e is not None and e.valid:
+            self._f_hat = e.force_ned
+            self._m_hat_z = e.torque_ned[2]
+        if out.per_sample is not None:
+            self._att = out.per_sample.q_ned_b
+        for d in out.detections:
+            self._pending_collisions.append(Collision(d.t_s, d.plane_normal_ned, d.plane_point_ned))
+        t = out.t_s
+        if t + 1e-9 < self._next_t and not self._pending_collisions:
+            return
+        self._next_t = t + self._period
+        self._control(t)
+
+    def _state(self, t: float) -> VehicleState:
+        pos = self.h.pipeline._pos
+        if pos is None:
+            est = self.sim.est
+            p, v = tuple(float(x) for x in est.pos_ned), tuple(float(x) for x in est.vel_ned)
+            pt = t
+        else:
+            p, v, pt = pos.pos_ned, pos.vel_ned, pos.t_s
+        lag = t - pt
+        if 0.0 < lag < 0.5:
+            p = (p[0] + v[0] * lag, p[1] + v[1] * lag, p[2] + v[2] * lag)
+        w, x, y, z = self._att
+        yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        return VehicleState(t, p, v, self._att, yaw)  # type: ignore[arg-type]
+
+    def _mission_reference(self, t: float) -> Reference | None:
+        tr = self.sim.trajectory
+        if tr.empty:
+            return None
+        p, v, a, yaw = tr.sample(t)
+        return Reference(tuple(float(x) for x in p), tuple(float(x) for x in v),  # type: ignore[arg-type]
+                         tuple(float(x) for x in a), yaw)  # type: ignore[arg-type]
+
+    def _control(self, t: float) -> None:
+        s = self._state(t)
+        ap = self.sim.autopilot
+        if not ap.armed:
+            return
+        for c in self._pending_collisions:
+            self.ctrl.collide(c, s)
+        self._pending_collisions = []
+        dt = t - self._last_t if self._last_t is not None else self._period
+        self._last_t = t
+        ref = self._mission_reference(t) if (self.offboard or self.ctrl.state.name == "INTERACTION") else None
+        if self.ctrl.state.name == "INTERACTION" and not self.offboard:
+            ref = None
+        out = self.ctrl.step(s, self._f_hat, self._m_hat_z, ref, dt)
+        self.last = out
+        self.transitions.extend(out.transitions)
+        sp = out.setpoint
+        ap.set_offboard(OffboardSetpoint(kind=SetpointKind.ATTITUDE, t_s=t, q_ned_b=np.array(sp.q_ned_b),
+                                         thrust_n=sp.thrust_n))
+        if self._t_start_stream < 0.0:
+            self._t_start_stream = t
+        want = out.engaged or (self.offboard and t - self._t_start_stream >= OFFBOARD_STREAM_BEFORE_S)
+        if want and ap.mode is not FlightMode.OFFBOARD:
+            ap.set_mode(FlightMode.OFFBOARD, t, self.sim.est)
+        self._sp_rows.append((t, *sp.q_ned_b, sp.thrust_n, sp.thrust_norm, 1.0 if out.engaged else 0.0))
+
+    def run(self, duration_s: float | None = None) -> ClosedLoopResult:
+        res = self.h.run(duration_s)
+        sp = np.array(self._sp_rows) if self._sp_rows else np.zeros((0, 8))
+        return ClosedLoopResult(res, list(self.transitions), sp, self.ctrl)
+
+
+def reaction_metrics(sim: Any, obstacle: str = "wall", rest_speed_m_s: float = 0.05, rest_time_s: float = 0.5
+                     ) -> dict[str, Any]:
+    """The paper's Fig. 8 table: impacts, contact time and impulse, peak force, time to rest, final position."""
+    eps = [e for e in sim.episodes if e.obstacle == obstacle]
+    tr = sim.truth
+    t = tr.column("t_s")
+    v = tr.data[:, 4:7]
+    speed = np.linalg.norm(v, axis=1)
+    first = eps[0].t_start_s if eps else math.nan
+    rest_t = math.nan
+    if eps:
+        after = t > first
+        still = (speed < rest_speed_m_s) & after
+        n_rest = round(rest_time_s / sim.dt_s)
+        run = 0
+        for i in np.nonzero(after)[0]:
+            run = run + 1 if still[i] else 0
+            if run >= n_rest:
+                rest_t = float(t[i - n_rest + 1] - first)
+                break
+    second = [e for e in eps[1:] if e.impact_speed_m_s >= 0.1]
+    pos = tr.data[-1, 1:4]
+    out = {
+        "impacts": len(eps),
+        "second_impacts_ge_0p1_m_s": len(second),
+        "contact_time_s": float(sum(e.t_end_s - e.t_start_s for e in eps)),
+        "impulse_n_s": float(sum(e.impulse_n_s for e in eps)),
+        "peak_force_n": float(max((e.peak_force_n for e in eps), default=0.0)),
+        "first_contact_s": first,
+        "time_to_rest_s": rest_t,
+        "final_pos_ned": [float(x) for x in pos],
+        "max_tilt_deg": float(np.degrees(np.max(np.arccos(np.clip(1 - 2 * (tr.data[:, 8] ** 2 + tr.data[:, 9] ** 2),
+                                                                    -1, 1))))),
+        # tipped beyond any autopilot's limits, or hit the ground hard
+        "crashed": bool(any(e.obstacle == "ground" and e.impact_speed_m_s > 1.0 for e in sim.episodes)),
+    }
+    if eps:
+        i0 = int(np.searchsorted(t, first))
+        out["com_at_first_contact_ned"] = [float(x) for x in tr.data[i0, 1:4]]
+    return out

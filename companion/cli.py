@@ -40,6 +40,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     if args.which == "supervision":
         from companion.evaluate.report_supervision import build
+    elif args.which == "control":
+        from companion.evaluate.report_control import build  # type: ignore[no-redef]
     else:
         from companion.evaluate.report_estimation import build  # type: ignore[no-redef]
     path = build(Path(args.out), seeds=args.seeds, workers=args.workers)
@@ -99,10 +101,15 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--k-torque", type=float, default=12.0, help="K_I^m, rad/s (default 12)")
     e.add_argument("--seed", type=int, default=None)
     e.add_argument("--duration", type=float, default=None)
+    e.add_argument("--reaction", choices=["none", "stop", "bounce", "admittance", "impedance"], default=None,
+                   help="collision reflex: the companion takes over on a collision (monitor mode)")
+    e.add_argument("--mode", choices=["admittance", "impedance"], default=None, help="interaction mode from the start")
+    e.add_argument("--offboard", action="store_true", help="the companion flies the reference from the start")
+    e.add_argument("--control-rate", type=float, default=100.0, help="companion control rate, Hz (60-250)")
     e.set_defaults(func=_cmd_evaluate)
 
     r = sub.add_parser("report", help="regenerate a results page (docs/ESTIMATION.md, docs/SUPERVISION.md)")
-    r.add_argument("which", choices=["estimation", "supervision"])
+    r.add_argument("which", choices=["estimation", "supervision", "control"])
     r.add_argument("--out", default="docs", metavar="DIR")
     r.add_argument("--seeds", type=int, default=10, help="seeds per cell of the sweeps")
     r.add_argument("--workers", type=int, default=2)

@@ -39,6 +39,7 @@ class ClosedLoopResult:
     transitions: list[Transition]
     setpoints: np.ndarray  # t, q (4), thrust_n, thrust_norm, engaged
     controller: InteractionController
+    references: np.ndarray  # t, pos (3), vel (3), yaw
 
 
 class ClosedLoop:
@@ -58,6 +59,7 @@ class ClosedLoop:
         self._pending_collisions: list[Collision] = []
         self.transitions: list[Transition] = []
         self._sp_rows: list[tuple[float, ...]] = []
+        self._ref_rows: list[tuple[float, ...]] = []
         self._t_start_stream = -1.0
         self.h.output_listeners.append(self._on_output)
         self.last: ControlOutput | None = None
@@ -125,11 +127,14 @@ class ClosedLoop:
         if want and ap.mode is not FlightMode.OFFBOARD:
             ap.set_mode(FlightMode.OFFBOARD, t, self.sim.est)
         self._sp_rows.append((t, *sp.q_ned_b, sp.thrust_n, sp.thrust_norm, 1.0 if out.engaged else 0.0))
+        r = out.reference
+        self._ref_rows.append((t, *r.pos_ned, *r.vel_ned, r.yaw_rad))
 
     def run(self, duration_s: float | None = None) -> ClosedLoopResult:
         res = self.h.run(duration_s)
         sp = np.array(self._sp_rows) if self._sp_rows else np.zeros((0, 8))
-        return ClosedLoopResult(res, list(self.transitions), sp, self.ctrl)
+        ref = np.array(self._ref_rows) if self._ref_rows else np.zeros((0, 8))
+        return ClosedLoopResult(res, list(self.transitions), sp, self.ctrl, ref)
 
 
 def reaction_metrics(sim: Any, obstacle: str = "wall", rest_speed_m_s: float = 0.05, rest_time_s: float = 0.5

@@ -9,6 +9,8 @@ from typing import Any
 from companion.core.estimation import EstimatorParams, parse_kind
 from companion.core.pipeline import PipelineConfig
 from companion.core.supervision.supervisor import SupervisorParams
+from companion.core.control.controller import ControllerParams, InteractionMode, ReactionKind
+from companion.evaluate.closed_loop import ClosedLoop, reaction_metrics
 from companion.evaluate.harness import EvaluationResult, Harness, write_outputs
 from companion.evaluate.metrics import (
     collision_metrics,
@@ -22,7 +24,11 @@ from sim.scenario import Scenario
 
 def evaluate(scenario: Scenario, *, estimator: str = "hybrid", k_force: float = 3.0, k_torque: float = 12.0,
              seed: int | None = None, duration_s: float | None = None,
-             supervisor: SupervisorParams | None = None) -> tuple[EvaluationResult, dict[str, Any]]:
+             supervisor: SupervisorParams | None = None, control: ControllerParams | None = None,
+             offboard: bool = False) -> tuple[EvaluationResult, dict[str, Any]]:
+    """Run ``scenario`` with the pipeline in the loop. With ``control`` (or ``offboard``) the companion
+    flies: monitor mode takes over on a collision with ``control.reaction``; ``offboard`` flies the
+    reference from the start; ``control.interaction`` switches on admittance/impedance."""
     # the companion is configured for the vehicle it flies: with the scenario's motor model
     cfg = PipelineConfig(
         estimator=parse_kind(estimator),
@@ -30,8 +36,12 @@ def evaluate(scenario: Scenario, *, estimator: str = "hybrid", k_force: float = 
                                          motor_lag=scenario.physics.motor_lag),
         supervisor=supervisor or SupervisorParams(),
     )
-    h = Harness(scenario, cfg, seed=seed)
-    res = h.run(duration_s)
+    closed = None
+    if control is not None or offboard:
+        closed = ClosedLoop(scenario, cfg, control, offboard=offboard, seed=seed).run(duration_s)
+        res = closed.evaluation
+    else:
+        res = Harness(scenario, cfg, seed=seed).run(duration_s)
     sim = res.sim
     sup = cfg.supervisor
     metrics: dict[str, Any] = {
@@ -52,6 +62,19 @@ def evaluate(scenario: Scenario, *, estimator: str = "hybrid", k_force: float = 
         "estimator_rejected": res.rejected,
         "events": {t.value: n for t, n in res.pipeline.supervisor.counters.items() if n},
     }
+    if closed is not None:
+        ctrl = closed.controller
+        obstacles = [n for n in sim.obstacle_names if n != "ground"]
+        metrics["control"] = {
+            "reaction": ctrl.p.reaction.value, "interaction": ctrl.p.interaction.value, "offboard": offboard,
+            "rate_hz": ctrl.p.rate_hz, "reflexes": ctrl.reflexes, "second_collisions": ctrl.second_collisions,
+            "transitions": [{"t_s": x.t_s, "from": x.old.value, "to": x.new.value, "reason": x.reason.value}
+                            for x in closed.transitions],
+            "envelope_clips": {c.value: n for c, n in ctrl.envelope.counts.items() if n},
+            "reaction_metrics": {o: reaction_metrics(sim, o) for o in obstacles},
+        }
+        res.extra["setpoints"] = closed.setpoints
+        res.extra["references"] = closed.references
     return res, _finite(metrics)
 
 
@@ -71,8 +94,12 @@ def run_cli(args: Any) -> int:
     from sim.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
+    control = None
+    if args.reaction is not None or args.mode is not None or args.offboard:
+        control = ControllerParams(reaction=ReactionKind(args.reaction or "none"),
+                                   interaction=InteractionMode(args.mode or "off"), rate_hz=args.control_rate)
     res, m = evaluate(scenario, estimator=args.estimator, k_force=args.k_force, k_torque=args.k_torque,
-                      seed=args.seed, duration_s=args.duration)
+                      seed=args.seed, duration_s=args.duration, control=control, offboard=args.offboard)
     out = Path(args.out)
     write_outputs(res, out, m)
     con = Console()
@@ -91,5 +118,15 @@ def run_cli(args: Any) -> int:
     g = m["ground"]
     con.print(f"take-offs {g['takeoff_events']}/{g['truth_takeoffs']}, landings {g['landing_events']}/"
               f"{g['truth_landings']}; events {m['events']}")
+    if "control" in m:
+        c = m["control"]
+        con.print(f"control: reaction {c['reaction']}, interaction {c['interaction']}, offboard {c['offboard']}, "
+                  f"{c['reflexes']} reflexes; transitions " +
+                  ", ".join(f"{x['t_s']:.2f} {x['to']} ({x['reason']})" for x in c["transitions"]))
+        for o, rm in c["reaction_metrics"].items():
+            con.print(f"{o}: {rm['impacts']} impacts ({rm['second_impacts_ge_0p1_m_s']} second >= 0.1 m/s), "
+                      f"contact {rm['contact_time_s']:.3f} s, impulse {rm['impulse_n_s']:.3f} N s, peak "
+                      f"{rm['peak_force_n']:.0f} N, at rest after {rm['time_to_rest_s']} s, final "
+                      f"{[round(x, 3) for x in rm['final_pos_ned']]}")
     con.print(f"written: {out}/truth.csv, contacts.jsonl, estimate.csv, events.jsonl, metrics.json")
     return 0

@@ -30,7 +30,9 @@ HOVER = QUAD.hover_thrust_norm
 P = EstimatorParams(calibration=CalibrationParams(enabled=False), warmup_s=0.0)
 
 
-def imu(t: float, acc: tuple[float, float, float] = REST_ACC, gyro: tuple[float, float, float] = (0, 0, 0)) -> ImuSample:
+def imu(
+    t: float, acc: tuple[float, float, float] = REST_ACC, gyro: tuple[float, float, float] = (0, 0, 0)
+) -> ImuSample:
     return ImuSample(t, acc, gyro)
 
 
@@ -70,7 +72,9 @@ def reasons(est: HybridEstimator) -> dict[RejectReason, int]:
         ((1e300, 1e300, 0.0), (0.0, 0.0, 0.0), RejectReason.OUT_OF_RANGE),
     ],
 )
-def test_bad_imu_values_are_rejected_and_skipped(acc: tuple[float, float, float], gyro: tuple, reason: RejectReason) -> None:
+def test_bad_imu_values_are_rejected_and_skipped(
+    acc: tuple[float, float, float], gyro: tuple, reason: RejectReason
+) -> None:
     est = started()
     before = est.step(imu(0.05))
     assert before is not None
@@ -118,7 +122,7 @@ def test_time_going_backwards_resets_cleanly() -> None:
     assert est.step(imu(0.31)) is None
     assert est.last_reject is RejectReason.STALE_ATTITUDE
     # AND after new samples it restarts exactly like a fresh estimator
-    fresh = make_estimator("hybrid", QUAD, P)
+    fresh = make_estimator("hybrid", QUAD, est.params)
     for k in range(50):
         t = 0.32 + k * 0.01
         a, b = feed(est, t), feed(fresh, t)  # type: ignore[arg-type]

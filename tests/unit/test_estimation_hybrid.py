@@ -8,7 +8,6 @@ import math
 
 import numpy as np
 import pytest
-from tests.unit.test_estimation_synth import Scenario, SynthData, at_rest, run, simulate, step_fn
 
 from companion.config.vehicle import load_vehicle
 from companion.core.estimation import (
@@ -23,6 +22,7 @@ from companion.core.estimation.discrete import lag_piece, lowpass_alpha
 from companion.core.estimation.inputs import InputChannel, MotorMap, motor_allocation, motor_commands
 from companion.core.frames import G_M_S2, euler_to_quat, quat_to_rot
 from companion.core.vehicle import VehicleParams
+from tests.unit.test_estimation_synth import Scenario, SynthData, at_rest, run, simulate, step_fn
 
 QUAD = load_vehicle("paper-quad")
 QUAD_NO_DRAG = dataclasses.replace(QUAD, drag_lin_b=np.zeros(3))  # drag has its own test

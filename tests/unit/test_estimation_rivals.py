@@ -36,7 +36,9 @@ NO_CAL = CalibrationParams(enabled=False)
 @functools.cache
 def _data(t_end: float = 1.5) -> SynthData:
     return simulate(
-        Scenario(QUAD, dt_s=1e-3, t_end_s=t_end, f_ext_ned=step_fn(T0, F_STEP), m_ext_b=step_fn(T0, M_STEP), motor_lag=True)
+        Scenario(
+            QUAD, dt_s=1e-3, t_end_s=t_end, f_ext_ned=step_fn(T0, F_STEP), m_ext_b=step_fn(T0, M_STEP), motor_lag=True
+        )
     )
 
 

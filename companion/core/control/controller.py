@@ -94,6 +94,11 @@ class ControllerParams:
     interaction_m_v_kg: float = 0.25
     interaction_damping: Vec3 = (2.0, 2.0, 2.0)  # N s/m (admittance D_v; impedance d_v)
     interaction_stiffness: Vec3 = (0.0, 0.0, 2.0)  # N/m (the paper's Fig. 10 keeps altitude with K_v,z = 2)
+    # admittance: cancel the estimated external force in the inner position loop, so the vehicle follows
+    # the virtual system instead of lagging it by f/(m K_p) (0.8 m for 1 N at Table II gains)
+    admittance_force_compensation: bool = False
+    interaction_kp: Vec3 = (9.0, 9.0, 5.06)  # inner loop in interaction mode: omega_n 3 rad/s horizontally
+    interaction_kd: Vec3 = (6.0, 6.0, 4.5)
     yaw_inertia: float = 0.01  # kg m^2, virtual yaw inertia of the admittance
     yaw_damping: float = 0.05  # N m s/rad
     envelope: EnvelopeParams = field(default_factory=EnvelopeParams)
@@ -107,7 +112,7 @@ class ControllerParams:
                 raise ValueError(f"ControllerParams.{name} must be a finite number > 0, got {v!r}")
         if not 20.0 <= self.rate_hz <= 1000.0:
             raise ValueError("ControllerParams.rate_hz must be within [20, 1000]")
-        for name in ("kp", "kd", "interaction_damping", "interaction_stiffness"):
+        for name in ("kp", "kd", "interaction_damping", "interaction_stiffness", "interaction_kp", "interaction_kd"):
             v = getattr(self, name)
             if len(v) != 3 or not all(math.isfinite(x) and x >= 0 for x in v):
                 raise ValueError(f"ControllerParams.{name} must be three finite numbers >= 0")
@@ -173,6 +178,8 @@ class InteractionController:
                                   (*self.p.interaction_stiffness, 0.0))
         self._ivs_started = False
         self._pending: list[Transition] = []
+        self._speed_t = -1.0
+        self._speed_f = 0.0
 
     # ------------------------------------------------------------- transitions
     def _go(self, t_s: float, new: ControlState, reason: Reason) -> None:
@@ -191,6 +198,8 @@ class InteractionController:
         self.reflexes += 1
         self._reflex_t0 = s.t_s
         self._still_since = -1.0
+        self._speed_t = -1.0
+        self._speed_f = math.sqrt(sum(v * v for v in s.vel_ned))
         self._collision = c
         r = s.pos_ned
         kind = self.p.reaction
@@ -278,12 +287,20 @@ class InteractionController:
             zref = self._floor(self._ref.pos_ned)
             ref = Reference(zref, (0.0, 0.0, 0.0), yaw_rad=self._ref.yaw_rad)
             self._ref = ref
-            return impedance_force(m, mv, d, k, ref, s.pos_ned, s.vel_ned, (f_hat[0], f_hat[1], 0.0), p.k_r)
+            f = impedance_force(m, mv, d, k, ref, s.pos_ned, s.vel_ned, (f_hat[0], f_hat[1], 0.0), p.k_r)
+            fd = self._drag_ned(s)
+            return (f[0] - fd[0], f[1] - fd[1], f[2] - fd[2])
         return position_control(m, p.kp, p.kd, self._ref, s.pos_ned, s.vel_ned)
 
     def _check_settled(self, s: VehicleState) -> None:
         p = self.p
-        speed = math.sqrt(sum(v * v for v in s.vel_ned))
+        # speed low-passed at ~2 Hz: the autopilot's velocity estimate is noisy
+        raw = math.sqrt(sum(v * v for v in s.vel_ned))
+        dt = s.t_s - self._speed_t if self._speed_t >= 0.0 else 0.0
+        self._speed_t = s.t_s
+        a = -math.expm1(-12.0 * dt) if dt > 0.0 else 1.0
+        self._speed_f += a * (raw - self._speed_f)
+        speed = self._speed_f
         ref_speed = math.sqrt(sum(v * v for v in self._ref.vel_ned))
         if speed < p.settle_speed_m_s and ref_speed < p.settle_speed_m_s:
             if self._still_since < 0.0:
@@ -314,11 +331,26 @@ class InteractionController:
             self._ivs.step((f_hat[0], f_hat[1], f_hat[2], mz), dt)
             x, v, a = self._ivs.x, self._ivs.v, self._ivs.a
             self._ref = Reference((x[0], x[1], x[2]), (v[0], v[1], v[2]), (a[0], a[1], a[2]), wrap_pi(x[3]))
-            return position_control(m, p.kp, p.kd, self._ref, s.pos_ned, s.vel_ned)
-        # impedance (22) around the home reference
+            f = position_control(m, p.interaction_kp, p.interaction_kd, self._ref, s.pos_ned, s.vel_ned)
+            if p.admittance_force_compensation:
+                f = (f[0] - f_hat[0], f[1] - f_hat[1], f[2] - f_hat[2])
+            return f
+        # impedance (22) around the home reference, plus the vehicle file's drag model as feed-forward so
+        # the closed loop is m_v e'' + D_v e' + K_v e = f_e rather than having the airframe's drag added
         self._ref = home
-        return impedance_force(m, p.interaction_m_v_kg, p.interaction_damping, p.interaction_stiffness, home,
-                               s.pos_ned, s.vel_ned, f_hat, 1.0)
+        f = impedance_force(m, p.interaction_m_v_kg, p.interaction_damping, p.interaction_stiffness, home,
+                            s.pos_ned, s.vel_ned, f_hat, 1.0)
+        fd = self._drag_ned(s)
+        return (f[0] - fd[0], f[1] - fd[1], f[2] - fd[2])
+
+    def _drag_ned(self, s: VehicleState) -> Vec3:
+        """The modelled drag force f = -R diag(d) R^T v (NED)."""
+        from companion.core.frames import mat_t_vec_f, mat_vec_f, rot_f
+
+        R = rot_f(s.q_ned_b)
+        vb = mat_t_vec_f(R, s.vel_ned)
+        d = self.vehicle.drag_lin_b
+        return mat_vec_f(R, (-float(d[0]) * vb[0], -float(d[1]) * vb[1], -float(d[2]) * vb[2]))
 
 
 def _replace(p: ControllerParams, **kw: object) -> ControllerParams:

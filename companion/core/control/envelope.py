@@ -73,8 +73,10 @@ class Envelope:
     def apply(self, t_s: float, f_i_ned: Vec3, yaw_rad: float, q_now: Quat | None) -> AttitudeThrustSetpoint:
         clips: list[EnvelopeClip] = []
         fx, fy, fz = f_i_ned
-        if not all(math.isfinite(v) for v in (fx, fy, fz, yaw_rad)) or (q_now is not None and
-                                                                         not all(math.isfinite(v) for v in q_now)):
+        if q_now is not None:
+            qn = math.sqrt(sum(c * c for c in q_now)) if all(math.isfinite(c) and abs(c) < 1e3 for c in q_now) else 0.0
+            q_now = tuple(c / qn for c in q_now) if qn > 1e-6 else None  # type: ignore[assignment]
+        if not all(math.isfinite(v) and abs(v) < 1e9 for v in (fx, fy, fz, yaw_rad)):
             return self._fallback(t_s, yaw_rad)
         # thrust axis: up component at least the minimum thrust, tilt within the limit
         up = max(-fz, self.tmin)

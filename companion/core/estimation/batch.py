@@ -377,6 +377,12 @@ def estimate_batch(
     p = params if params is not None else EstimatorParams()
     if k is EstimatorKind.KALMAN:
         return _batch_by_streaming(k, vehicle, p, inputs)
+    # huge or non-finite inputs are expected here: they are detected and rejected, not warned about
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        return _estimate_batch(k, vehicle, p, inputs)
+
+
+def _estimate_batch(k: EstimatorKind, vehicle: VehicleParams, p: EstimatorParams, inputs: BatchInputs) -> BatchResult:
     g = p.gating
     st = _Streams(vehicle, p, inputs)
     t = np.asarray(inputs.imu_t_s, dtype=float)

@@ -33,16 +33,16 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from companion.config.vehicle import load_vehicle  # noqa: E402
-from companion.core.estimation import (  # noqa: E402
+from companion.config.vehicle import load_vehicle
+from companion.core.estimation import (
     CalibrationParams,
     EstimatorKind,
     EstimatorParams,
     make_estimator,
 )
-from companion.core.estimation.batch import BatchInputs, estimate_batch  # noqa: E402
-from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs  # noqa: E402
-from companion.core.vehicle import VehicleParams  # noqa: E402
+from companion.core.estimation.batch import BatchInputs, estimate_batch
+from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs
+from companion.core.vehicle import VehicleParams
 
 G = 9.80665
 BATCH_FLOOR_HZ = 1e6
@@ -219,7 +219,9 @@ def main(argv: list[str] | None = None) -> int:
     for kind in EstimatorKind:
         configs.append((kind.value, kind, EstimatorParams()))
     configs.append(("hybrid (no motor lag)", EstimatorKind.HYBRID, EstimatorParams(motor_lag=False)))
-    configs.append(("hybrid (no lag, no calib.)", EstimatorKind.HYBRID, EstimatorParams(motor_lag=False, calibration=no_cal)))
+    configs.append(
+        ("hybrid (no lag, no calib.)", EstimatorKind.HYBRID, EstimatorParams(motor_lag=False, calibration=no_cal))
+    )
 
     stream: dict[str, dict[str, float]] = {}
     for name, kind, p in configs:
@@ -237,10 +239,14 @@ def main(argv: list[str] | None = None) -> int:
     del s_batch
 
     dec = mav["parse_buffer_median_us"]
-    print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, load {results['load_avg_1min']:.2f}, "
-          f"Python {platform.python_version()}, numpy {np.__version__}, vehicle {args.vehicle}")
-    print(f"\npymavlink HIGHRES_IMU ({mav['frame_bytes']:.0f} B frame): parse_buffer {dec:.1f} us, "
-          f"parse_char {mav['parse_char_median_us']:.1f} us, pack {mav['pack_median_us']:.1f} us (median)")
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} CPUs, load {results['load_avg_1min']:.2f}, "
+        f"Python {platform.python_version()}, numpy {np.__version__}, vehicle {args.vehicle}"
+    )
+    print(
+        f"\npymavlink HIGHRES_IMU ({mav['frame_bytes']:.0f} B frame): parse_buffer {dec:.1f} us, "
+        f"parse_char {mav['parse_char_median_us']:.1f} us, pack {mav['pack_median_us']:.1f} us (median)"
+    )
     print("\nstreaming, per sample (us)    step med   step p99   +att push  +mot push  all med  all p99  step/decode")
     for name, r in stream.items():
         print(

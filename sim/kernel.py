@@ -761,3 +761,88 @@ def rot_to_quat(m: np.ndarray, q: np.ndarray) -> None:
     sg = 1.0 if q[0] >= 0.0 else -1.0
     for i in range(4):
         q[i] = sg * q[i] / n
+
+
+@njit(cache=True)
+def _noisy_quat(q: np.ndarray, e: np.ndarray, out: np.ndarray) -> None:
+    """out = q ⊗ [1, e/2], normalised: a small body-frame rotation of angle |e|."""
+    hx, hy, hz = 0.5 * e[0], 0.5 * e[1], 0.5 * e[2]
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    out[0] = w - x * hx - y * hy - z * hz
+    out[1] = x + w * hx + y * hz - z * hy
+    out[2] = y + w * hy - x * hz + z * hx
+    out[3] = z + w * hz + x * hy - y * hx
+    n = math.sqrt(out[0] ** 2 + out[1] ** 2 + out[2] ** 2 + out[3] ** 2)
+    for i in range(4):
+        out[i] /= n
+
+
+@njit(cache=True)
+def run_block(
+    P: np.ndarray,
+    inertia: np.ndarray,
+    inertia_inv: np.ndarray,
+    rotor_pos: np.ndarray,
+    spin: np.ndarray,
+    Minv: np.ndarray,
+    pts: np.ndarray,
+    O: np.ndarray,
+    X: np.ndarray,
+    CS: np.ndarray,
+    E: np.ndarray,
+    C: np.ndarray,
+    f_app_ned: np.ndarray,
+    m_app_b: np.ndarray,
+    wind_ned: np.ndarray,
+    t0: float,
+    dt: float,
+    nsteps: int,
+    att_noise: np.ndarray,
+    rate_noise: np.ndarray,
+    gyro_bias: np.ndarray,
+    Y: np.ndarray,
+    omega_cmd: np.ndarray,
+    m_cmd_b: np.ndarray,
+    truth: np.ndarray,
+    row0: int,
+    imu_acc: np.ndarray,
+    cmd_hist: np.ndarray,
+) -> int:
+    """``nsteps`` physics steps with the control vector held, except the attitude loop's inputs: the
+    autopilot's attitude and rate estimates are the truth plus the given noise at every step.
+
+    Writes one truth row per step (``truth[row0 + k]``), adds the IMU integrals to ``imu_acc`` and the
+    commanded rotor speeds to ``cmd_hist``; returns the largest sub-step count used.
+    """
+    n = rotor_pos.shape[0]
+    qe = np.empty(4)
+    inv = 1.0 / dt
+    max_sub = 1
+    for k in range(nsteps):
+        _noisy_quat(X[X_Q : X_Q + 4], att_noise[k], qe)
+        for i in range(4):
+            C[C_EST_Q + i] = qe[i]
+        for i in range(3):
+            C[C_EST_W + i] = X[X_W + i] + gyro_bias[i] + rate_noise[k, i]
+        t = t0 + k * dt
+        step(P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, X, CS, E, C, f_app_ned, m_app_b, wind_ned,
+             t, dt, Y, omega_cmd, m_cmd_b)
+        row = truth[row0 + k]
+        row[0] = t + dt
+        for i in range(13):
+            row[1 + i] = X[i]
+        for i in range(3):
+            row[14 + i] = Y[Y_FEXT_NED + i] * inv
+            row[17 + i] = Y[Y_MEXT_B + i] * inv
+            row[20 + i] = Y[Y_FDRAG_NED + i] * inv
+        for i in range(n):
+            row[23 + i] = X[X_ROT + i]
+            row[23 + n + i] = omega_cmd[i]
+            cmd_hist[k, i] = omega_cmd[i]
+        for i in range(3):
+            imu_acc[i] += Y[Y_DV_B + i]
+            imu_acc[3 + i] += Y[Y_DTHETA_B + i]
+        ns = int(Y[Y_NSUB])
+        if ns > max_sub:
+            max_sub = ns
+    return max_sub

@@ -119,11 +119,20 @@ class ImuModel:
         self._dth = np.zeros(3)
         self._n = 0
 
-    def accumulate(self, dv_b: np.ndarray, dtheta_b: np.ndarray) -> bool:
-        """Add one physics step's integrals; True when a sample is complete."""
+    @property
+    def noisy(self) -> bool:
+        return self._noisy
+
+    @property
+    def pending_steps(self) -> int:
+        """Physics steps already integrated into the sample under way."""
+        return self._n
+
+    def accumulate(self, dv_b: np.ndarray, dtheta_b: np.ndarray, n_steps: int = 1) -> bool:
+        """Add ``n_steps`` physics steps' integrals; True when a sample is complete."""
         self._dv += dv_b
         self._dth += dtheta_b
-        self._n += 1
+        self._n += n_steps
         return self._n >= self.steps_per_sample
 
     def take(self, motors_spinning: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -162,6 +171,27 @@ class EstimateModel:
         # the rate loop sees the gyro at the physics rate
         self.rate_sigma = profile.gyro_noise_density * math.sqrt(1.0 / physics_dt_s)
         self._noise = NoiseBlock(rng)
+        self._rng = rng
+        self._zero = np.zeros((32, 3))
+        self.noiseless = self.att_sigma_rad == 0.0 and self.pos_sigma_m == 0.0 and self.vel_sigma_m_s == 0.0 \
+            and self.rate_sigma == 0.0
+
+    def att_noise_block(self, n: int) -> np.ndarray:
+        """Small-rotation vectors (rad) for the attitude loop's estimate at each of ``n`` steps."""
+        if self.att_sigma_rad == 0.0:
+            return self._zeros(n)
+        return self._rng.standard_normal((n, 3)) * self.att_sigma_rad
+
+    def rate_noise_block(self, n: int) -> np.ndarray:
+        """Rate noise (rad/s) the attitude loop sees at each of ``n`` steps (bias added in the kernel)."""
+        if self.rate_sigma == 0.0:
+            return self._zeros(n)
+        return self._rng.standard_normal((n, 3)) * self.rate_sigma
+
+    def _zeros(self, n: int) -> np.ndarray:
+        if self._zero.shape[0] < n:
+            self._zero = np.zeros((n, 3))
+        return self._zero
 
     def attitude(self, q: np.ndarray) -> np.ndarray:
         if self.att_sigma_rad == 0.0:

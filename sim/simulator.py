@@ -30,6 +30,7 @@ from sim.wind import WindModel
 log = logging.getLogger(__name__)
 
 EPISODE_MERGE_GAP_S = 0.010  # contacts with one obstacle closer than this in time are one episode
+MAX_BLOCK_STEPS = 20
 WIND_RATE_HZ = 100.0
 
 
@@ -142,7 +143,11 @@ class Simulator:
         self.episodes: list[ContactEpisode] = []
         self.imu_listeners: list[Callable[[SimImuSample], None]] = []
         self.episode_listeners: list[Callable[[ContactEpisode], None]] = []
-        self.pre_step_hooks: list[Callable[[Simulator], None]] = []
+        self.pre_step_hooks: list[Callable[[Simulator], None]] = []  # before every step (forces 1-step blocks)
+        self.step_listeners: list[Callable[[float, np.ndarray], None]] = []  # (t_start, omega_cmd) per step
+        self._imu_acc = np.zeros(6)
+        self._cmd_hist = np.zeros((MAX_BLOCK_STEPS, v.n_rotors))
+        self._scratch: np.ndarray | None = None
         self.last_imu: SimImuSample | None = None
         self.max_substeps_used = 1
 
@@ -187,6 +192,9 @@ class Simulator:
     def _estimate(self) -> EstimatedState:
         X = self.X
         em = self.estimate_model
+        if em.noiseless and not self.imu.noisy:
+            x = X[:13].copy()  # one copy, four views: the estimate is the truth
+            return EstimatedState(self.t_s, x[0:3], x[3:6], x[6:10], x[10:13])
         return EstimatedState(
             t_s=self.t_s,
             pos_ned=em.position(X[K.X_POS : K.X_POS + 3]),
@@ -244,6 +252,41 @@ class Simulator:
 
     def step(self) -> None:
         """Advance one physics step."""
+        self.advance(1)
+
+    def _block_len(self, max_steps: int) -> int:
+        """Steps until the next thing that needs Python: an IMU sample, a position-loop tick, a scenario
+        action, a change of an applied wrench, a wind update (the control vector is held in between)."""
+        if max_steps <= 1 or self.imu.steps_per_sample == 1 or self.pre_step_hooks:
+            return 1
+        dt = self.dt_s
+        i = self.step_index
+        t = self.t_s
+        n = min(max_steps, MAX_BLOCK_STEPS, self.imu.steps_per_sample - self.imu.pending_steps,
+                self._wind_every - i % self._wind_every)
+        ap = self.autopilot
+        nxt = ap._next_pos_t if ap._next_pos_t > t + 1e-9 else t + ap.pos_period_s
+        n = min(n, max(1, math.ceil((nxt - t) / dt - 1e-9)))
+        if self._next_action < len(self._actions):
+            n = min(n, max(1, math.ceil((self._actions[self._next_action].t_s - t) / dt - 1e-9)))
+        for a in self.scenario.applied:
+            if a.ramp_s > 0.0 and a.t_start_s - dt < t < a.t_end_s:
+                return 1
+            for edge in (a.t_start_s, a.t_end_s):
+                if edge > t + 1e-12:
+                    n = min(n, max(1, math.ceil((edge - t) / dt - 1e-9)))
+        if ap.mode is FlightMode.OFFBOARD:
+            # the offboard-loss timer is checked at every autopilot update
+            n = min(n, max(1, round(0.004 / dt)))
+        return max(1, n)
+
+    def advance(self, max_steps: int = 1 << 30) -> int:
+        """Advance by up to ``max_steps`` physics steps in one compiled block; returns the steps taken.
+
+        The autopilot, the scenario and the listeners run at block boundaries, which fall on every IMU
+        sample, position-loop tick, scenario action and applied-wrench edge; within a block only the
+        attitude loop (at every step, on a fresh noisy estimate) and the physics run.
+        """
         for hook in self.pre_step_hooks:
             hook(self)
         t0 = self.t_s
@@ -252,22 +295,35 @@ class Simulator:
         self._applied_wrench(t0)
         if self.step_index % self._wind_every == 0:
             self.wind_ned = self.wind.update()
-        K.step(self.P, self.inertia, self.inertia_inv, self.rotor_pos, self.spin, self.Minv, self.pts, self.O,
-               self.X, self.CS, self.E, self.C, self.f_app_ned, self.m_app_b, self.wind_ned, t0, self.dt_s,
-               self.Y, self.omega_cmd, self.m_cmd_b)
-        self.step_index += 1
-        t1 = self.t_s
-        Y = self.Y
-        nsub = int(Y[K.Y_NSUB])
-        if nsub > self.max_substeps_used:
-            self.max_substeps_used = nsub
-        inv = 1.0 / self.dt_s
+        n = self._block_len(max_steps)
+        em = self.estimate_model
+        att = em.att_noise_block(n)
+        rate = em.rate_noise_block(n)
         if self.truth is not None:
-            self.truth.record(t1, self.X, Y[K.Y_FEXT_NED : K.Y_FEXT_NED + 3] * inv,
-                              Y[K.Y_MEXT_B : K.Y_MEXT_B + 3] * inv, Y[K.Y_FDRAG_NED : K.Y_FDRAG_NED + 3] * inv,
-                              self.omega_cmd)
+            self.truth.reserve(n)
+            rows, row0 = self.truth._data, self.truth.n
+        else:
+            rows, row0 = self._scratch_rows(n), 0
+        imu_acc = self._imu_acc
+        imu_acc[:] = 0.0
+        cmd = self._cmd_hist if self._cmd_hist.shape[0] >= n else np.zeros((n, self.vehicle.n_rotors))
+        self._cmd_hist = cmd
+        max_sub = K.run_block(self.P, self.inertia, self.inertia_inv, self.rotor_pos, self.spin, self.Minv,
+                              self.pts, self.O, self.X, self.CS, self.E, self.C, self.f_app_ned, self.m_app_b,
+                              self.wind_ned, t0, self.dt_s, n, att, rate, self.imu.gyro_bias, self.Y,
+                              self.omega_cmd, self.m_cmd_b, rows, row0, imu_acc, cmd)
+        self.step_index += n
+        if self.truth is not None:
+            self.truth.n += n
+        if max_sub > self.max_substeps_used:
+            self.max_substeps_used = max_sub
+        if self.step_listeners:
+            for k in range(n):
+                for f in self.step_listeners:
+                    f(t0 + k * self.dt_s, cmd[k])
+        t1 = self.t_s
         self._close_episodes(t1)
-        if self.imu.accumulate(Y[K.Y_DV_B : K.Y_DV_B + 3], Y[K.Y_DTHETA_B : K.Y_DTHETA_B + 3]):
+        if self.imu.accumulate(imu_acc[0:3], imu_acc[3:6], n):
             spinning = bool(self.X[K.X_ROT] > 1.0)
             accel, gyro = self.imu.take(spinning)
             sample = SimImuSample(t1, accel, gyro)
@@ -275,6 +331,12 @@ class Simulator:
             for f in self.imu_listeners:
                 f(sample)
         self.est = self._estimate()
+        return n
+
+    def _scratch_rows(self, n: int) -> np.ndarray:
+        if self._scratch is None or self._scratch.shape[0] < n:
+            self._scratch = np.zeros((max(n, MAX_BLOCK_STEPS), 23 + 2 * self.vehicle.n_rotors))
+        return self._scratch
 
     def _close_episodes(self, t: float) -> None:
         E = self.E
@@ -300,8 +362,9 @@ class Simulator:
 
     def run(self, duration_s: float | None = None) -> None:
         n = round((duration_s if duration_s is not None else self.scenario.duration_s) / self.dt_s)
-        for _ in range(n):
-            self.step()
+        done = 0
+        while done < n:
+            done += self.advance(n - done)
         self.finish()
 
     # ------------------------------------------------------------- conveniences

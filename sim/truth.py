@@ -41,6 +41,11 @@ class TruthRecorder:
         self._data = np.zeros((max(capacity, 16), len(self.columns)))
         self.n = 0
 
+    def reserve(self, n: int) -> None:
+        """Room for ``n`` more rows (the compiled kernel writes them in place)."""
+        while self.n + n > self._data.shape[0]:
+            self._data = np.concatenate([self._data, np.zeros_like(self._data)])
+
     def record(self, t: float, X: np.ndarray, f_ext_ned: np.ndarray, m_ext_b: np.ndarray,
                f_drag_ned: np.ndarray, omega_cmd: np.ndarray) -> None:
         if self.n >= self._data.shape[0]:

@@ -73,10 +73,9 @@ def run_one(config: str, speed: float, seed: int, imu: str = "ideal", imu_rate_h
     found: list[CollisionEvent] = []
     h.output_listeners.append(lambda out: found.extend(e for e in out.events if isinstance(e, CollisionEvent)))
     n_max = round(sc.duration_s / sim.dt_s)
-    for _ in range(n_max):
-        h.step()
-        if found:
-            break
+    done = 0
+    while done < n_max and not found:
+        done += h.step(n_max - done)
     sim._close_episodes(sim.t_s + 1.0)
     eps = [e for e in sim.episodes if e.obstacle == "plane"]
     if not found or not eps:

@@ -58,6 +58,17 @@ class Harness:
         self.events: list[Event] = []
         self.output_listeners: list = []  # callables(PipelineOutput)
         self.sim.imu_listeners.append(self._on_imu)
+        self.sim.step_listeners.append(self._on_step)
+        v = self.sim.vehicle
+        self._out_of = v.output_from_omega
+
+    def _on_step(self, t_start: float, omega_cmd: np.ndarray) -> None:
+        """The motor outputs the autopilot applied during the step that starts at ``t_start``."""
+        if self.sim.autopilot.armed:
+            outs = tuple(self._out_of(float(w)) for w in omega_cmd)
+        else:
+            outs = (0.0,) * len(omega_cmd)
+        self.pipeline.push(MotorOutputs(t_start, outs))
 
     def _on_imu(self, s: SimImuSample) -> None:
         sim = self.sim
@@ -78,25 +89,26 @@ class Harness:
         for f in self.output_listeners:
             f(out)
 
-    def step(self) -> None:
+    def step(self, max_steps: int = 1) -> int:
+        """Advance the simulator by up to ``max_steps`` (one compiled block; the motor outputs of each step
+        reach the pipeline before the IMU sample that closes the block); returns the steps taken."""
         sim = self.sim
-        # the motor outputs the autopilot applies during the coming step, stamped at its start
-        sim.step()
-        t_cmd = sim.t_s - sim.dt_s
-        self.pipeline.push(MotorOutputs(t_cmd, tuple(float(x) for x in sim.motor_outputs())))
+        to_pos = self._pos_every - sim.step_index % self._pos_every
+        n = sim.advance(min(max_steps, to_pos))
         if sim.step_index % self._pos_every == 0:
             est = sim.est
             p, v = est.pos_ned, est.vel_ned
             self.pipeline.push(LocalPosition(sim.t_s, (float(p[0]), float(p[1]), float(p[2])),
                                              (float(v[0]), float(v[1]), float(v[2]))))
+        return n
 
     def run(self, duration_s: float | None = None) -> EvaluationResult:
         n = round((duration_s if duration_s is not None else self.sim.scenario.duration_s) / self.sim.dt_s)
         # the first step compiles the physics kernel; time the rest
-        self.step()
+        done = self.step()
         t0 = time.perf_counter()
-        for _ in range(n - 1):
-            self.step()
+        while done < n:
+            done += self.step(n - done)
         wall = time.perf_counter() - t0
         self.sim.finish()
         est = np.array(self._rows) if self._rows else np.zeros((0, len(ESTIMATE_COLUMNS)))

@@ -230,7 +230,7 @@ class Dispatcher:
         ps = self.p.params
         name = str(msg.param_id)
         if name not in ps:
-            log.info("PARAM_SET for unknown parameter %r", name)
+            log.debug("PARAM_SET for unknown parameter %r", name)
             return
         try:
             ps.set(name, ps.from_wire(name, msg.param_value, msg.param_type))

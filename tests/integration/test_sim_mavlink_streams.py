@@ -106,11 +106,10 @@ def test_highres_imu_rate_and_values(speed: float, duration_s: float, tmp_path: 
         ref = np.concatenate([s.accel_b, s.gyro_b]).astype(np.float32)
         np.testing.assert_array_equal(wire, ref)
 
-
-def test_tlog_readable_by_mavlogdump(tmp_path: Path) -> None:
-    tlog, _ = asyncio.run(record(tmp_path, 4.0, 2.0))
-    tool = Path(sys.executable).parent / "mavlogdump.py"
-    out = subprocess.run([sys.executable, str(tool), "--types", "HEARTBEAT,COMMAND_ACK", str(tlog)],
-                         capture_output=True, text=True, timeout=60, env=dict(os.environ, MAVLINK20="1"))
-    assert out.returncode == 0, out.stderr
-    assert "HEARTBEAT" in out.stdout and "COMMAND_ACK" in out.stdout
+    if speed == 4.0:
+        # AND mavlogdump.py reads the log
+        tool = Path(sys.executable).parent / "mavlogdump.py"
+        out = subprocess.run([sys.executable, str(tool), "--types", "HEARTBEAT,COMMAND_ACK", str(tlog)],
+                             capture_output=True, text=True, timeout=60, env=dict(os.environ, MAVLINK20="1"))
+        assert out.returncode == 0, out.stderr
+        assert "HEARTBEAT" in out.stdout and "COMMAND_ACK" in out.stdout

@@ -180,6 +180,52 @@ def _held(stream_t: FloatArray, t: FloatArray, max_age: float) -> tuple[IntArray
     return jj, ok
 
 
+_LAG_SUB = 4096  # pieces per fixed-point solve: small arrays stay in cache, regions converge separately
+
+
+def _lag_speeds(oc: FloatArray, h: FloatArray, om0: FloatArray, tu: float, td: float) -> tuple[FloatArray, BoolArray]:
+    """Rotor speeds (L+1, n) at the piece boundaries of the asymmetric first-order lag, and the directions.
+
+    ``Omega_{i+1} = oc_i + (Omega_i - oc_i) e^{-h_i / tau_i}`` with ``tau_i = tu`` if
+    ``Omega_i < oc_i`` else ``td`` (InputChannel.advance's rule). Linear once the
+    directions are known: guess them, solve (discrete.linear_recurrence), re-derive,
+    repeat until they agree (a few passes); done in sub-ranges for cache locality.
+    """
+    L, n = oc.shape
+    hh = h[:, None]
+    dec_u = hh / tu if tu > 0.0 else np.full_like(hh, 1e3)  # tau = 0: no lag
+    dec_d = hh / td if td > 0.0 else np.full_like(hh, 1e3)
+    a_u = np.exp(-dec_u)
+    a_d = np.exp(-dec_d)
+    span = np.maximum(dec_u, dec_d)[:, 0]
+    om = np.empty((L + 1, n))
+    om[0] = om0
+    up_all = np.empty(oc.shape, dtype=bool)
+    for s0 in range(0, L, _LAG_SUB):
+        s1 = min(s0 + _LAG_SUB, L)
+        ocs = oc[s0:s1]
+        au, ad = a_u[s0:s1], a_d[s0:s1]
+        bu, bd = (1.0 - au) * ocs, (1.0 - ad) * ocs
+        x0 = om[s0]
+        up = up_all[s0:s1]  # first guess: up where the command rose
+        up[0] = x0 < ocs[0]
+        np.greater(ocs[1:], ocs[:-1], out=up[1:])
+        new_up = np.empty_like(up)
+        seg = om[s0 + 1 : s1 + 1]
+        sp = span[s0:s1]
+        for _ in range(60):
+            linear_recurrence(sp, np.where(up, bu, bd), x0, np.where(up, au, ad), sp, out=seg)
+            np.less(om[s0:s1], ocs, out=new_up)  # below the command: spinning up
+            if np.array_equal(new_up, up):
+                break
+            # rounding can flip pieces where the rotor sits on its command; those do not matter
+            flip = (new_up != up) & (np.abs(om[s0:s1] - ocs) > 1e-9 * (1.0 + np.abs(ocs)))
+            up[...] = new_up
+            if not flip.any():
+                break
+    return om, up_all
+
+
 def _channel_mean(
     T: FloatArray,
     s_t: FloatArray,
@@ -192,60 +238,48 @@ def _channel_mean(
 ) -> tuple[FloatArray, FloatArray]:
     """Mean control wrench over each ``(T_{k-1}, T_k]`` (len(T)-1, 6) and the rotor speeds at ``T[-1]``.
 
-    ``cmd`` (S, n) commanded speeds stamped ``s_t``, zero-order held; ``om0`` the
-    rotor speeds at ``T[0]`` (used with the exact motor lag only).
+    ``cmd`` (S, n) commanded speeds stamped ``s_t`` (sorted, first at or before
+    ``T[0]``), zero-order held; ``om0`` the rotor speeds at ``T[0]`` (motor lag only).
     """
-    inner = s_t[(s_t > T[0]) & (s_t <= T[-1])]
-    G = T
-    if inner.size:  # sub-interval boundaries: IMU times plus command times between them
-        at = np.minimum(np.searchsorted(T, inner), T.shape[0] - 1)
-        extra = inner[T[at] != inner]  # a command stamped at an IMU time adds no boundary
-        if extra.size:
-            G = np.union1d(T, extra)
-    h = np.diff(G)
-    jc = np.searchsorted(s_t, G[:-1], side="right") - 1
-    oc = cmd[jc]  # (L, n) command on each sub-interval
+    if s_t.shape[0] == T.shape[0] and np.array_equal(s_t, T):  # commands stamped at the IMU times
+        G = T
+        oc = cmd[:-1]
+    else:
+        inner = s_t[int(np.searchsorted(s_t, T[0], side="right")) : int(np.searchsorted(s_t, T[-1], side="right"))]
+        G = T
+        if inner.size:  # sub-interval boundaries: IMU times plus command times between them
+            at = np.minimum(np.searchsorted(T, inner), T.shape[0] - 1)
+            extra = inner[T[at] != inner]  # a command stamped at an IMU time adds no boundary
+            if extra.size:
+                G = np.union1d(T, extra)
+        oc = cmd[np.searchsorted(s_t, G[:-1], side="right") - 1]  # (L, n) command on each sub-interval
     single = G is T  # one piece per IMU interval
+    h = np.diff(G)
     if not (lag and (tau_up > 0.0 or tau_down > 0.0)):
         if single:  # the held command's wrench, exactly as the streaming form returns it
             return (oc * oc) @ B.T, oc[-1]
         U = oc * oc * h[:, None]
         om_end = oc[-1]
     else:
-        # first guess of the spin direction: up where the command rose (exact on the first piece)
-        up = np.empty(oc.shape, dtype=bool)
-        up[0] = om0 < oc[0]
-        up[1:] = oc[1:] > oc[:-1]
         tu = max(tau_up, 0.0)
         td = max(tau_down, 0.0)
+        om, up = _lag_speeds(oc, h, om0, tu, td)
+        d = om[:-1] - oc
         hh = h[:, None]
-        # per-direction decay and factor, shared by all rotors (tau = 0: no lag)
-        dec_u = hh / tu if tu > 0.0 else np.full_like(hh, 1e3)
-        dec_d = hh / td if td > 0.0 else np.full_like(hh, 1e3)
-        a_u = np.exp(-dec_u)
-        a_d = np.exp(-dec_d)
-        b_u = (1.0 - a_u) * oc
-        b_d = (1.0 - a_d) * oc
-        span = np.maximum(dec_u, dec_d)[:, 0]
-        om = np.empty_like(oc)
-        om[0] = om0
-        for _ in range(60):
-            om_next = linear_recurrence(span, np.where(up, b_u, b_d), om0, np.where(up, a_u, a_d), span)
-            om[1:] = om_next[:-1]  # Omega at the start of each piece
-            d = om - oc
-            new_up = d < 0.0  # below the command: spinning up (the streaming rule)
-            if np.array_equal(new_up, up):
-                break
-            # rounding can flip pieces where the rotor sits on its command; those do not matter
-            flip = (new_up != up) & (np.abs(d) > 1e-9 * (1.0 + np.abs(oc)))
-            up = new_up
-            if not flip.any():
-                break
-        tau = np.where(up, tu, td)
-        q = -np.expm1(-hh / np.where(tau > 0.0, tau, 1.0))
-        U_lag = oc * oc * hh + 2.0 * oc * d * tau * q + 0.5 * d * d * tau * q * (2.0 - q)
-        U = np.where((tau > 0.0) & (d != 0.0), U_lag, oc * oc * hh)
-        om_end = om_next[-1]
+        # int Omega^2 = h oc^2 + tau q d (2 oc + d (1 - q/2)), q = 1 - e^{-h/tau} (discrete.lag_piece);
+        # tau = 0 or d = 0 leave h oc^2, as the streaming form does
+        q_u = -np.expm1(-hh / tu) if tu > 0.0 else np.ones_like(hh)
+        q_d = -np.expm1(-hh / td) if td > 0.0 else np.ones_like(hh)
+        C = np.where(up, tu * q_u, td * q_d)
+        K = np.where(up, 1.0 - 0.5 * q_u, 1.0 - 0.5 * q_d)
+        U = oc * oc
+        U *= hh
+        inner_term = K * d
+        inner_term += 2.0 * oc
+        inner_term *= d
+        inner_term *= C
+        U += inner_term
+        om_end = om[-1]
     if not single:
         pos = np.searchsorted(G, T)
         U = np.add.reduceat(U, pos[:-1], axis=0)

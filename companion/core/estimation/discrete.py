@@ -54,22 +54,23 @@ def linear_recurrence(
     x0: FloatArray,
     a: FloatArray | None = None,
     span_decay: FloatArray | None = None,
+    out: FloatArray | None = None,
 ) -> FloatArray:
     """``x_k = a_k x_{k-1} + b_k`` with ``a_k = exp(-decay_k)``, vectorised; ``x_{-1} = x0``.
 
-    ``decay`` (N,) or (N, d), >= 0; ``b`` (N, d); ``x0`` (d,) -> (N, d); ``a`` may
+    ``decay`` (N,) or (N, d), >= 0; ``b`` (N, d); ``x0`` (d,) -> (N, d). ``a`` may
     be passed precomputed (broadcastable to ``b``; ``decay`` is then only used
-    when ``span_decay`` is not given), and ``span_decay`` (N,) an upper bound of
-    every column's decay (default: the row maximum). Solved in chunks by prefix
-    products: inside a chunk [f, l), ``P_k = prod_{i=f+1..k} a_i`` and
-    ``x_k = P_k (x_f + sum_{i=f+1..k} b_i / P_i)``. The rounding error stays
-    ~eps relative to ``|x| / alpha``; a chunk ends before its accumulated decay
-    exceeds _SPAN so that ``P`` never underflows.
+    when ``span_decay`` is not given), ``span_decay`` (N,) an upper bound of
+    every column's decay (default: the row maximum), ``out`` an (N, d) array to
+    write into. Solved in chunks by prefix products: inside a chunk [f, l),
+    ``P_k = prod_{i=f+1..k} a_i`` and ``x_k = P_k (x_f + sum_{i=f+1..k} b_i / P_i)``.
+    The rounding error stays ~eps relative to ``|x| / alpha``; a chunk ends
+    before its accumulated decay exceeds _SPAN so that ``P`` never underflows.
     """
     n = b.shape[0]
-    out = np.empty(b.shape)
+    res = np.empty(b.shape) if out is None else out
     if n == 0:
-        return out
+        return res
     dec = decay if decay.ndim == 2 else decay[:, None]
     av = np.exp(-dec) if a is None else (a if a.ndim == 2 else a[:, None])
     av = np.broadcast_to(av, b.shape)
@@ -84,15 +85,18 @@ def linear_recurrence(
     f = 0
     while f < n:
         last = max(int(np.searchsorted(span, span[f] + _SPAN, side="right")), f + 1)  # exclusive end
-        seg = out[f:last]
+        seg = res[f:last]
         seg[0] = av[f] * x_prev + b[f]
         if last - f > 1:
             P = np.cumprod(av[f + 1 : last], axis=0)
-            np.divide(b[f + 1 : last], P, out=seg[1:])
-            seg[1:] = P * (seg[0] + np.cumsum(seg[1:], axis=0))
+            tail = seg[1:]
+            np.divide(b[f + 1 : last], P, out=tail)
+            np.cumsum(tail, axis=0, out=tail)
+            tail += seg[0]
+            tail *= P
         x_prev = seg[-1]
         f = last
-    return out
+    return res
 
 
 def lowpass_batch(k_rad_s: float, dt_s: FloatArray, u: FloatArray, x0: FloatArray) -> FloatArray:

@@ -259,7 +259,7 @@ class StreamingEstimator:
     def _reset_run(self) -> None:
         if self._running:
             self._resets += 1
-            log.info("%s estimator reset", self.kind.value)
+            log.debug("%s estimator reset", self.kind.value)
         self._running = False
         self._calib_dt = 0.0
         self._core_reset()
@@ -324,18 +324,27 @@ class StreamingEstimator:
             dt = 0.0
 
         att = self._att
-        att.advance_to(t)
+        pend = att.pending
+        while pend and pend[0][0] <= t:  # HeldStream.advance_to, inlined (hot path)
+            att.held_t, att.held = pend.popleft()
+            att.seq += 1
         if not 0.0 <= t - att.held_t <= self._age_att:
             return self._reject(RejectReason.GAP if gap else RejectReason.STALE_ATTITUDE)
         q, R = att.held
         ch_m = self._motors
-        if ch_m is not None and not 0.0 <= t - ch_m.time_at(t) <= self._age_in:
-            return self._reject(RejectReason.GAP if gap else RejectReason.STALE_INPUT)
+        if ch_m is not None:
+            cp = ch_m.pending
+            ts = ch_m.held_t if not cp or cp[0][0] > t else ch_m.time_at(t)
+            if not 0.0 <= t - ts <= self._age_in:
+                return self._reject(RejectReason.GAP if gap else RejectReason.STALE_INPUT)
         ch_s = self._setpoint
         if ch_s is not None and not 0.0 <= t - ch_s.time_at(t) <= self._age_in:
             return self._reject(RejectReason.GAP if gap else RejectReason.STALE_INPUT)
         pos = self._pos
-        pos.advance_to(t)
+        ppend = pos.pending
+        while ppend and ppend[0][0] <= t:
+            pos.held_t, pos.held = ppend.popleft()
+            pos.seq += 1
         vel_t = pos.held_t
         vel: Vec3 | None = pos.held if 0.0 <= t - vel_t <= self._age_pos else None
         if vel is None and self.needs_velocity:

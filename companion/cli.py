@@ -93,7 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--signing-key", metavar="FILE", help="MAVLink mode: require MAVLink 2 signing with this key")
     s.set_defaults(func=_cmd_sim)
 
-    e = sub.add_parser("evaluate", help="run a scenario with the companion's pipeline in the loop, scored against truth")
+    e = sub.add_parser("evaluate",
+                       help="run a scenario with the companion's pipeline in the loop, scored against truth")
     e.add_argument("--scenario", required=True, help="scenario name (configs/scenarios) or TOML file")
     e.add_argument("--out", required=True, metavar="DIR", help="truth, estimate.csv, events.jsonl, metrics.json")
     e.add_argument("--estimator", default="hybrid", choices=["hybrid", "momentum", "acceleration", "kalman"])

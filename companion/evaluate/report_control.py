@@ -120,7 +120,7 @@ def _push_job(kind: str) -> dict[str, Any]:
     t = tr.column("t_s")
     q = tr.data[:, 7:11]
     yaw = np.unwrap(np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2)))
-    rate = float((yaw[(t > 5.5)][0] - yaw[(t > 4.5)][0]))
+    rate = float(yaw[(t > 5.5)][0] - yaw[(t > 4.5)][0])
     p = ControllerParams()
     return {"kind": kind, "yaw_rate_rad_s": rate, "expected_rad_s": 0.02 / p.yaw_damping,
             "yaw_turned_deg": float(np.degrees(yaw[-1] - yaw[0]))}
@@ -220,13 +220,15 @@ def _markdown(f4: list[dict], f5: list[dict], f8: list[dict], pu: list[dict]) ->
           f"- none: {w['none']['impacts']} contacts, {w['none']['contact_time_s']:.2f} s in contact — the "
           "autopilot keeps pushing, tips over and falls (the paper: \"the quadrotor becomes unstable and could "
           "crash\").",
-          f"- stop: rests at x = {w['stop']['final_pos_ned'][0]:.3f} m, {abs(w['stop']['final_pos_ned'][0] - contact_x):.3f} m "
+          f"- stop: rests at x = {w['stop']['final_pos_ned'][0]:.3f} m, "
+          f"{abs(w['stop']['final_pos_ned'][0] - contact_x):.3f} m "
           f"from the contact position, {w['stop']['second_impacts_ge_0p1_m_s']} second impacts.",
           f"- bounce: settles at x = {w['bounce']['final_pos_ned'][0]:.3f} m; r_k + δ_c n = "
           f"{contact_x - 0.5:.3f} m (error {abs(w['bounce']['final_pos_ned'][0] - (contact_x - 0.5)):.3f} m), "
           f"{w['bounce']['second_impacts_ge_0p1_m_s']} second impacts.",
           f"- admittance: rests {contact_x - w['admittance']['final_pos_ned'][0]:.2f} m from the wall after "
-          f"{_f(w['admittance']['time_to_rest_s'], 2)} s; impedance: {contact_x - w['impedance']['final_pos_ned'][0]:.2f} m "
+          f"{_f(w['admittance']['time_to_rest_s'], 2)} s; impedance: "
+          f"{contact_x - w['impedance']['final_pos_ned'][0]:.2f} m "
           f"after {_f(w['impedance']['time_to_rest_s'], 2)} s; no second impact either way.", ""]
     order = sorted((r for r in w.values() if r["reaction"] != "none" and r["time_to_rest_s"] is not None),
                    key=lambda r: r["time_to_rest_s"])

@@ -118,7 +118,8 @@ def _markdown(rows: list[dict[str, Any]], runs: list[Fig7Run], conf: dict, scen:
          f"{seeds} seeds per cell (random lateral and height offsets, IMU noise). "
          "Distance error d = nᵀ(r_p − o), angle error arccos(nᵀn_p) against the true plane.", "",
          "![Fig. 7](figures/fig7_isolation.png)", "",
-         "| IMU | configuration | speed m/s | detected | angle mean ° | angle std ° | \\|d\\| mean cm | \\|d\\| std cm |",
+         "| IMU | configuration | speed m/s | detected | angle mean ° | angle std ° | "
+         "\\|d\\| mean cm | \\|d\\| std cm |",
          "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         L.append(f"| {r['imu']} | {r['config']} | {r['speed_m_s']} | {r['detected']}/{r['runs']} | "
@@ -148,7 +149,8 @@ def _markdown(rows: list[dict[str, Any]], runs: list[Fig7Run], conf: dict, scen:
         c = scen[name]["collisions"]
         f = c["matches"][0] if c["matches"] else {}
         L.append(f"| {name} | {c['truth_impacts']} | {c['detected']} | {c['extra']} | "
-                 f"{_fmt(f.get('delay_imu_periods', math.nan), 1, 2)} | {_fmt(f.get('normal_error_deg', math.nan), 1, 2)} | "
+                 f"{_fmt(f.get('delay_imu_periods', math.nan), 1, 2)} | "
+                 f"{_fmt(f.get('normal_error_deg', math.nan), 1, 2)} | "
                  f"{_fmt(abs(f.get('plane_distance_error_m', math.nan)), 100, 2)} | {f.get('surface_class', '–')} |")
     L += ["", "With friction (μ 0.35 on polycarbonate) the collision force is not normal to the wall; the "
           "normal error then reflects the friction cone, not the estimator. The autopilot alone keeps "

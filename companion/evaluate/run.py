@@ -6,10 +6,10 @@ import math
 from pathlib import Path
 from typing import Any
 
+from companion.core.control.controller import ControllerParams, InteractionMode, ReactionKind
 from companion.core.estimation import EstimatorParams, parse_kind
 from companion.core.pipeline import PipelineConfig
 from companion.core.supervision.supervisor import SupervisorParams
-from companion.core.control.controller import ControllerParams, InteractionMode, ReactionKind
 from companion.evaluate.closed_loop import ClosedLoop, reaction_metrics
 from companion.evaluate.harness import EvaluationResult, Harness, write_outputs
 from companion.evaluate.metrics import (
@@ -105,14 +105,16 @@ def run_cli(args: Any) -> int:
     con = Console()
     e = m["estimation"]
     con.print(f"[bold]{scenario.name}[/bold] with the {m['estimator']} estimator (K_f {args.k_force}, "
-              f"K_m {args.k_torque}), IMU {m['imu_rate_hz']:.0f} Hz: {m['sim_time_s']:.1f} s in {m['wall_time_s']:.1f} s")
+              f"K_m {args.k_torque}), IMU {m['imu_rate_hz']:.0f} Hz: {m['sim_time_s']:.1f} s in "
+              f"{m['wall_time_s']:.1f} s")
     if e.get("samples"):
         con.print(f"force RMSE vs truth {e['force_rmse_vs_truth_n']:.4f} N, vs ideal first-order response "
                   f"{e['force_rmse_vs_ideal_lowpass_n']:.4f} N; torque {e['torque_rmse_vs_truth_nm']:.5f} / "
                   f"{e['torque_rmse_vs_ideal_lowpass_nm']:.5f} N m")
     for s in m["steps"]:
         con.print(f"step {s['channel']}[{s['axis']}] {s['amplitude']:+g}: tau {s['tau_fit_s']:.4f} s "
-                  f"(expected {s['tau_expected_s']:.4f}), steady-state error {100 * s['steady_state_error_frac']:.2f} %")
+                  f"(expected {s['tau_expected_s']:.4f}), steady-state error "
+                  f"{100 * s['steady_state_error_frac']:.2f} %")
     c = m["collisions"]
     con.print(f"collisions: {c['detected']}/{c['truth_impacts']} truth impacts detected, {c['extra']} extra")
     g = m["ground"]

@@ -85,8 +85,8 @@ def test_highres_imu_rate_and_values(speed: float, duration_s: float, tmp_path: 
     # THEN the rate on the simulator's clock is within 5 % of the request
     rate, imu = imu_rate_hz(msgs)
     assert rate == pytest.approx(IMU_HZ, rel=0.05)
-    # and the run was paced: duration / speed of wall time (loose: process start-up aside)
-    assert wall == pytest.approx(duration_s / speed, rel=0.25, abs=0.5)
+    # and the run was paced, never faster than --speed (upper bound loose: a shared, loaded machine)
+    assert 0.95 * duration_s / speed <= wall <= 2.0 * duration_s / speed + 2.0
     # PX4's default ATTITUDE stream (100 Hz) is on the same clock
     att = np.array([m.time_boot_ms for _, m in msgs if m.get_type() == "ATTITUDE"], dtype=float) * 1e-3
     assert (len(att) - 1) / (att[-1] - att[0]) == pytest.approx(100.0, rel=0.05)

@@ -11,8 +11,8 @@ from companion.core.control.controller import (
     ControllerParams,
     InteractionController,
     InteractionMode,
-    Reference,
     ReactionKind,
+    Reference,
     VehicleState,
 )
 from companion.core.control.envelope import Envelope

@@ -10,9 +10,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from companion.core.frames import G_M_S2, Quat, Vec3, rot_to_quat
-
 import numpy as np
+
+from companion.core.frames import G_M_S2, Quat, Vec3, rot_to_quat
 
 
 @dataclass(frozen=True, slots=True)

@@ -98,10 +98,10 @@ class ContactMap:
         cm = cls()
         for s in d["surfaces"]:
             cm.surfaces.append(Surface(
-                id=int(s["id"]), point_ned=tuple(s["point_ned"]), normal_ned=tuple(s["normal_ned"]),  # type: ignore[arg-type]
+                id=int(s["id"]), point_ned=tuple(s["point_ned"]), normal_ned=tuple(s["normal_ned"]),
                 hits=int(s["hits"]), first_t_s=float(s["first_t_s"]), last_t_s=float(s["last_t_s"]),
                 surface_class=str(s["surface_class"]),
-                touches_ned=[tuple(q) for q in s["touches_ned"]]))  # type: ignore[misc]
+                touches_ned=[tuple(q) for q in s["touches_ned"]]))
         return cm
 
 

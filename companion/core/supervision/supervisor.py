@@ -406,7 +406,6 @@ class Supervisor:
 
     def _measure_impact(self, imp: _Impact, t_s: float, dt_s: float, f_ned: Vec3, m_b: Vec3, q: Quat, R: tuple,
                         out: list[Event]) -> None:
-        p = self.p
         if not imp.emitted:
             q_prev = self._prev_raw[3] if self._prev_raw is not None else None
             self._accumulate(imp, f_ned, m_b, R, dt_s, q, q_prev)
@@ -546,4 +545,4 @@ class Supervisor:
         return SurfaceClass.UNKNOWN
 
 
-__all__ = ["FlightPhase", "Supervisor", "SupervisorParams", "G_M_S2"]
+__all__ = ["G_M_S2", "FlightPhase", "Supervisor", "SupervisorParams"]

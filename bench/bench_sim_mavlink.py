@@ -137,7 +137,7 @@ async def main_async(quick: bool) -> list[Result]:
     window = 4.0 if quick else 8.0
     results = [await run_case("cpu@250Hz-realtime", "ground", 1.0, 250.0, window)]
     # highest sustained HIGHRES_IMU rate: 1 kHz IMU (hover scenario), faster and faster
-    for speed in (1.0, 2.0, 4.0, 8.0, 12.0, 16.0):
+    for speed in (1.0, 2.0, 4.0, 8.0, 12.0, 16.0, 20.0, 24.0):
         r = await run_case(f"imu1k@{speed:g}x", "hover", speed, 1000.0, window / 2)
         results.append(r)
         if not r.sustained:

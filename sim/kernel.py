@@ -190,8 +190,8 @@ def _output_from_omega(P: np.ndarray, omega: float) -> float:
 
 @njit(cache=True)
 def _omega_from_output(P: np.ndarray, s: float) -> float:
-    if s < 0.0:
-        s = 0.0
+    if not s > 0.0:
+        return 0.0  # a stopped motor
     if s > 1.0:
         s = 1.0
     f = P[P_THR_FAC]

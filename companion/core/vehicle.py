@@ -132,7 +132,10 @@ class VehicleParams:
         return (-(1.0 - f) + math.sqrt((1.0 - f) ** 2 + 4.0 * f * rel)) / (2.0 * f)
 
     def omega_from_output(self, s: float) -> float:
-        """Steady rotor speed (rad/s) for a normalised output; idle speed is the floor."""
+        """Steady rotor speed (rad/s) for a normalised output: 0 (or less) is a stopped motor (disarmed);
+        any positive output spins at least at the idle speed."""
+        if not s > 0.0:
+            return 0.0
         omega = self.omega_max_rad_s * math.sqrt(self.rel_thrust(s))
         return max(self.omega_min_rad_s, omega)
 

@@ -67,8 +67,9 @@ def estimation_metrics(sim: Simulator, est: np.ndarray, k_f: float, k_m: float) 
         "torque_rmse_vs_truth_nm": _rms(me - m_tr[idx]),
         "torque_rmse_vs_ideal_lowpass_nm": _rms(me - m_ideal[idx]),
     }
-    # free flight with no external wrench: the estimate's own error (noise and bias)
-    quiet = np.linalg.norm(f_tr[idx], axis=1) < 1e-9
+    # free flight with no external wrench (and the estimator's designed response to earlier wrenches
+    # decayed below 1 mN): the estimate's own error, noise and bias
+    quiet = (np.linalg.norm(f_tr[idx], axis=1) < 1e-9) & (np.linalg.norm(f_ideal[idx], axis=1) < 1e-3)
     z = truth_at(sim, e[:, 0])["pos_ned_z"]
     airborne = z < -0.2
     sel = quiet & airborne

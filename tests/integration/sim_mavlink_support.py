@@ -8,6 +8,7 @@ on an asyncio datagram endpoint and lets a test wait on messages with timeouts.
 from __future__ import annotations
 
 import asyncio
+import atexit
 import contextlib
 import math
 import os
@@ -63,6 +64,7 @@ class SimProcess:
         env = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
         self.proc = await asyncio.create_subprocess_exec(*self.args, cwd=REPO, env=env,
                                                          stdout=asyncio.subprocess.PIPE, stderr=self._log)
+        atexit.register(self.kill)  # even if a test is torn down mid-await (pytest-timeout)
         assert self.proc.stdout is not None
         async with asyncio.timeout(READY_TIMEOUT_S):
             while True:
@@ -101,7 +103,11 @@ class SimProcess:
             return ""
 
     async def __aenter__(self) -> SimProcess:
-        await self.start()
+        try:
+            await self.start()
+        except BaseException:
+            await self.__aexit__()  # __aexit__ is not called when __aenter__ fails: no orphan child
+            raise
         return self
 
     async def __aexit__(self, *exc: object) -> None:

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from scipy.signal import lfilter
 
 from companion.core.estimation.discrete import linear_recurrence, lowpass_batch
 from companion.core.estimation.enums import EstimatorKind, RejectReason
@@ -198,6 +199,9 @@ def _lag_speeds(oc: FloatArray, h: FloatArray, om0: FloatArray, tu: float, td: f
     a_u = np.exp(-dec_u)
     a_d = np.exp(-dec_d)
     span = np.maximum(dec_u, dec_d)[:, 0]
+    # initial guess of the directions: a symmetric lag (one constant-coefficient C filter pass)
+    tm = 0.5 * (tu + td)
+    a_m = math.exp(-float(h.mean()) / tm) if tm > 0.0 else 0.0
     om = np.empty((L + 1, n))
     om[0] = om0
     up_all = np.empty(oc.shape, dtype=bool)
@@ -207,11 +211,12 @@ def _lag_speeds(oc: FloatArray, h: FloatArray, om0: FloatArray, tu: float, td: f
         au, ad = a_u[s0:s1], a_d[s0:s1]
         bu, bd = (1.0 - au) * ocs, (1.0 - ad) * ocs
         x0 = om[s0]
-        up = up_all[s0:s1]  # first guess: up where the command rose
-        up[0] = x0 < ocs[0]
-        np.greater(ocs[1:], ocs[:-1], out=up[1:])
-        new_up = np.empty_like(up)
         seg = om[s0 + 1 : s1 + 1]
+        guess, _ = lfilter([1.0 - a_m], [1.0, -a_m], ocs, axis=0, zi=(a_m * x0)[None, :])
+        up = up_all[s0:s1]
+        up[0] = x0 < ocs[0]
+        np.less(guess[:-1], ocs[1:], out=up[1:])
+        new_up = np.empty_like(up)
         sp = span[s0:s1]
         for _ in range(60):
             linear_recurrence(sp, np.where(up, bu, bd), x0, np.where(up, au, ad), sp, out=seg)

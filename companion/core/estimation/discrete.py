@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.signal import lfilter
 
 from companion.core.frames import FloatArray
 
@@ -99,8 +100,19 @@ def linear_recurrence(
     return res
 
 
+def _uniform(dt_s: FloatArray) -> bool:
+    """All periods equal to within rounding (timestamps k*dt differ in their last bits)."""
+    return bool(dt_s.size and float(dt_s.max() - dt_s.min()) <= 1e-12 * float(dt_s.max()))
+
+
 def lowpass_batch(k_rad_s: float, dt_s: FloatArray, u: FloatArray, x0: FloatArray) -> FloatArray:
     """Exact first-order low-pass of ``u`` (N, d) held over each ``dt_s`` (N,); state before: ``x0``."""
+    if _uniform(dt_s):  # one coefficient: scipy's C filter (the last-bit spread of dt changes ~1e-16)
+        alpha = -math.expm1(-k_rad_s * float(dt_s.mean()))
+        y, _ = lfilter(
+            [alpha], [1.0, alpha - 1.0], u, axis=0, zi=((1.0 - alpha) * np.asarray(x0, dtype=float))[None, :]
+        )
+        return np.asarray(y)
     decay = k_rad_s * dt_s
-    alpha = -np.expm1(-decay)
-    return linear_recurrence(decay, alpha[:, None] * u, x0, 1.0 - alpha)
+    alpha_v = -np.expm1(-decay)
+    return linear_recurrence(decay, alpha_v[:, None] * u, x0, 1.0 - alpha_v)

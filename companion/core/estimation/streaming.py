@@ -406,7 +406,8 @@ class StreamingEstimator:
         self._R_prev = R
         calib = self._calib
         if calib is not None:
-            # The phase detector needs ~100 Hz, not the IMU rate: decimate (dt-weighted, so exact sums).
+            # The phase detector needs ~100 Hz, not the IMU rate: sub-sample it, each update
+            # weighted by the time since the previous one.
             self._calib_dt += dt
             if self._calib_dt >= _CALIB_PERIOD_S:
                 speed2 = None if vel is None else vel[0] * vel[0] + vel[1] * vel[1] + vel[2] * vel[2]

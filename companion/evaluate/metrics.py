@@ -76,7 +76,9 @@ def estimation_metrics(sim: Simulator, est: np.ndarray, k_f: float, k_m: float) 
     if np.any(sel):
         out["hover_force_rms_n"] = float(np.sqrt(np.mean(np.sum(fe[sel] ** 2, axis=1))))
         out["hover_force_rms_per_axis_n"] = [float(x) for x in np.sqrt(np.mean(fe[sel] ** 2, axis=0))]
-        out["hover_torque_rms_nm"] = float(np.sqrt(np.mean(np.sum(me[sel] ** 2, axis=1))))
+        tq = sel & (np.linalg.norm(m_tr[idx], axis=1) < 1e-9) & (np.linalg.norm(m_ideal[idx], axis=1) < 1e-5)
+        if np.any(tq):
+            out["hover_torque_rms_nm"] = float(np.sqrt(np.mean(np.sum(me[tq] ** 2, axis=1))))
     return out
 
 

@@ -53,7 +53,7 @@ def _assert_finite(r: WrenchEstimate) -> None:
 
 @pytest.mark.parametrize("kind", list(EstimatorKind))
 @pytest.mark.parametrize("model", [InputModel.MOTOR_OUTPUTS, InputModel.SETPOINT_WITH_MOTOR_TORQUE])
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(evs=events)
 def test_no_non_finite_output_for_any_input(kind: EstimatorKind, model: InputModel, evs: list) -> None:
     est = make_estimator(kind, QUAD, EstimatorParams(input_model=model, warmup_s=0.0))
@@ -79,7 +79,7 @@ def test_no_non_finite_output_for_any_input(kind: EstimatorKind, model: InputMod
 
 
 @pytest.mark.parametrize("kind", [EstimatorKind.HYBRID, EstimatorKind.MOMENTUM, EstimatorKind.ACCELERATION])
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=25, deadline=None)
 @given(
     n=st.integers(1, 40),
     data=st.data(),

@@ -110,7 +110,7 @@ def test_applying_the_reported_scale() -> None:
 
 
 def test_no_window_while_accelerating_or_disabled() -> None:
-    d = simulate(Scenario(QUAD, dt_s=4e-3, t_end_s=2.5, f_ext_ned=step_fn(0.05, (1.0, 0.0, 0.0))))
+    d = simulate(Scenario(QUAD, dt_s=4e-3, t_end_s=2.2, f_ext_ned=step_fn(0.05, (1.0, 0.0, 0.0)), max_substep_s=2e-3))
     est = make_estimator("hybrid", QUAD)
     run(est, d)
     assert est.drain_events() == []  # pushed sideways at 1.8 m/s^2 the whole time: never "hover"

@@ -108,7 +108,7 @@ def test_torque_ned_is_rotated_body_torque() -> None:
 def test_landed_force_is_minus_weight(roll_deg: float, how: str) -> None:
     # GIVEN the vehicle resting on (possibly sloped) ground
     q = tuple(euler_to_quat(math.radians(roll_deg), 0.0, 0.3))
-    outputs = 0.0 if how == "motors_idle" else -1.0
+    outputs = 1e-6 if how == "motors_idle" else 0.0  # a positive output spins at least at idle; 0 is stopped
     d = at_rest(QUAD, t_end_s=1.5, q=q, outputs=outputs)  # type: ignore[arg-type]
     model = InputModel.SETPOINT if how == "setpoint_zero" else InputModel.MOTOR_OUTPUTS
     est = HybridEstimator(QUAD, EstimatorParams(k_i_force_rad_s=30.0, input_model=model, calibration=NO_CAL))

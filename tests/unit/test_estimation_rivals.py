@@ -34,7 +34,7 @@ NO_CAL = CalibrationParams(enabled=False)
 
 
 @functools.cache
-def _data(t_end: float = 1.5) -> SynthData:
+def _data(t_end: float = 1.2) -> SynthData:
     return simulate(
         Scenario(
             QUAD, dt_s=1e-3, t_end_s=t_end, f_ext_ned=step_fn(T0, F_STEP), m_ext_b=step_fn(T0, M_STEP), motor_lag=True
@@ -84,14 +84,14 @@ def test_acceleration_estimator_steady_state() -> None:
         Scenario(
             dataclasses.replace(QUAD, drag_lin_b=np.zeros(3)),
             dt_s=1e-3,
-            t_end_s=1.5,
+            t_end_s=1.0,
             f_ext_ned=step_fn(T0, (0.0, 0.0, 0.4)),  # vertical: the vehicle accelerates without turning
             m_ext_b=step_fn(T0, M_STEP),
             motor_lag=True,
         )
     )
-    est = AccelerationEstimator(d.vehicle, EstimatorParams(calibration=NO_CAL))
-    r = _est(run(est, d))[-1]
+    est = AccelerationEstimator(d.vehicle, EstimatorParams(k_i_force_rad_s=25, k_i_torque_rad_s=25, calibration=NO_CAL))
+    r = _est(run(est, d))[-1]  # 22 time constants after the step
     np.testing.assert_allclose(r.force_ned, (0.0, 0.0, 0.4), atol=1e-6)
     np.testing.assert_allclose(r.torque_b, M_STEP, atol=1e-7)
 

@@ -5,8 +5,8 @@ Control wrench in body axes ``w = [f_b; m_b] = B u``, ``u_i = Omega_i^2``
 
 (b) motor outputs: normalised 0..1 in autopilot output order (the rotor order
     of :class:`VehicleParams`, or ``vehicle.motor_order`` when given) ->
-    ``Omega_cmd = vehicle.omega_from_output(s)`` (idle speed is the floor; an
-    output below 0, e.g. a disarmed channel, means the rotor is stopped).
+    ``Omega_cmd = vehicle.omega_from_output(s)`` (idle speed is the floor for any
+    positive output; 0 or below, as a disarmed autopilot reports, is a stopped rotor).
 (a) thrust setpoint: collective thrust ``T`` -> one virtual rotor with
     ``Omega_cmd = sqrt(T / (N k_f))`` and ``B = [0, 0, -N k_f, 0, 0, 0]^T``, so
     the same motor-lag model applies. The torque of the autopilot's attitude
@@ -67,7 +67,7 @@ def allocations(
 def motor_commands(vehicle: VehicleParams, outputs: tuple[float, ...]) -> tuple[float, ...] | None:
     """Commanded rotor speeds (rad/s) of normalised outputs; None if too few outputs.
 
-    Callers check finiteness first. Outputs above 1 saturate; below 0 mean stopped.
+    Callers check finiteness first. Outputs above 1 saturate; 0 or below mean stopped (disarmed).
     """
     order = vehicle.motor_order
     n = vehicle.n_rotors
@@ -79,7 +79,7 @@ def motor_commands(vehicle: VehicleParams, outputs: tuple[float, ...]) -> tuple[
         if len(outputs) < n:
             return None
         vals = list(outputs[:n])
-    return tuple(0.0 if s < 0.0 else vehicle.omega_from_output(s) for s in vals)
+    return tuple(vehicle.omega_from_output(s) for s in vals)
 
 
 class MotorMap:
@@ -109,8 +109,8 @@ class MotorMap:
         sqrt = math.sqrt
         out = []
         for s in vals:
-            if s < 0.0:
-                out.append(0.0)  # stopped (e.g. a disarmed channel)
+            if not s > 0.0:
+                out.append(0.0)  # stopped (a disarmed autopilot reports 0)
                 continue
             s = min(1.0, max(0.0, s))
             om = om_max * sqrt(f * s * s + g * s)
@@ -131,7 +131,7 @@ def motor_commands_batch(vehicle: VehicleParams, outputs: FloatArray) -> FloatAr
     f = vehicle.thrust_model_factor
     rel = f * sc * sc + (1.0 - f) * sc
     omega = np.maximum(vehicle.omega_min_rad_s, vehicle.omega_max_rad_s * np.sqrt(rel))
-    return np.where(s < 0.0, 0.0, omega)
+    return np.where(s <= 0.0, 0.0, omega)
 
 
 def setpoint_command_batch(vehicle: VehicleParams, thrust_n: FloatArray) -> FloatArray:

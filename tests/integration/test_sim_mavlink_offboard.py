@@ -61,16 +61,26 @@ async def with_px4_in_air(tmp_path: Path, body: Callable[[MavClient, SimProcess,
     return tlog
 
 
+async def sim_time_ms(client: MavClient, at_least_ms: float = 0.0) -> int:
+    """Wait until the simulator's clock (ATTITUDE time_boot_ms) reaches ``at_least_ms``."""
+    return (await client.wait_type("ATTITUDE", 10.0, lambda m: m.time_boot_ms >= at_least_ms)).time_boot_ms
+
+
 async def enter_offboard(client: MavClient, hover: float) -> asyncio.Task[None]:
-    """OFFBOARD refused without a stream and 0.5 s into one; accepted once it has run >= 1 s (sim clock)."""
+    """OFFBOARD refused without a stream and early in one; accepted once it has run >= 1 s (sim clock)."""
     set_offboard = (mav.MAV_CMD_DO_SET_MODE, 129, 6, 0)
     assert await client.command(*set_offboard) == mav.MAV_RESULT_TEMPORARILY_REJECTED
-    t0_ms = (await client.wait_type("ATTITUDE", 2.0)).time_boot_ms  # the simulator's time, just before
+    t0_ms = await sim_time_ms(client)  # the simulator's time, just before the stream starts
     task = asyncio.create_task(stream_setpoints(client, hover, lambda: 0.0), name="setpoint-stream")
-    await client.wait_type("ATTITUDE", 5.0, lambda m: m.time_boot_ms >= t0_ms + 500)
+    await sim_time_ms(client, t0_ms + 300)
     assert await client.command(*set_offboard) == mav.MAV_RESULT_TEMPORARILY_REJECTED
-    await client.wait_type("ATTITUDE", 5.0, lambda m: m.time_boot_ms >= t0_ms + 1100)
-    assert await client.command(*set_offboard) == mav.MAV_RESULT_ACCEPTED
+    t_ms = await sim_time_ms(client, t0_ms + 1050)
+    for _ in range(20):  # accepted within a few simulated tenths of a second (the tlog checks the 1 s rule)
+        if await client.command(*set_offboard) == mav.MAV_RESULT_ACCEPTED:
+            break
+        t_ms = await sim_time_ms(client, t_ms + 50)
+    else:
+        raise AssertionError("OFFBOARD never accepted")
     await client.wait_type("HEARTBEAT", 3.0, lambda m: px4_mode(m.custom_mode) == OFFBOARD)
     return task
 

@@ -95,8 +95,13 @@ def test_commands_intervals_params_and_position_offboard(tmp_path: Path) -> None
                 task = asyncio.create_task(stream(), name="position-stream")
                 try:
                     t0 = (await c.wait_type("ATTITUDE", 2.0)).time_boot_ms
-                    await c.wait_type("ATTITUDE", 5.0, lambda m: m.time_boot_ms > t0 + 1100)
-                    assert await c.command(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == 0
+                    t = (await c.wait_type("ATTITUDE", 5.0, lambda m: m.time_boot_ms > t0 + 1050)).time_boot_ms
+                    for _ in range(20):  # the stream has run ~1 s on the simulator's clock
+                        if await c.command(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == 0:
+                            break
+                        t = (await c.wait_type("ATTITUDE", 5.0, lambda m, t=t: m.time_boot_ms > t + 50)).time_boot_ms
+                    else:
+                        raise AssertionError("OFFBOARD never accepted")
                     await c.wait_type("LOCAL_POSITION_NED", 10.0, lambda m: abs(m.x - 1.0) < 0.1 and abs(m.z + 1) < 0.1)
                     # back to HOLD with COMMAND_INT, then land
                     assert await command_int(c, mav.MAV_CMD_DO_SET_MODE, (1, 4, 3)) == 0

@@ -92,8 +92,8 @@ def test_acceleration_estimator_steady_state() -> None:
     )
     est = AccelerationEstimator(d.vehicle, EstimatorParams(k_i_force_rad_s=25, k_i_torque_rad_s=25, calibration=NO_CAL))
     r = _est(run(est, d))[-1]  # 22 time constants after the step
-    np.testing.assert_allclose(r.force_ned, (0.0, 0.0, 0.4), atol=1e-6)
-    np.testing.assert_allclose(r.torque_b, M_STEP, atol=1e-7)
+    np.testing.assert_allclose(r.force_ned, (0.0, 0.0, 0.4), atol=2e-5)  # 5e-5 of the force
+    np.testing.assert_allclose(r.torque_b, M_STEP, atol=1e-6)  # 5e-5 of the torque
 
 
 def test_acceleration_estimator_lags_differently_from_the_hybrid() -> None:

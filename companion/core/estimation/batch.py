@@ -208,8 +208,10 @@ def _lag_speeds(oc: FloatArray, h: FloatArray, om0: FloatArray, tu: float, td: f
     for s0 in range(0, L, _LAG_SUB):
         s1 = min(s0 + _LAG_SUB, L)
         ocs = oc[s0:s1]
-        au, ad = a_u[s0:s1], a_d[s0:s1]
-        bu, bd = (1.0 - au) * ocs, (1.0 - ad) * ocs
+        ad = a_d[s0:s1]
+        da = a_u[s0:s1] - ad  # selecting by arithmetic (x_d + up (x_u - x_d)) beats np.where here
+        bd = (1.0 - ad) * ocs
+        db = -da * ocs  # (1 - a_u) oc - (1 - a_d) oc
         x0 = om[s0]
         seg = om[s0 + 1 : s1 + 1]
         guess, _ = lfilter([1.0 - a_m], [1.0, -a_m], ocs, axis=0, zi=(a_m * x0)[None, :])
@@ -217,9 +219,15 @@ def _lag_speeds(oc: FloatArray, h: FloatArray, om0: FloatArray, tu: float, td: f
         up[0] = x0 < ocs[0]
         np.less(guess[:-1], ocs[1:], out=up[1:])
         new_up = np.empty_like(up)
+        a_sel = np.empty(ocs.shape)
+        b_sel = np.empty(ocs.shape)
         sp = span[s0:s1]
         for _ in range(60):
-            linear_recurrence(sp, np.where(up, bu, bd), x0, np.where(up, au, ad), sp, out=seg)
+            np.multiply(up, da, out=a_sel)
+            a_sel += ad
+            np.multiply(up, db, out=b_sel)
+            b_sel += bd
+            linear_recurrence(sp, b_sel, x0, a_sel, sp, out=seg)
             np.less(om[s0:s1], ocs, out=new_up)  # below the command: spinning up
             if np.array_equal(new_up, up):
                 break
@@ -275,8 +283,10 @@ def _channel_mean(
         # tau = 0 or d = 0 leave h oc^2, as the streaming form does
         q_u = -np.expm1(-hh / tu) if tu > 0.0 else np.ones_like(hh)
         q_d = -np.expm1(-hh / td) if td > 0.0 else np.ones_like(hh)
-        C = np.where(up, tu * q_u, td * q_d)
-        K = np.where(up, 1.0 - 0.5 * q_u, 1.0 - 0.5 * q_d)
+        C = up * (tu * q_u - td * q_d)
+        C += td * q_d
+        K = up * (0.5 * (q_d - q_u))
+        K += 1.0 - 0.5 * q_d
         U = oc * oc
         U *= hh
         inner_term = K * d

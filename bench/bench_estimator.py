@@ -2,8 +2,9 @@
 compare with pymavlink decoding one HIGHRES_IMU frame, all in the same run.
 
 Streaming: every IMU sample comes with an attitude and a motor-output sample (the worst
-case: all streams at the IMU rate); the IMU ``step()`` and the two ``push()`` calls are
-timed one by one (median and p99 over all samples). Batch: ``estimate_batch`` over
+case: all streams at the IMU rate), a LocalPosition every 20th; the IMU ``step()`` and the
+``push()`` calls are timed one by one (median and p99 over all samples; of ``--rounds``
+interleaved rounds the one with the lowest median is kept). Batch: ``estimate_batch`` over
 ``--batch-samples`` samples at 1 kHz (floor for the hybrid: 1 M samples/s).
 The data are synthetic hover-like samples with noise (seeded); the cost does not depend
 on the values. CPU time (process_time) is reported beside wall time for the batch: the
@@ -194,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kalman-samples", type=int, default=3000, help="samples for the (slow) Kalman run")
     ap.add_argument("--batch-samples", type=int, default=1_000_000, help="samples per batch run")
     ap.add_argument("--repeats", type=int, default=3, help="batch repetitions (best is reported)")
+    ap.add_argument("--rounds", type=int, default=3, help="streaming rounds (the quietest is reported)")
     ap.add_argument("--mavlink-frames", type=int, default=20000)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", type=Path, help="also write the results here")
@@ -224,9 +226,12 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     stream: dict[str, dict[str, float]] = {}
-    for name, kind, p in configs:
-        n = args.kalman_samples if kind is EstimatorKind.KALMAN else args.stream_samples
-        stream[name] = bench_streaming(vehicle, kind, p, s_stream, n)
+    for _ in range(args.rounds):  # interleaved rounds; keep each config's quietest (lowest median)
+        for name, kind, p in configs:
+            n = args.kalman_samples if kind is EstimatorKind.KALMAN else args.stream_samples
+            r = bench_streaming(vehicle, kind, p, s_stream, n)
+            if name not in stream or r["step_median_us"] < stream[name]["step_median_us"]:
+                stream[name] = r
     results["streaming"] = stream
 
     s_batch = synthetic(vehicle, args.batch_samples, args.seed + 1)

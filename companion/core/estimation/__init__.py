@@ -21,7 +21,6 @@ from companion.core.estimation.enums import (
     EstimatorKind,
     InputModel,
     RejectReason,
-    StreamKind,
 )
 from companion.core.estimation.factory import WrenchEstimator, make_estimator, parse_kind
 from companion.core.estimation.hybrid import HybridEstimator
@@ -47,7 +46,6 @@ __all__ = [
     "KalmanParams",
     "MomentumEstimator",
     "RejectReason",
-    "StreamKind",
     "StreamingEstimator",
     "ThrustScaleCalibrator",
     "WrenchEstimate",

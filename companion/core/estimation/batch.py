@@ -52,7 +52,7 @@ def _f(a: npt.ArrayLike | None, shape: tuple[int, ...], name: str) -> FloatArray
     return arr
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class BatchInputs:
     """Every stream as arrays, each with its own timestamps (vehicle clock, s)."""
 
@@ -118,7 +118,7 @@ class BatchInputs:
         )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class BatchResult:
     """Per IMU sample. Rows that produced no estimate (``accepted`` False) hold zeros."""
 
@@ -170,6 +170,8 @@ def _check_sorted(t: FloatArray, name: str) -> None:
 
 def _held(stream_t: FloatArray, t: FloatArray, max_age: float) -> tuple[IntArray, BoolArray]:
     """Index of the sample in effect at each ``t`` (ZOH, latest with ts <= t) and its freshness."""
+    if stream_t.shape == t.shape and np.array_equal(stream_t, t):  # stamped with the IMU (common)
+        return np.arange(t.shape[0]), np.ones(t.shape[0], dtype=bool)
     j = np.searchsorted(stream_t, t, side="right") - 1
     ok = j >= 0
     jj = np.where(ok, j, 0)
@@ -222,7 +224,7 @@ def _lag_speeds(oc: FloatArray, h: FloatArray, om0: FloatArray, tu: float, td: f
         a_sel = np.empty(ocs.shape)
         b_sel = np.empty(ocs.shape)
         sp = span[s0:s1]
-        for _ in range(60):
+        for it in range(60):
             np.multiply(up, da, out=a_sel)
             a_sel += ad
             np.multiply(up, db, out=b_sel)
@@ -231,10 +233,11 @@ def _lag_speeds(oc: FloatArray, h: FloatArray, om0: FloatArray, tu: float, td: f
             np.less(om[s0:s1], ocs, out=new_up)  # below the command: spinning up
             if np.array_equal(new_up, up):
                 break
-            # rounding can flip pieces where the rotor sits on its command; those do not matter
-            flip = (new_up != up) & (np.abs(om[s0:s1] - ocs) > 1e-9 * (1.0 + np.abs(ocs)))
+            # after a few passes only rounding can still flip pieces where the rotor sits on its
+            # command; those do not matter (usually converged by then: not even checked)
+            done = it >= 3 and not ((new_up != up) & (np.abs(om[s0:s1] - ocs) > 1e-9 * (1.0 + np.abs(ocs)))).any()
             up[...] = new_up
-            if not flip.any():
+            if done:
                 break
     return om, up_all
 
@@ -270,7 +273,7 @@ def _channel_mean(
     h = np.diff(G)
     if not (lag and (tau_up > 0.0 or tau_down > 0.0)):
         if single:  # the held command's wrench, exactly as the streaming form returns it
-            return (oc * oc) @ B.T, oc[-1]
+            return _mat_t(oc * oc, B), oc[-1]
         U = oc * oc * h[:, None]
         om_end = oc[-1]
     else:
@@ -298,10 +301,37 @@ def _channel_mean(
     if not single:
         pos = np.searchsorted(G, T)
         U = np.add.reduceat(U, pos[:-1], axis=0)
-    return (U @ B.T) / np.diff(T)[:, None], om_end
+    W = _mat_t(U, B)
+    W /= np.diff(T)[:, None]
+    return W, om_end
 
 
 # ---------------------------------------------------------------- estimate
+
+
+def _take(a: FloatArray, idx: IntArray) -> FloatArray:
+    """``a[idx]``, as a view when ``idx`` is a run of consecutive indices (the usual case)."""
+    if idx.size and int(idx[-1]) - int(idx[0]) == idx.size - 1 and (idx.size < 3 or bool(np.all(np.diff(idx) == 1))):
+        return a[int(idx[0]) : int(idx[-1]) + 1]
+    return a[idx]
+
+
+def _mat_t(x: FloatArray, M: FloatArray) -> FloatArray:
+    """``x @ M.T`` for a small ``M`` without BLAS (its threads stall on a loaded 2-core machine).
+
+    Rows of ``M`` that are all zero (f_x, f_y of a multirotor's allocation) are skipped.
+    """
+    out = np.zeros((x.shape[0], M.shape[0]))
+    for r in range(M.shape[0]):
+        row = M[r]
+        nz = np.flatnonzero(row)
+        if nz.size == 0:
+            continue
+        col = out[:, r]
+        np.multiply(x[:, nz[0]], row[nz[0]], out=col)
+        for j in nz[1:]:
+            col += x[:, j] * row[j]
+    return out
 
 
 def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -323,7 +353,7 @@ def _rot_t(R: FloatArray, v: FloatArray) -> FloatArray:
     return np.einsum("nji,nj->ni", R, v)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class _Channel:
     """An input-wrench stream: timestamps, raw values, allocation, raw -> commanded speeds."""
 
@@ -566,6 +596,8 @@ class _Ctx:
         self.gyr = gyr
         self.m = vehicle.mass_kg
         self.I = np.asarray(vehicle.inertia_kg_m2, dtype=float)
+        diag = np.diag(self.I)
+        self.I_diag: FloatArray | None = diag.copy() if np.array_equal(self.I, np.diag(diag)) else None
         self.tau_up = vehicle.tau_up_s
         self.tau_down = vehicle.tau_down_s
         self.d_drag = np.asarray(vehicle.drag_lin_b, dtype=float)
@@ -608,13 +640,13 @@ class _Run:
         kind = c.kind
         m = c.m
         T = self.T[lo:b1]
-        R = quat_to_rot_batch(st.q[self.ja[lo:b1]])
-        a = c.acc[rows]
-        w = c.gyr[rows]
+        R = quat_to_rot_batch(_take(st.q, self.ja[lo:b1]))
+        a = _take(c.acc, rows)
+        w = _take(c.gyr, rows)
         dt = np.diff(T)
         nb = b1 - lo
         drag_b = np.zeros((nb, 3))
-        vel = st.vel[self.jp[lo:b1]] if st.vel.shape[0] else np.zeros((nb, 3))
+        vel = _take(st.vel, self.jp[lo:b1]) if st.vel.shape[0] else np.zeros((nb, 3))
         if c.use_drag:
             drag_b = np.where(self.vfresh[lo:b1, None], -c.d_drag * _rot_t(R, vel), 0.0)
         if c.lever:  # a_cm = a - w' x r - w x (w x r), w' from the gyro's backward difference
@@ -638,7 +670,7 @@ class _Run:
         first = lo == b0  # the block starts the run: row 0 is the start (zero estimate)
         if nb > 1:
             kf, km = c.p.k_i_force_rad_s, c.p.k_i_torque_rad_s
-            mom = w @ c.I.T  # p = I w
+            mom = w * c.I_diag if c.I_diag is not None else _mat_t(w, c.I)  # p = I w
             cor = _cross(w, mom)  # w x (I w)
             if kind in (EstimatorKind.HYBRID, EstimatorKind.MOMENTUM):
                 # (12) exact: mean external torque over each interval, then the exact low-pass
@@ -660,7 +692,8 @@ class _Run:
                 force[1:] = m * acc_f - m * G_M_S2 * _E3 - _rot(R[1:], avg[:, :3] + drag_b[1:])
                 wd_f = lowpass_batch(km, dt, np.diff(w, axis=0) / dt[:, None], self.tq)
                 self.tq = wd_f[-1].copy()
-                torque[1:] = wd_f @ c.I.T + 0.5 * (cor[1:] + cor[:-1]) - avg[:, 3:]
+                Iwd = wd_f * c.I_diag if c.I_diag is not None else _mat_t(wd_f, c.I)
+                torque[1:] = Iwd + 0.5 * (cor[1:] + cor[:-1]) - avg[:, 3:]
         if not first:
             return force[1:], torque[1:], R[1:]
         force[0] = 0.0

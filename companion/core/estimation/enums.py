@@ -22,14 +22,6 @@ class InputModel(Enum):
     SETPOINT_WITH_MOTOR_TORQUE = "setpoint_with_motor_torque"  # force from setpoint, torque from motors
 
 
-class StreamKind(Enum):
-    IMU = "imu"
-    ATTITUDE = "attitude"
-    MOTORS = "motors"
-    SETPOINT = "setpoint"
-    POSITION = "position"
-
-
 class RejectReason(Enum):
     """Why a sample was rejected (an input at push time, or an IMU step)."""
 

@@ -34,7 +34,6 @@ T = TypeVar("T")
 Wrench6 = tuple[float, float, float, float, float, float]  # (f_b x,y,z N; m_b x,y,z N m)
 ZERO6: Wrench6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
-FORCE_ROWS = np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
 TORQUE_ROWS = np.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
 
 
@@ -233,7 +232,7 @@ class InputChannel:
         if not pend or pend[0][0] > t_s:  # the common case: one piece, the held command
             if not self.lag:
                 return self.held_w
-            pieces: list[tuple[tuple[float, ...], Wrench6, float]] = [(self.held_cmd, self.held_w, t_s - t_prev)]
+            return self._lag_single(t_s - t_prev)
         else:
             pieces = []
             tt = t_prev
@@ -293,6 +292,32 @@ class InputChannel:
             my += c[4] * u_int
             mz += c[5] * u_int
         return (fx * inv, fy * inv, fz * inv, mx * inv, my * inv, mz * inv)
+
+    def _lag_single(self, h: float) -> Wrench6:
+        """:meth:`advance` for one piece of length ``h`` (the held command): the hot path."""
+        tau_up = self._tau_up
+        tau_down = self._tau_down
+        q_up = -math.expm1(-h / tau_up) if tau_up > 0.0 else 1.0  # 1 - e^{-h/tau}, per direction
+        q_down = -math.expm1(-h / tau_down) if tau_down > 0.0 else 1.0
+        omega = self.omega
+        fx = fy = fz = mx = my = mz = 0.0
+        for i, (oc, c) in enumerate(zip(self.held_cmd, self._cols)):
+            om = omega[i]
+            d = om - oc
+            if d < 0.0:
+                q, tau = q_up, tau_up
+            else:
+                q, tau = q_down, tau_down
+            # int Omega^2 / h (discrete.lag_piece); tau = 0 or d = 0 leave oc^2
+            u = oc * oc + (tau * q * d * (2.0 * oc + d * (1.0 - 0.5 * q))) / h if tau > 0.0 else oc * oc
+            omega[i] = oc + d * (1.0 - q) if tau > 0.0 else oc
+            fx += c[0] * u
+            fy += c[1] * u
+            fz += c[2] * u
+            mx += c[3] * u
+            my += c[4] * u
+            mz += c[5] * u
+        return (fx, fy, fz, mx, my, mz)
 
 
 class HeldStream(Generic[T]):

@@ -164,13 +164,15 @@ def _markdown(table: dict, landed: dict, costs: dict) -> list[str]:
         for k in KINDS:
             for s in table[(scen, k)]["steps"]:
                 L.append(f"| {scen} | {k} | {names.get((s['channel'], s['axis']), s['channel'])} | "
-                         f"{_f(s['tau_fit_s'])} ({_f(s['tau_expected_s'])}) | {100 * (s['tau_error_frac'] or 0):.2f} % | "
+                         f"{_f(s['tau_fit_s'])} ({_f(s['tau_expected_s'])}) | "
+                         f"{100 * (s['tau_error_frac'] or 0):.2f} % | "
                          f"{100 * (s['steady_state_error_frac'] or 0):.2f} % |")
     hy = table[("force-step", "hybrid")]["steps"]
     hn = table[("force-step-noisy", "hybrid")]
     L += ["", "Against the acceptance bars (hybrid estimator):", "",
           f"- `force-step` (ideal IMU): time constants within {100 * max(s['tau_error_frac'] for s in hy):.2f} % of "
-          f"1/K (bar 5 %); steady-state errors ≤ {100 * max(s['steady_state_error_frac'] for s in hy):.3f} % (bar 0.5 %).",
+          f"1/K (bar 5 %); steady-state errors ≤ {100 * max(s['steady_state_error_frac'] for s in hy):.3f} % "
+          "(bar 0.5 %).",
           f"- `force-step-noisy` (ICM-42688 at 250 Hz, motor lag): hover |f̂| RMS "
           f"{hn['estimation'].get('hover_force_rms_n', math.nan):.4f} N (bar 0.05 N); steady-state errors ≤ "
           f"{100 * max(s['steady_state_error_frac'] for s in hn['steps']):.2f} % (bar 3 %).",
@@ -182,7 +184,8 @@ def _markdown(table: dict, landed: dict, costs: dict) -> list[str]:
           "designed lag) and against the raw truth; hover RMS where the truth has no external force; cost per "
           f"sample from replaying {costs['hybrid']['samples']} samples of `force-step-noisy` (median / p99, "
           "inputs included).", "",
-          "| scenario | estimator | force RMSE vs ideal N | vs truth N | torque RMSE vs ideal N m | hover \\|f̂\\| RMS N |",
+          "| scenario | estimator | force RMSE vs ideal N | vs truth N | torque RMSE vs ideal N m | "
+          "hover \\|f̂\\| RMS N |",
           "|---|---|---|---|---|---|"]
     for scen in SCENARIOS:
         for k in KINDS:

@@ -180,11 +180,25 @@ def bench_mavlink(n: int) -> dict[str, float]:
         buf_t.append((b - a) / 1e3)
         char_t.append((c - b) / 1e3)
         pack_t.append((d - c) / 1e3)
+    # the estimator's whole input for one sample: the IMU, the attitude it is rotated with, and the
+    # motor outputs that give the control wrench (one of each at the IMU rate)
+    att = mavlink2.MAVLink_attitude_quaternion_message(123456, 1.0, 0.0, 0.0, 0.0, 0.01, 0.02, 0.03, [0.0] * 4)
+    act = mavlink2.MAVLink_actuator_output_status_message(123456789, 4, [0.22, 0.23, 0.22, 0.23] + [0.0] * 28)
+    bundle = frame + bytes(att.pack(tx)) + bytes(act.pack(tx))
+    got = rx.parse_buffer(bundle)
+    assert got is not None and [m.get_type() for m in got] == ["HIGHRES_IMU", "ATTITUDE_QUATERNION",
+                                                              "ACTUATOR_OUTPUT_STATUS"], "bundle decode check"
+    bun_t = []
+    for _ in range(n):
+        a = clock()
+        rx.parse_buffer(bundle)
+        bun_t.append((clock() - a) / 1e3)
     return {
         "frame_bytes": len(frame),
         "parse_buffer_median_us": statistics.median(buf_t),
         "parse_char_median_us": statistics.median(char_t),
         "pack_median_us": statistics.median(pack_t),
+        "input_bundle_decode_median_us": statistics.median(bun_t),
     }
 
 
@@ -252,12 +266,16 @@ def main(argv: list[str] | None = None) -> int:
         f"\npymavlink HIGHRES_IMU ({mav['frame_bytes']:.0f} B frame): parse_buffer {dec:.1f} us, "
         f"parse_char {mav['parse_char_median_us']:.1f} us, pack {mav['pack_median_us']:.1f} us (median)"
     )
-    print("\nstreaming, per sample (us)    step med   step p99   +att push  +mot push  all med  all p99  step/decode")
+    bun = mav["input_bundle_decode_median_us"]
+    print(f"pymavlink decoding the estimator's input for one sample (HIGHRES_IMU + ATTITUDE_QUATERNION + "
+          f"ACTUATOR_OUTPUT_STATUS): {bun:.1f} us (median)")
+    print("\nstreaming, per sample (us)    step med   step p99   +att push  +mot push  all med  all p99  step/decode"
+          "  all/input-decode")
     for name, r in stream.items():
         print(
             f"  {name:27s} {r['step_median_us']:9.2f} {r['step_p99_us']:10.2f} {r['push_attitude_median_us']:10.2f}"
             f" {r['push_motors_median_us']:10.2f} {r['per_sample_median_us']:8.2f} {r['per_sample_p99_us']:8.2f}"
-            f" {r['step_median_us'] / dec:12.2f}"
+            f" {r['step_median_us'] / dec:12.2f} {r['per_sample_median_us'] / bun:17.2f}"
         )
     print(f"\nbatch ({args.batch_samples} samples)          M samples/s (CPU)   (wall)   us/sample (CPU)")
     for name, r in batch.items():

@@ -205,58 +205,66 @@ def machine_reference_us(n: int = 300) -> float:
 
 # ------------------------------------------------------------------------------ part 3: cost per step
 def step_costs(scenario: Scenario) -> dict[str, Any]:
-    """Time every ``Simulator.step`` and the kernel call inside it; classify steps by sub-steps and contact."""
+    """Time every ``Simulator.advance`` block and the compiled kernel inside it; report per physics step,
+    classified by sub-steps and contact (a block is a run of steps between two IMU samples or ticks)."""
     sim = Simulator(scenario)
     sim.step()  # compile / load the kernel
-    n = round((scenario.duration_s - sim.dt_s) / sim.dt_s)
-    step_ns = np.empty(n)
-    kern_ns = np.empty(n)
-    nsub = np.empty(n, dtype=np.int64)
-    contact = np.empty(n, dtype=bool)
-    last_kernel_ns = [0]
-    real_step = K.step
+    n_total = round((scenario.duration_s - sim.dt_s) / sim.dt_s)
+    rec: list[tuple[int, float, float, int, bool]] = []  # steps, block ns, kernel ns, max sub-steps, contact
+    last = [0, 0]
+    real_block = K.run_block
 
-    def timed_kernel(*args: Any) -> None:
+    def timed_block(*args: Any) -> int:
         t0 = time.perf_counter_ns()
-        real_step(*args)
-        last_kernel_ns[0] = time.perf_counter_ns() - t0
+        r = real_block(*args)
+        last[0] = time.perf_counter_ns() - t0
+        last[1] = r
+        return r
 
-    # the Simulator looks K.step up on the module at every call; swap it for the timing wrapper, then restore
-    K.step = timed_kernel
+    # the Simulator looks K.run_block up on the module at every call; swap it for the timer, then restore
+    K.run_block = timed_block
     try:
-        Y = sim.Y
-        for i in range(n):
+        done = 0
+        truth = sim.truth
+        assert truth is not None
+        while done < n_total:
+            row0 = truth.n
             t0 = time.perf_counter_ns()
-            sim.step()
-            step_ns[i] = time.perf_counter_ns() - t0
-            kern_ns[i] = last_kernel_ns[0]
-            nsub[i] = int(Y[K.Y_NSUB])
-            contact[i] = bool(np.any(Y[K.Y_FCONTACT : K.Y_FCONTACT + 3] != 0.0))
+            k = sim.advance(n_total - done)
+            dt_ns = time.perf_counter_ns() - t0
+            f = truth.data[row0 : row0 + k, 14:17]
+            rec.append((k, dt_ns, last[0], int(last[1]), bool(np.any(f != 0.0))))
+            done += k
         sim.finish()
     finally:
-        K.step = real_step
+        K.run_block = real_block
 
-    step_us, kern_us = step_ns / 1e3, kern_ns / 1e3
+    steps = np.array([r[0] for r in rec], dtype=float)
+    step_us = np.array([r[1] for r in rec]) / 1e3 / steps
+    kern_us = np.array([r[2] for r in rec]) / 1e3 / steps
+    nsub = np.array([r[3] for r in rec])
+    contact = np.array([r[4] for r in rec])
     classes = {
         "free flight": (nsub == 1) & ~contact,
         "near a surface, no contact": (nsub > 1) & ~contact,
         "in contact": contact,
     }
-    out: dict[str, Any] = {"scenario": scenario.name, "steps": n, "classes": {}}
+    out: dict[str, Any] = {"scenario": scenario.name, "steps": int(steps.sum()), "blocks": len(rec),
+                           "steps_per_block_mean": float(steps.mean()), "classes": {}}
     for name, m in classes.items():
         if not m.any():
             out["classes"][name] = {"steps": 0}
             continue
         ns = nsub[m]
+        w = steps[m]
         out["classes"][name] = {
-            "steps": int(m.sum()),
+            "steps": int(w.sum()),
             "step_us_median": percentile(step_us[m], 50), "step_us_p90": percentile(step_us[m], 90),
             "kernel_us_median": percentile(kern_us[m], 50),
             "python_us_median": percentile(step_us[m] - kern_us[m], 50),
             "substeps_median": float(np.median(ns)), "substeps_max": int(ns.max()),
             "kernel_us_per_substep_median": percentile(kern_us[m] / ns, 50),
         }
-    # marginal cost of a sub-step: least squares kernel_us = a + b * nsub over all steps
     if np.ptp(nsub) > 0:
         b, a = np.polyfit(nsub.astype(float), kern_us, 1)
         out["kernel_fit_us"] = {"per_step": float(a), "per_substep": float(b)}

@@ -201,3 +201,16 @@ def test_no_false_collision_in_ten_minutes_of_flight() -> None:
     assert g["takeoff_max_error_s"] <= 0.15 and g["landing_max_error_s"] <= 0.15
     assert all(g["landings_consistent"])
     assert not any(isinstance(e, TakeoffEvent) and e.t_s < 0.5 for e in res.events)
+
+
+@pytest.mark.parametrize("name", ["wall", "wall-noisy", "wall-foam"])
+def test_wall_with_a_reflex_every_impact_is_one_event(name: str) -> None:
+    # GIVEN the whole wall scenario with the companion's stop reflex (it no longer tips over)
+    from companion.core.control.controller import ControllerParams, ReactionKind
+
+    _, m = evaluate(load_scenario(name), control=ControllerParams(reaction=ReactionKind.STOP))
+    c = m["collisions"]
+    # THEN one collision event per truth impact >= 0.3 m/s, none extra, the first within 3 IMU periods
+    assert c["truth_impacts"] >= 1
+    assert c["missed"] == 0 and c["extra"] == 0  # (a later gentle touch of the foam is a real contact)
+    assert c["matches"][0]["delay_imu_periods"] <= 3.0

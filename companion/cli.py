@@ -104,7 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--duration", type=float, default=None)
     e.add_argument("--reaction", choices=["none", "stop", "bounce", "admittance", "impedance"], default=None,
                    help="collision reflex: the companion takes over on a collision (monitor mode)")
-    e.add_argument("--mode", choices=["admittance", "impedance"], default=None, help="interaction mode from the start")
+    e.add_argument("--mode", choices=["admittance", "impedance", "impedance-full"], default=None,
+                   help="interaction mode from the start (impedance-full: (17) with a rotational impedance)")
     e.add_argument("--offboard", action="store_true", help="the companion flies the reference from the start")
     e.add_argument("--control-rate", type=float, default=100.0, help="companion control rate, Hz (60-250)")
     e.set_defaults(func=_cmd_evaluate)

@@ -55,7 +55,10 @@ class ClosedLoop:
         self._last_t: float | None = None
         self._f_hat = (0.0, 0.0, 0.0)
         self._m_hat_z = 0.0
+        self._m_hat_b = (0.0, 0.0, 0.0)
+        self._gyro = (0.0, 0.0, 0.0)
         self._att = (1.0, 0.0, 0.0, 0.0)
+        self.sim.imu_listeners.append(self._on_imu)
         self._pending_collisions: list[Collision] = []
         self.transitions: list[Transition] = []
         self._sp_rows: list[tuple[float, ...]] = []
@@ -64,11 +67,15 @@ class ClosedLoop:
         self.h.output_listeners.append(self._on_output)
         self.last: ControlOutput | None = None
 
+    def _on_imu(self, s: Any) -> None:
+        self._gyro = (float(s.gyro_b[0]), float(s.gyro_b[1]), float(s.gyro_b[2]))
+
     def _on_output(self, out: PipelineOutput) -> None:
         e = out.estimate
         if e is not None and e.valid:
             self._f_hat = e.force_ned
             self._m_hat_z = e.torque_ned[2]
+            self._m_hat_b = e.torque_b
         if out.per_sample is not None:
             self._att = out.per_sample.q_ned_b
         for d in out.detections:
@@ -115,12 +122,16 @@ class ClosedLoop:
         ref = self._mission_reference(t) if (self.offboard or self.ctrl.state.name == "INTERACTION") else None
         if self.ctrl.state.name == "INTERACTION" and not self.offboard:
             ref = None
-        out = self.ctrl.step(s, self._f_hat, self._m_hat_z, ref, dt)
+        out = self.ctrl.step(s, self._f_hat, self._m_hat_z, ref, dt, self._m_hat_b, self._gyro)
         self.last = out
         self.transitions.extend(out.transitions)
         sp = out.setpoint
-        ap.set_offboard(OffboardSetpoint(kind=SetpointKind.ATTITUDE, t_s=t, q_ned_b=np.array(sp.q_ned_b),
-                                         thrust_n=sp.thrust_n))
+        if out.rates_b is not None:  # SET_ATTITUDE_TARGET with body rates (all-zero quaternion) + thrust
+            ap.set_offboard(OffboardSetpoint(kind=SetpointKind.RATES, t_s=t, rates_b=np.array(out.rates_b),
+                                             thrust_n=sp.thrust_n))
+        else:
+            ap.set_offboard(OffboardSetpoint(kind=SetpointKind.ATTITUDE, t_s=t, q_ned_b=np.array(sp.q_ned_b),
+                                             thrust_n=sp.thrust_n))
         if self._t_start_stream < 0.0:
             self._t_start_stream = t
         want = out.engaged or (self.offboard and t - self._t_start_stream >= OFFBOARD_STREAM_BEFORE_S)

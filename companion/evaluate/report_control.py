@@ -88,6 +88,40 @@ def _fig5_job(m_v: float) -> dict[str, Any]:
             "pred": pred[::20].tolist()}
 
 
+def _rot_job(axis: int) -> dict[str, Any]:
+    """(17)'s rotational impedance: a torque step about ``axis`` (0 roll, 2 yaw) against I_v e'' + D e' + K e = m."""
+    from scipy.signal import lsim
+
+    cp = ControllerParams(interaction=InteractionMode.IMPEDANCE_FULL, rate_hz=250.0)
+    torque = 0.01 if axis == 0 else 0.02
+    applied: dict[str, Any] = {"t_start_s": 2.0, "t_end_s": 6.0, "torque_b_nm": [0.0, 0.0, 0.0]}
+    applied["torque_b_nm"][axis] = torque
+    sc = parse_scenario({"name": "torque-step", "duration_s": 8.0, "seed": 1,
+                         "initial": {"state": "hover", "pos_ned_m": [0.0, 0.0, -1.0]},
+                         "imu": {"profile": "icm42688", "rate_hz": 250.0}, "applied": [applied]})
+    res, m = evaluate(sc, k_force=10.0, k_torque=30.0, control=cp, offboard=True)
+    from companion.core.frames import quat_to_rot_batch
+
+    tr = res.sim.truth
+    sp = res.extra["setpoints"]
+    t = sp[:, 0]
+    # the rotational impedance acts on e_R, the attitude relative to the one the position loop commands
+    idx = np.clip(np.searchsorted(tr.column("t_s"), t - 1e-9), 0, tr.n - 1)
+    R = quat_to_rot_batch(tr.data[idx, 7:11])
+    Rd = quat_to_rot_batch(sp[:, 1:5])
+    E = np.einsum("nji,njk->nik", Rd, R) - np.einsum("nji,njk->nik", R, Rd)
+    ang = 0.5 * (E[:, 2, 1] if axis == 0 else E[:, 1, 0])
+    sel = (t > 2.0) & (t < 6.0)
+    tt = t[sel] - 2.0
+    Iv, D, K = cp.rot_inertia_kg_m2[axis], cp.rot_damping[axis], cp.rot_stiffness[axis]
+    _, pred, _ = lsim(([1.0], [Iv, D, K]), torque * np.ones_like(tt), tt)
+    y = ang[sel] - float(np.mean(ang[(t > 1.5) & (t < 2.0)]))
+    return {"axis": "roll" if axis == 0 else "yaw", "torque_nm": torque, "i_v": Iv, "d": D, "k": K,
+            "steady_rad": float(np.mean(y[-100:])), "expected_rad": torque / K,
+            "rmse_frac": float(np.sqrt(np.mean((y - pred) ** 2)) / (torque / K)),
+            "final_pos_ned": [float(x) for x in tr.data[-1, 1:4]]}
+
+
 def _fig8_job(args: tuple[str, str]) -> dict[str, Any]:
     scen, reaction = args
     cp = ControllerParams(reaction=ReactionKind(reaction))
@@ -140,6 +174,7 @@ def build(out_dir: Path, seeds: int = 1, workers: int = 2) -> Path:
         f4 = list(ex.map(_fig4_job, (0.1, 0.25, 0.55, 1.0)))
         f5 = list(ex.map(_fig5_job, (0.25, 0.55, 1.0)))
         pu = list(ex.map(_push_job, ("push", "yaw")))
+        rot = list(ex.map(_rot_job, (2,)))
 
     fig, axes = plt.subplots(1, 3, figsize=(14, 4), sharey=True)
     for ax, scen in zip(axes, WALLS):
@@ -176,7 +211,7 @@ def build(out_dir: Path, seeds: int = 1, workers: int = 2) -> Path:
     plt.close(fig)
 
     path = out_dir / "CONTROL.md"
-    path.write_text("\n".join(_markdown(f4, f5, f8, pu)) + "\n")
+    path.write_text("\n".join(_markdown(f4, f5, f8, pu, rot)) + "\n")
     return path
 
 
@@ -186,7 +221,7 @@ def _f(x: Any, nd: int = 3) -> str:
     return f"{x:.{nd}f}"
 
 
-def _markdown(f4: list[dict], f5: list[dict], f8: list[dict], pu: list[dict]) -> list[str]:
+def _markdown(f4: list[dict], f5: list[dict], f8: list[dict], pu: list[dict], rot: list[dict]) -> list[str]:
     now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     L = ["# Interaction control and collision reflexes: results", "",
          f"Produced by `companion report control --out docs` on {now} ({platform.machine()}, Python "
@@ -276,6 +311,24 @@ def _markdown(f4: list[dict], f5: list[dict], f8: list[dict], pu: list[dict]) ->
           "release.",
           f"- A 0.02 N m yaw torque in yaw admittance turns the vehicle at {y['yaw_rate_rad_s']:.3f} rad/s "
           f"(expected torque / D_ψ = {y['expected_rad_s']:.3f} rad/s), {y['yaw_turned_deg']:.0f}° in all.", "",
+          "## The full law (17), where a quadrotor can realise it", "",
+          "`--mode impedance-full`: (22) for the position with the thrust along body z, and a rotational "
+          "impedance I_v ω̃' + D_ω ω̃ + K_R e_R = m_e (body axes) around the attitude the position loop asks "
+          "for. The companion cannot command torque through MAVLink; it sends SET_ATTITUDE_TARGET body rates "
+          "that the autopilot's rate loop (m = I(−K_ω(ω − ω_d)) + ω × Iω) turns into exactly the torque (17) "
+          "asks for: ω_d = ω + α/K_ω (the companion must know K_ω; 32 /s here). Companion at 250 Hz, "
+          "ICM-42688 at 250 Hz, K_I^m = 30; a torque step in body axes for 4 s.", "",
+          "| axis | torque N m | I_v kg m² | D_ω | K_R | steady e_R rad (expected m/K_R) | response RMSE / (m/K_R) |",
+          "|---|---|---|---|---|---|---|"]
+    for r in rot:
+        L.append(f"| {r['axis']} | {r['torque_nm']} | {r['i_v']} | {r['d']} | {r['k']} | {r['steady_rad']:.4f} "
+                 f"({r['expected_rad']:.4f}) | {100 * r['rmse_frac']:.1f} % |")
+    L += ["", "Yaw is decoupled from the translation, so its rotational impedance is exact up to the rate "
+          "loop. Roll and pitch default to the autopilot's own stiff attitude dynamics (I_v = I, D = I K_ω, "
+          "K = I c): a compliant tilt tilts the thrust, which the position impedance then has to answer, and "
+          "with the paper's gains the two loops settle into a ~1 Hz oscillation (measured; the parameters "
+          "are there for vehicles whose position loop is slower). Horizontal force impedance beyond (22) is "
+          "not realisable with one thrust axis, as the paper notes.", "",
           "## Safety envelope", "",
           "Every setpoint passes `companion/core/control/envelope.py`: tilt ≤ 35°, thrust within "
           "[0.15 m g, 0.85 T_max], tilt-axis rate ≤ 400°/s, thrust rate ≤ 8 m g per s, and a non-finite law "

@@ -50,5 +50,7 @@ def test_controller_setpoints_are_always_inside_the_envelope(reaction, mode, ste
         s = VehicleState(t, pos, vel, (1.0, 0.0, 0.0, 0.0), 0.0)
         if hit:
             c.collide(Collision(t, normal), s)
-        out = c.step(s, f_hat, mz, Reference(pos), 0.01)
+        out = c.step(s, f_hat, mz, Reference(pos), 0.01, f_hat, normal)
         assert env.contains(out.setpoint)
+        if out.rates_b is not None:
+            assert all(abs(w) <= c.p.max_rate_rad_s for w in out.rates_b)

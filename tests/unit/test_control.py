@@ -198,3 +198,14 @@ def test_interaction_mode_switches_on_and_off() -> None:
     assert c.state is ControlState.INTERACTION
     c.set_interaction(InteractionMode.OFF, _state(1.0))
     assert c.state is ControlState.HOLD
+
+
+def test_full_law_rotational_impedance_in_yaw() -> None:
+    # GIVEN (17)'s realisable part: a yaw torque step against the rotational impedance sent as body rates
+    from companion.evaluate.report_control import _rot_job
+
+    r = _rot_job(2)
+    # THEN the yaw error follows I_v e'' + D e' + K e = m: steady m/K within 3 %, response RMSE < 10 %
+    assert r["steady_rad"] == pytest.approx(r["expected_rad"], rel=0.03)
+    assert r["rmse_frac"] < 0.10
+    assert abs(r["final_pos_ned"][0]) < 0.05 and abs(r["final_pos_ned"][1]) < 0.05

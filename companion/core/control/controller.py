@@ -45,6 +45,9 @@ class InteractionMode(Enum):
     OFF = "off"
     ADMITTANCE = "admittance"
     IMPEDANCE = "impedance"
+    # (17) where a quadrotor can realise it: (22) for the position, thrust along body z, and a rotational
+    # impedance around the attitude the position loop asks for, sent as body rates
+    IMPEDANCE_FULL = "impedance-full"
 
 
 class AfterReflex(Enum):
@@ -101,6 +104,15 @@ class ControllerParams:
     interaction_kd: Vec3 = (6.0, 6.0, 4.5)
     yaw_inertia: float = 0.01  # kg m^2, virtual yaw inertia of the admittance
     yaw_damping: float = 0.05  # N m s/rad
+    # rotational impedance of IMPEDANCE_FULL: I_v w~' + D_w w~ + K_R e_R = m_e (body axes), realised through
+    # the autopilot's rate loop m = I (-K_w (w - w_d)) + w x I w, whose gain the companion must know
+    # roll and pitch default to the autopilot's own stiff attitude loop (I_v = I, D = I K_w, K = I c for the paper
+    # quad): a compliant tilt fights the position loop; yaw, decoupled from translation, is compliant
+    rot_inertia_kg_m2: Vec3 = (0.003, 0.003, 0.008)
+    rot_damping: Vec3 = (0.096, 0.096, 0.08)  # N m s/rad
+    rot_stiffness: Vec3 = (0.768, 0.768, 0.2)  # N m/rad
+    autopilot_rate_gain: Vec3 = (32.0, 32.0, 32.0)  # K_w of the autopilot's rate loop, 1/s
+    max_rate_rad_s: float = 4.0
     envelope: EnvelopeParams = field(default_factory=EnvelopeParams)
 
     def __post_init__(self) -> None:
@@ -151,6 +163,7 @@ class ControlOutput:
     engaged: bool  # the companion must be in control (OFFBOARD / GUIDED)
     transitions: tuple[Transition, ...]
     reference: Reference
+    rates_b: Vec3 | None = None  # IMPEDANCE_FULL: send body rates + thrust instead of the attitude
 
 
 class InteractionController:
@@ -232,9 +245,12 @@ class InteractionController:
         self._go(s.t_s, ControlState.INTERACTION, Reason.INTERACTION_ON)
 
     # ------------------------------------------------------------------ step
-    def step(self, s: VehicleState, f_hat_ned: Vec3, m_hat_ned_z: float, ref: Reference | None, dt_s: float
-             ) -> ControlOutput:
-        """One control step. ``ref`` is the mission reference (NORMAL / INTERACTION), if any."""
+    def step(self, s: VehicleState, f_hat_ned: Vec3, m_hat_ned_z: float, ref: Reference | None, dt_s: float,
+             m_hat_b: Vec3 = (0.0, 0.0, 0.0), rates_b: Vec3 = (0.0, 0.0, 0.0)) -> ControlOutput:
+        """One control step. ``ref`` is the mission reference (NORMAL / INTERACTION), if any; ``m_hat_b`` and
+        ``rates_b`` (the estimated torque and the gyro, body axes) are used by IMPEDANCE_FULL only."""
+        m_b_hat = m_hat_b if all(math.isfinite(x) and abs(x) < 1e3 for x in m_hat_b) else (0.0, 0.0, 0.0)
+        self._rates_b = rates_b if all(math.isfinite(x) and abs(x) < 1e3 for x in rates_b) else (0.0, 0.0, 0.0)
         m = self.vehicle.mass_kg
         p = self.p
         state = self.state
@@ -265,7 +281,33 @@ class InteractionController:
         sp = self.envelope.apply(s.t_s, f_i, self._ref.yaw_rad, s.q_ned_b)
         engaged = self.state not in (ControlState.MONITOR,)
         transitions, self._pending = tuple(self._pending), []
-        return ControlOutput(sp, self.state, engaged, transitions, self._ref)
+        rates = None
+        if self.state is ControlState.INTERACTION and p.interaction is InteractionMode.IMPEDANCE_FULL:
+            rates = self._rotational_impedance(s, sp.q_ned_b, m_b_hat)
+        return ControlOutput(sp, self.state, engaged, transitions, self._ref, rates)
+
+    def _rotational_impedance(self, s: VehicleState, q_d: Quat, m_hat_b: Vec3) -> Vec3:
+        """(17), rotational part: m_b = (I I_v^-1 - 1) m_hat - I I_v^-1 (D w + K_R e_R) + w x I w, around the
+        envelope-limited attitude ``q_d``; returned as the body-rate setpoint the autopilot's rate loop turns
+        into that torque: w_d = w + I^-1 (m_b - w x I w) / K_w (with w the latest gyro rate)."""
+        from companion.core.frames import quat_to_rot
+
+        p = self.p
+        R = quat_to_rot(s.q_ned_b)
+        Rd = quat_to_rot(q_d)
+        E = Rd.T @ R - R.T @ Rd
+        e = (0.5 * E[2, 1], 0.5 * E[0, 2], 0.5 * E[1, 0])
+        w = self._rates_b
+        I = self.vehicle.inertia_kg_m2
+        out = []
+        for i in range(3):
+            Iv = p.rot_inertia_kg_m2[i]
+            Ii = float(I[i, i])
+            # angular acceleration the target dynamics ask for (diagonal inertia)
+            alpha = (m_hat_b[i] - p.rot_damping[i] * w[i] - p.rot_stiffness[i] * e[i]) / Iv - m_hat_b[i] / Ii
+            wd = w[i] + alpha / p.autopilot_rate_gain[i]
+            out.append(max(-p.max_rate_rad_s, min(p.max_rate_rad_s, wd)) if math.isfinite(wd) else 0.0)
+        return (out[0], out[1], out[2])
 
     def _reflex_force(self, s: VehicleState, f_hat: Vec3, dt: float) -> Vec3:
         m = self.vehicle.mass_kg
@@ -335,7 +377,8 @@ class InteractionController:
             if p.admittance_force_compensation:
                 f = (f[0] - f_hat[0], f[1] - f_hat[1], f[2] - f_hat[2])
             return f
-        # impedance (22) around the home reference, plus the vehicle file's drag model as feed-forward so
+        # impedance (22) around the home reference (IMPEDANCE and IMPEDANCE_FULL), plus the vehicle file's drag
+        # model as feed-forward so
         # the closed loop is m_v e'' + D_v e' + K_v e = f_e rather than having the airframe's drag added
         self._ref = home
         f = impedance_force(m, p.interaction_m_v_kg, p.interaction_damping, p.interaction_stiffness, home,

@@ -6,7 +6,7 @@ import os
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from hypothesis import settings  # noqa: E402
+from hypothesis import settings
 
 settings.register_profile("shared-machine", deadline=None)
 settings.load_profile("shared-machine")

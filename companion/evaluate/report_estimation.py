@@ -199,7 +199,12 @@ def _markdown(table: dict, landed: dict, costs: dict) -> list[str]:
     L += ["", "Notes:", "",
           "- The momentum observer (7)–(9) needs the velocity, here the autopilot's 50 Hz estimate; its force "
           "channel inherits that stream's noise and rate. The acceleration-based estimator (10) differentiates "
-          "the gyro for ω̇, which is what makes its torque noisier than the momentum observer's.",
+          "the gyro for ω̇, which is what makes its torque noisier than the momentum observer's. It filters "
+          "only the accelerations, as (10) does, so the control wrench's reaction to a push enters unfiltered: "
+          "its response is not a first-order lag of the external wrench (the 'time constant' column shows "
+          "it), which is the paper's argument for the hybrid form.",
+          "- The Kalman filter's torque states are observed through one integration of the gyro; its nominal "
+          "bandwidth is set from K_I^m, but the realised time constant is longer (see the table).",
           "- `wall-noisy` includes a 1 ms, ~2 kN impact: the RMSE against the raw truth is dominated by it "
           "for every estimator (a low-passed estimate cannot follow a 1 ms pulse); against the ideal response "
           "the estimators are compared fairly.",

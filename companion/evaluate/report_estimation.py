@@ -67,28 +67,29 @@ def record_inputs(scenario: str, seconds: float = 10.0) -> list[Any]:
 
 
 def cost_per_sample(stream: list[Any], kind: str, vehicle: Any, repeats: int = 3) -> dict[str, float]:
-    """Median and p99 of one streaming step (push of its inputs included), microseconds."""
-    best: list[float] | None = None
+    """Median and p99 (microseconds) of one streaming step, alone and with the pushes of its inputs."""
+    best: tuple[list[float], list[float]] | None = None
     for _ in range(repeats):
         est = make_estimator(kind, vehicle, EstimatorParams(k_i_force_rad_s=3.0, k_i_torque_rad_s=12.0))
-        times: list[float] = []
+        total: list[float] = []
+        steps: list[float] = []
         pc = time.perf_counter_ns
-        pending = 0
         t0 = pc()
         for s in stream:
             if isinstance(s, ImuSample):
+                a = pc()
                 est.step(s)
                 t1 = pc()
-                times.append((t1 - t0) / 1000.0)
+                steps.append((t1 - a) / 1000.0)
+                total.append((t1 - t0) / 1000.0)
                 t0 = t1
-                pending = 0
             elif isinstance(s, AttitudeSample | MotorOutputs | LocalPosition):
                 est.push(s)
-                pending += 1
-        if best is None or np.median(times) < np.median(best):
-            best = times
-    arr = np.array(best)
-    return {"median_us": float(np.median(arr)), "p99_us": float(np.percentile(arr, 99)), "samples": int(arr.size)}
+        if best is None or np.median(steps) < np.median(best[0]):
+            best = (steps, total)
+    st, tot = np.array(best[0]), np.array(best[1])
+    return {"step_median_us": float(np.median(st)), "step_p99_us": float(np.percentile(st, 99)),
+            "median_us": float(np.median(tot)), "p99_us": float(np.percentile(tot, 99)), "samples": int(st.size)}
 
 
 def build(out_dir: Path, seeds: int = 1, workers: int = 2) -> Path:
@@ -193,9 +194,12 @@ def _markdown(table: dict, landed: dict, costs: dict) -> list[str]:
             L.append(f"| {scen} | {k} | {_f(e.get('force_rmse_vs_ideal_lowpass_n'))} | "
                      f"{_f(e.get('force_rmse_vs_truth_n'))} | {_f(e.get('torque_rmse_vs_ideal_lowpass_nm'), 5)} | "
                      f"{_f(e.get('hover_force_rms_n'))} |")
-    L += ["", "| estimator | cost per sample median µs | p99 µs |", "|---|---|---|"]
+    L += ["", "| estimator | step median µs | step p99 µs | with its input pushes (attitude, 4 motor-output "
+          "samples at 1 kHz, position) median µs | p99 µs |", "|---|---|---|---|---|"]
     for k in KINDS:
-        L.append(f"| {k} | {costs[k]['median_us']:.1f} | {costs[k]['p99_us']:.1f} |")
+        c = costs[k]
+        L.append(f"| {k} | {c['step_median_us']:.1f} | {c['step_p99_us']:.1f} | {c['median_us']:.1f} | "
+                 f"{c['p99_us']:.1f} |")
     L += ["", "Notes:", "",
           "- The momentum observer (7)–(9) needs the velocity, here the autopilot's 50 Hz estimate; its force "
           "channel inherits that stream's noise and rate. The acceleration-based estimator (10) differentiates "

@@ -34,11 +34,17 @@ def _class_job(args: tuple[str, float, int, str, float]) -> tuple[str, str, floa
 
 def _scenario_job(args: tuple[str, Any]) -> tuple[str, dict[str, Any]]:
     name, kw = args
+    control = None
     if name == "long-flight":
         sc = long_flight(**kw)
+    elif name.endswith("+stop"):
+        from companion.core.control.controller import ControllerParams, ReactionKind
+
+        sc = load_scenario(name.removesuffix("+stop"))
+        control = ControllerParams(reaction=ReactionKind.STOP)
     else:
         sc = load_scenario(name)
-    _, m = evaluate(sc)
+    _, m = evaluate(sc, control=control)
     return name, m
 
 
@@ -54,7 +60,8 @@ def build(out_dir: Path, seeds: int = 10, workers: int = 2) -> Path:
     jobs = [(c, v, s, imu, rate) for imu, rate in IMUS for c in CONFIGS for v in SPEEDS_M_S for s in range(seeds)]
     cjobs = [(m, v, s, imu, rate) for imu, rate in IMUS for m in MATERIALS for v in (0.5, 1.0, 1.5, 2.0)
              for s in range(3)]
-    sjobs: list[tuple[str, Any]] = [("wall", None), ("wall-noisy", None), ("wall-foam", None), ("push", None),
+    sjobs: list[tuple[str, Any]] = [("wall", None), ("wall-noisy", None), ("wall-foam", None), ("wall+stop", None),
+                                    ("wall-noisy+stop", None), ("wall-foam+stop", None), ("push", None),
                                     ("takeoff-land", None), ("wind", None),
                                     ("long-flight", {"seed": 7, "cycles": 20})]
     with ProcessPoolExecutor(max_workers=workers) as ex:
@@ -143,16 +150,23 @@ def _markdown(rows: list[dict[str, Any]], runs: list[Fig7Run], conf: dict, scen:
     L += ["## Detection on the shipped scenarios (`companion evaluate`)", "",
           "Truth impacts are the contact episodes with an obstacle at ≥ 0.3 m/s; chatter closer than the "
           "detector's re-arm time (0.1 s) is one impact.", "",
-          "| scenario | truth impacts | detected | extra | first delay (IMU periods) | first normal error ° | "
-          "first \\|d\\| cm | class |", "|---|---|---|---|---|---|---|---|"]
-    for name in ("wall", "wall-noisy", "wall-foam"):
+          "| scenario | companion | truth impacts | detected | extra | during a contact | first delay (IMU periods) "
+          "| first normal error ° | first \\|d\\| cm | class |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for name in ("wall", "wall-noisy", "wall-foam", "wall+stop", "wall-noisy+stop", "wall-foam+stop"):
         c = scen[name]["collisions"]
         f = c["matches"][0] if c["matches"] else {}
-        L.append(f"| {name} | {c['truth_impacts']} | {c['detected']} | {c['extra']} | "
+        who = "stop reflex" if name.endswith("+stop") else "monitoring only"
+        L.append(f"| {name.removesuffix('+stop')} | {who} | {c['truth_impacts']} | {c['detected']} | {c['extra']} | "
+                 f"{c['during_contact']} | "
                  f"{_fmt(f.get('delay_imu_periods', math.nan), 1, 2)} | "
                  f"{_fmt(f.get('normal_error_deg', math.nan), 1, 2)} | "
                  f"{_fmt(abs(f.get('plane_distance_error_m', math.nan)), 100, 2)} | {f.get('surface_class', '–')} |")
-    L += ["", "With friction (μ 0.35 on polycarbonate) the collision force is not normal to the wall; the "
+    L += ["", "\"During a contact\": collision events inside a truth contact episode that began below 0.3 m/s "
+          "(a vehicle leaning on the wall and knocking it again) — real impacts, not false alarms. Monitoring "
+          "only, the autopilot keeps pushing and the vehicle tumbles along the wall: one impact of that chatter "
+          "is matched ~25 ms early to a knock just before it and counts as missed. With a reflex (the product's "
+          "normal operation) every impact is one event.", "",
+          "With friction (μ 0.35 on polycarbonate) the collision force is not normal to the wall; the "
           "normal error then reflects the friction cone, not the estimator. The autopilot alone keeps "
           "pushing into the wall and eventually tips over (the paper: \"without a reaction the vehicle "
           "becomes unstable\"); reflexes are the next issue.", ""]

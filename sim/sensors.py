@@ -115,8 +115,7 @@ class ImuModel:
                       p.gyro_turn_on_sigma, p.accel_turn_on_sigma, p.gyro_vibration_sigma,
                       p.accel_vibration_sigma)
         )
-        self._dv = np.zeros(3)
-        self._dth = np.zeros(3)
+        self.acc6 = np.zeros(6)  # integrals of specific force (0:3) and body rate (3:6) over the sample so far
         self._n = 0
 
     @property
@@ -130,18 +129,22 @@ class ImuModel:
 
     def accumulate(self, dv_b: np.ndarray, dtheta_b: np.ndarray, n_steps: int = 1) -> bool:
         """Add ``n_steps`` physics steps' integrals; True when a sample is complete."""
-        self._dv += dv_b
-        self._dth += dtheta_b
+        self.acc6[0:3] += dv_b
+        self.acc6[3:6] += dtheta_b
+        return self.add_steps(n_steps)
+
+    def add_steps(self, n_steps: int) -> bool:
+        """``n_steps`` more steps have been integrated into ``acc6`` (by the kernel); True when complete."""
         self._n += n_steps
         return self._n >= self.steps_per_sample
 
     def take(self, motors_spinning: bool) -> tuple[np.ndarray, np.ndarray]:
         """The completed sample ``(accel_b, gyro_b)``; resets the integrators."""
         T = self.period_s
-        accel = self._dv / T
-        gyro = self._dth / T
-        self._dv = np.zeros(3)
-        self._dth = np.zeros(3)
+        a6 = self.acc6
+        accel = a6[0:3] / T
+        gyro = a6[3:6] / T
+        a6[:] = 0.0
         self._n = 0
         if not self._noisy:
             return accel, gyro

@@ -145,7 +145,6 @@ class Simulator:
         self.episode_listeners: list[Callable[[ContactEpisode], None]] = []
         self.pre_step_hooks: list[Callable[[Simulator], None]] = []  # before every step (forces 1-step blocks)
         self.step_listeners: list[Callable[[float, np.ndarray], None]] = []  # (t_start, omega_cmd) per step
-        self._imu_acc = np.zeros(6)
         self._cmd_hist = np.zeros((MAX_BLOCK_STEPS, v.n_rotors))
         self._scratch: np.ndarray | None = None
         self.last_imu: SimImuSample | None = None
@@ -226,10 +225,10 @@ class Simulator:
             log.info("t=%.3f scenario action %s: %s", t, a.action.value, res.name)
 
     def _applied_wrench(self, t: float) -> None:
+        if not self.scenario.applied:
+            return  # the arrays stay zero
         self.f_app_ned[:] = 0.0
         self.m_app_b[:] = 0.0
-        if not self.scenario.applied:
-            return
         R = quat_to_rot(self.X[K.X_Q : K.X_Q + 4])
         for a in self.scenario.applied:
             if t < a.t_start_s or t >= a.t_end_s:
@@ -299,22 +298,24 @@ class Simulator:
         em = self.estimate_model
         att = em.att_noise_block(n)
         rate = em.rate_noise_block(n)
-        if self.truth is not None:
-            self.truth.reserve(n)
-            rows, row0 = self.truth._data, self.truth.n
+        truth = self.truth
+        if truth is not None:
+            if truth.n + n > truth._data.shape[0]:
+                truth.reserve(n)
+            rows, row0 = truth._data, truth.n
         else:
             rows, row0 = self._scratch_rows(n), 0
-        imu_acc = self._imu_acc
-        imu_acc[:] = 0.0
+        imu = self.imu
         cmd = self._cmd_hist if self._cmd_hist.shape[0] >= n else np.zeros((n, self.vehicle.n_rotors))
         self._cmd_hist = cmd
+        # the kernel adds this block's IMU integrals straight into the IMU model's accumulator
         max_sub = K.run_block(self.P, self.inertia, self.inertia_inv, self.rotor_pos, self.spin, self.Minv,
                               self.pts, self.O, self.X, self.CS, self.E, self.C, self.f_app_ned, self.m_app_b,
-                              self.wind_ned, t0, self.dt_s, n, att, rate, self.imu.gyro_bias, self.Y,
-                              self.omega_cmd, self.m_cmd_b, rows, row0, imu_acc, cmd)
+                              self.wind_ned, t0, self.dt_s, n, att, rate, imu.gyro_bias, self.Y,
+                              self.omega_cmd, self.m_cmd_b, rows, row0, imu.acc6, cmd)
         self.step_index += n
-        if self.truth is not None:
-            self.truth.n += n
+        if truth is not None:
+            truth.n += n
         if max_sub > self.max_substeps_used:
             self.max_substeps_used = max_sub
         if self.step_listeners:
@@ -323,9 +324,9 @@ class Simulator:
                     f(t0 + k * self.dt_s, cmd[k])
         t1 = self.t_s
         self._close_episodes(t1)
-        if self.imu.accumulate(imu_acc[0:3], imu_acc[3:6], n):
+        if imu.add_steps(n):
             spinning = bool(self.X[K.X_ROT] > 1.0)
-            accel, gyro = self.imu.take(spinning)
+            accel, gyro = imu.take(spinning)
             sample = SimImuSample(t1, accel, gyro)
             self.last_imu = sample
             for f in self.imu_listeners:

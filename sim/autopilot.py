@@ -260,7 +260,10 @@ class Autopilot:
                 self.landed = False
             return
         if t + 1e-12 >= self._next_pos_t:
-            self._next_pos_t = t + self.pos_period_s
+            # keep the loop's rate exact when its period is not a whole number of physics steps
+            self._next_pos_t += self.pos_period_s
+            if self._next_pos_t <= t + 1e-12:
+                self._next_pos_t = t + self.pos_period_s
             self._update_reference(est)
             self._position_control(est)
         C[K.C_MODE] = K.MODE_ATTITUDE

@@ -12,6 +12,7 @@ import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -253,6 +254,12 @@ class Simulator:
         """Advance one physics step."""
         self.advance(1)
 
+    @staticmethod
+    def _attitude_dependent(a: Any) -> bool:
+        """Does an applied wrench change with the attitude (body-fixed force, NED torque, lever arm)?"""
+        return (a.force_b_n is not None or a.torque_ned_nm is not None
+                or (a.force_ned_n is not None and any(x != 0.0 for x in a.point_b_m)))
+
     def _block_len(self, max_steps: int) -> int:
         """Steps until the next thing that needs Python: an IMU sample, a position-loop tick, a scenario
         action, a change of an applied wrench, a wind update (the control vector is held in between)."""
@@ -269,8 +276,8 @@ class Simulator:
         if self._next_action < len(self._actions):
             n = min(n, max(1, math.ceil((self._actions[self._next_action].t_s - t) / dt - 1e-9)))
         for a in self.scenario.applied:
-            if a.ramp_s > 0.0 and a.t_start_s - dt < t < a.t_end_s:
-                return 1
+            if a.t_start_s - dt < t < a.t_end_s and (a.ramp_s > 0.0 or self._attitude_dependent(a)):
+                return 1  # ramps, and wrenches that turn with the body, are evaluated at every step
             for edge in (a.t_start_s, a.t_end_s):
                 if edge > t + 1e-12:
                     n = min(n, max(1, math.ceil((edge - t) / dt - 1e-9)))

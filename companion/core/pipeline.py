@@ -13,6 +13,7 @@ Two estimators see the same inputs:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 from companion.core.estimation import (
@@ -73,7 +74,8 @@ class Pipeline:
     def push(self, sample: AttitudeSample | MotorOutputs | LocalPosition | ThrustSetpoint) -> None:
         self.estimator.push(sample)
         self.raw.push(sample)
-        if isinstance(sample, LocalPosition):
+        if isinstance(sample, LocalPosition) and all(
+                math.isfinite(x) for x in (sample.t_s, *sample.pos_ned, *sample.vel_ned)):
             self._pos = sample
 
     def step(self, imu: ImuSample) -> PipelineOutput:

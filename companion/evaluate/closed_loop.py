@@ -58,7 +58,8 @@ class ClosedLoop:
         self._m_hat_b = (0.0, 0.0, 0.0)
         self._gyro = (0.0, 0.0, 0.0)
         self._att = (1.0, 0.0, 0.0, 0.0)
-        self.sim.imu_listeners.append(self._on_imu)
+        # before the harness's listener, which runs the pipeline and the controller on this sample
+        self.sim.imu_listeners.insert(0, self._on_imu)
         self._pending_collisions: list[Collision] = []
         self.transitions: list[Transition] = []
         self._sp_rows: list[tuple[float, ...]] = []

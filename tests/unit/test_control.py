@@ -209,3 +209,30 @@ def test_full_law_rotational_impedance_in_yaw() -> None:
     assert r["steady_rad"] == pytest.approx(r["expected_rad"], rel=0.03)
     assert r["rmse_frac"] < 0.10
     assert abs(r["final_pos_ned"][0]) < 0.05 and abs(r["final_pos_ned"][1]) < 0.05
+
+
+def test_impedance_law_gives_the_target_dynamics_for_any_amplification() -> None:
+    # GIVEN f_hat = f_e, the law's closed loop must be m_v e'' + D e' + K e = K_r f_e
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        m, m_v, k_r = 0.55, float(rng.uniform(0.1, 2.0)), float(rng.uniform(0.5, 4.0))
+        d, k = tuple(rng.uniform(0, 3, 3)), tuple(rng.uniform(0, 3, 3))
+        e, de, fe = rng.normal(size=3), rng.normal(size=3), rng.normal(size=3)
+        ref = Reference((0.0, 0.0, -1.0))
+        pos = tuple(np.array(ref.pos_ned) + e)
+        f_i = np.array(impedance_force(m, m_v, d, k, ref, pos, tuple(de), tuple(fe), k_r))
+        acc = (f_i + m * G_M_S2 * np.array([0, 0, 1.0]) + fe) / m  # e'' (r_d fixed)
+        np.testing.assert_allclose(m_v * acc + np.array(d) * de + np.array(k) * e, k_r * fe, atol=1e-12)
+
+
+def test_interaction_after_a_resumed_reflex_starts_where_the_vehicle_is() -> None:
+    c = InteractionController(V, ControllerParams(reaction=ReactionKind.STOP, after_reflex=AfterReflex.RESUME,
+                                                  settle_time_s=0.1))
+    c.collide(Collision(0.0, (-1.0, 0.0, 0.0)), _state(0.0))
+    for k in range(60):
+        c.step(_state(0.01 * (k + 1)), (0.0, 0.0, 0.0), 0.0, None, 0.01)
+    assert c.state is ControlState.MONITOR
+    far = VehicleState(5.0, (5.0, 3.0, -3.0), (0.0, 0.0, 0.0), LEVEL, 0.0)
+    c.set_interaction(InteractionMode.IMPEDANCE, far)
+    out = c.step(far, (0.0, 0.0, 0.0), 0.0, None, 0.01)
+    np.testing.assert_allclose(out.reference.pos_ned, (5.0, 3.0, -3.0))

@@ -214,3 +214,29 @@ def test_wall_with_a_reflex_every_impact_is_one_event(name: str) -> None:
     assert c["truth_impacts"] >= 1
     assert c["missed"] == 0 and c["extra"] == 0  # (a later gentle touch of the foam is a real contact)
     assert c["matches"][0]["delay_imu_periods"] <= 3.0
+
+
+def test_a_nan_position_does_not_blind_the_take_off_detector() -> None:
+    sup = Supervisor(PAPER)
+    q = (1.0, 0.0, 0.0, 0.0)
+    w = PAPER.weight_n
+    t = 0.0
+    for _ in range(125):  # 0.5 s landed
+        t += 0.004
+        sup.step(t, 0.004, (0.0, 0.0, -w), (0.0, 0.0, 0.0), q, (0.0, 0.0, -0.085), (0.0, 0.0, 0.0), t)
+    sup.step(t + 0.004, 0.004, (0.0, 0.0, -w), (0.0, 0.0, 0.0), q, (math.nan, 0.0, math.nan), (0.0, 0.0, 0.0), t)
+    t += 0.004
+    events = []
+    for k in range(250):  # lift-off and climb
+        t += 0.004
+        z = -0.085 - 0.5 * k * 0.004
+        events += sup.step(t, 0.004, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), q, (0.0, 0.0, z), (0.0, 0.0, -0.5), t)
+    assert any(isinstance(e, TakeoffEvent) for e in events)
+
+
+def test_an_impact_without_rebound_is_compliant_not_unknown() -> None:
+    from companion.core.supervision.classify import classify, pulse_features
+
+    f = pulse_features([20.0, 0.0], 0.004, 0.5, 1.0)
+    assert f.restitution == 0.0 and f.alpha_s_m >= 1.0
+    assert classify(f, 0.004) is SurfaceClass.COMPLIANT

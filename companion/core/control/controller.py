@@ -242,6 +242,7 @@ class InteractionController:
             return
         self.p = _replace(self.p, interaction=mode)
         self._ivs_started = False
+        self._hold_ref = None  # interact around where the vehicle is now, not an old hold point
         self._go(s.t_s, ControlState.INTERACTION, Reason.INTERACTION_ON)
 
     # ------------------------------------------------------------------ step
@@ -268,6 +269,8 @@ class InteractionController:
                 if p.after_reflex is AfterReflex.HOLD:
                     self._go(s.t_s, ControlState.HOLD, Reason.SETTLED)
                 else:
+                    self._hold_ref = None
+                    self._ivs_started = False
                     self._go(s.t_s, self._base_state, Reason.RESUMED)
         elif state is ControlState.INTERACTION:
             f_i = self._interaction_force(s, f_hat, mz, ref, dt_s)

@@ -37,12 +37,13 @@ def impedance_force(mass_kg: float, m_v_kg: float, d_v: Vec3, k_v: Vec3, ref: Re
                     vel_ned: Vec3, f_hat_ned: Vec3, k_r: float = 1.0) -> Vec3:
     """Paper (22) (with MATH.md's correction) / (21) with ``k_r``:
 
-        f_i = m a_d + (m/m_v - 1) K_r f_hat - (m/m_v) (D_v (v - v_d) + K_v (r - r_d)) - m g e3
+        f_i = m a_d + (K_r m/m_v - 1) f_hat - (m/m_v) (D_v (v - v_d) + K_v (r - r_d)) - m g e3
 
-    giving the closed loop ``m_v e'' + D_v e' + K_v e = K_r f_e`` for ``e = r - r_d``.
+    giving the closed loop ``m_v e'' + D_v e' + K_v e = K_r f_e`` for ``e = r - r_d`` (with f_hat = f_e:
+    m e'' = (K_r m/m_v) f_e - (m/m_v)(D_v e' + K_v e)); K_r = 1 is (22).
     """
     ratio = mass_kg / m_v_kg
-    f = [mass_kg * ref.acc_ned[i] + (ratio - 1.0) * k_r * f_hat_ned[i]
+    f = [mass_kg * ref.acc_ned[i] + (ratio * k_r - 1.0) * f_hat_ned[i]
          - ratio * (d_v[i] * (vel_ned[i] - ref.vel_ned[i]) + k_v[i] * (pos_ned[i] - ref.pos_ned[i]))
          for i in range(3)]
     f[2] -= mass_kg * G_M_S2

@@ -55,9 +55,13 @@ def hc_restitution(alpha_s_m: float, v_in_m_s: float) -> float:
 
 def alpha_from_restitution(e: float, v_in_m_s: float) -> float:
     """Invert :func:`hc_restitution` for alpha (s/m); nan when e is out of (0, 1)."""
-    if not (0.0 < e < 1.0) or not v_in_m_s > 0.0:
-        return 0.0 if e >= 1.0 else math.nan
     lo, hi = 1e-6, 50.0
+    if not v_in_m_s > 0.0 or not math.isfinite(e):
+        return math.nan
+    if e >= 1.0:
+        return 0.0
+    if e <= 0.0:
+        return hi  # no rebound at all: as lossy as it gets
     if hc_restitution(hi, v_in_m_s) > e:
         return hi
     return float(brentq(lambda a: hc_restitution(a, v_in_m_s) - e, lo, hi))

@@ -206,6 +206,13 @@ class Supervisor:
         (default ``t_s``); the position is extrapolated to the sample time with that velocity.
         """
         out: list[Event] = []
+        # a non-finite position or velocity (an autopilot whose position estimate is invalid) is no position
+        if pos_ned is not None and not all(math.isfinite(x) for x in pos_ned):
+            pos_ned = None
+        if vel_ned is not None and not all(math.isfinite(x) for x in vel_ned):
+            vel_ned = None
+        if pos_t_s is not None and not math.isfinite(pos_t_s):
+            pos_t_s = None
         if pos_ned is not None and vel_ned is not None and pos_t_s is not None:
             lag = t_s - pos_t_s
             if 0.0 < lag < 0.5:

@@ -127,12 +127,6 @@ class ImuModel:
         """Physics steps already integrated into the sample under way."""
         return self._n
 
-    def accumulate(self, dv_b: np.ndarray, dtheta_b: np.ndarray, n_steps: int = 1) -> bool:
-        """Add ``n_steps`` physics steps' integrals; True when a sample is complete."""
-        self.acc6[0:3] += dv_b
-        self.acc6[3:6] += dtheta_b
-        return self.add_steps(n_steps)
-
     def add_steps(self, n_steps: int) -> bool:
         """``n_steps`` more steps have been integrated into ``acc6`` (by the kernel); True when complete."""
         self._n += n_steps

@@ -64,5 +64,5 @@ class WaypointTrajectory:
         pos = h00 * p0 + h10 * v0 + h01 * p1 + h11 * v1
         vel = d00 * p0 + d10 * v0 / T + d01 * p1 + d11 * v1 / T
         acc = a00 * p0 + a10 * v0 / T + a01 * p1 + a11 * v1 / T
-        yaw = self.yaw[i] + (self.yaw[i + 1] - self.yaw[i]) * (h01 + 0.0 * h00)
+        yaw = self.yaw[i] + (self.yaw[i + 1] - self.yaw[i]) * h01
         return pos, vel, acc, float(yaw)

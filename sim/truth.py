@@ -46,21 +46,6 @@ class TruthRecorder:
         while self.n + n > self._data.shape[0]:
             self._data = np.concatenate([self._data, np.zeros_like(self._data)])
 
-    def record(self, t: float, X: np.ndarray, f_ext_ned: np.ndarray, m_ext_b: np.ndarray,
-               f_drag_ned: np.ndarray, omega_cmd: np.ndarray) -> None:
-        if self.n >= self._data.shape[0]:
-            self._data = np.concatenate([self._data, np.zeros_like(self._data)])
-        row = self._data[self.n]
-        row[0] = t
-        row[1:14] = X[: K.X_ROT]
-        row[14:17] = f_ext_ned
-        row[17:20] = m_ext_b
-        row[20:23] = f_drag_ned
-        nr = self.n_rotors
-        row[23 : 23 + nr] = X[K.X_ROT : K.X_ROT + nr]
-        row[23 + nr : 23 + 2 * nr] = omega_cmd
-        self.n += 1
-
     @property
     def data(self) -> np.ndarray:
         return self._data[: self.n]

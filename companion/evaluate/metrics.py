@@ -216,8 +216,6 @@ def collision_metrics(sim: Simulator, events: list[Event], imu_period_s: float, 
 def ground_metrics(sim: Simulator, events: list[Event]) -> dict[str, Any]:
     ground = sorted((e for e in sim.episodes if e.obstacle == "ground"), key=lambda e: e.t_start_s)
     # truth take-offs: ends of ground contact not at the end of the run; landings: starts after flight
-    takeoffs = [e.t_end_s for e in ground if not e.open_at_end]
-    landings = [e.t_start_s for e in ground if e.t_start_s > 0.01]
     # merge touchdown bounces: a landing is the first touch after >= 0.5 s of flight
     land_first = []
     last_end = -math.inf
@@ -242,7 +240,6 @@ def ground_metrics(sim: Simulator, events: list[Event]) -> dict[str, Any]:
 
     tk_err = pair(tk_true, tk_ev)
     ld_err = pair(land_first, [e.t_s for e in ld_ev])
-    del takeoffs, landings
     return {
         "truth_takeoffs": len(tk_true), "takeoff_events": len(tk_ev),
         "takeoff_errors_s": tk_err, "takeoff_max_error_s": max(tk_err) if tk_err else 0.0,

@@ -31,7 +31,7 @@ from enum import Enum
 
 import numpy as np
 
-from companion.core.frames import G_M_S2, Quat, Vec3, mat_t_vec_f, mat_vec_f, rot_f
+from companion.core.frames import Quat, Vec3, mat_t_vec_f, mat_vec_f, rot_f
 from companion.core.supervision.classify import classify, pulse_features
 from companion.core.supervision.contact_map import ContactMap
 from companion.core.supervision.events import (
@@ -43,7 +43,6 @@ from companion.core.supervision.events import (
     FaultKind,
     LandingEvent,
     SupervisorSettings,
-    SurfaceClass,
     TakeoffEvent,
 )
 from companion.core.supervision.isolation import isolate
@@ -548,8 +547,6 @@ class Supervisor:
     def landed(self) -> bool:
         return self.phase is FlightPhase.LANDED
 
-    def contact_class_unknown(self) -> SurfaceClass:
-        return SurfaceClass.UNKNOWN
 
 
-__all__ = ["G_M_S2", "FlightPhase", "Supervisor", "SupervisorParams"]
+__all__ = ["Detection", "FlightPhase", "Supervisor", "SupervisorParams"]

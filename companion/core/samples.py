@@ -76,3 +76,28 @@ class ThrustSetpoint:
     t_s: float
     q_ned_b: Quat
     thrust_n: float  # N, along -z_b
+
+
+class AutopilotMode(Enum):
+    """The autopilot's flight mode, common to PX4 and ArduPilot (HEARTBEAT ``custom_mode`` decoded)."""
+
+    MANUAL = "manual"  # PX4 MANUAL/STABILIZED/ACRO, ArduPilot STABILIZE/ACRO
+    ALTITUDE = "altitude"  # PX4 ALTCTL, ArduPilot ALT_HOLD
+    POSITION = "position"  # PX4 POSCTL, ArduPilot POSHOLD
+    HOLD = "hold"  # PX4 AUTO.LOITER, ArduPilot LOITER / BRAKE
+    MISSION = "mission"  # PX4 AUTO.MISSION, ArduPilot AUTO
+    TAKEOFF = "takeoff"  # PX4 AUTO.TAKEOFF
+    LAND = "land"  # PX4 AUTO.LAND, ArduPilot LAND
+    RETURN = "return"  # PX4 AUTO.RTL, ArduPilot RTL / SMART_RTL
+    OFFBOARD = "offboard"  # PX4 OFFBOARD, ArduPilot GUIDED / GUIDED_NOGPS: external setpoints are flown
+    OTHER = "other"
+
+
+@dataclass(frozen=True, slots=True)
+class AutopilotStateSample:
+    """Armed state and flight mode from the autopilot's HEARTBEAT (stamped with the latest vehicle time)."""
+
+    t_s: float
+    armed: bool
+    mode: AutopilotMode
+    custom_mode: int  # the raw number, to restore exactly the mode the autopilot was in

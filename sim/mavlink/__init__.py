@@ -14,7 +14,7 @@ import os
 # pymavlink reads this at import time: MAVLink 2 framing for mavutil users in this process.
 os.environ["MAVLINK20"] = "1"
 
-from sim.mavlink.personalities import AutopilotKind
+from companion.link.modes import AutopilotKind
 from sim.mavlink.server import MavlinkSimServer, ServerConfig
 from sim.mavlink.urls import LinkKind, LinkUrl, parse_url
 

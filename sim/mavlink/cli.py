@@ -8,7 +8,7 @@ import logging
 import time
 from pathlib import Path
 
-from sim.mavlink.personalities import AutopilotKind
+from companion.link.modes import AutopilotKind
 from sim.mavlink.server import MavlinkSimServer, ServerConfig
 from sim.mavlink.signing import load_signing_key
 from sim.mavlink.urls import parse_url

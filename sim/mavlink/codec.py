@@ -8,7 +8,7 @@ import logging
 from dataclasses import dataclass, fields
 from typing import ClassVar
 
-from sim.mavlink._mav import MAVLink, Message, mav
+from companion.link._mav import MAVLink, Message, mav
 from sim.mavlink.signing import signing_timestamp_now
 
 log = logging.getLogger(__name__)

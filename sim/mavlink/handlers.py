@@ -15,11 +15,12 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from companion.core.frames import quat_to_euler
-from sim.mavlink._mav import Message, mav
+from companion.link._mav import Message, mav
+from companion.link.modes import FORCE_MAGIC
 from sim.mavlink.codec import LinkCounters
 from sim.mavlink.msgids import MsgId
 from sim.mavlink.params import ParamSetError
-from sim.mavlink.personalities import FORCE_MAGIC, Personality
+from sim.mavlink.personalities import Personality
 from sim.mavlink.setpoints import SetpointRejected, decode_attitude_target, decode_position_target
 from sim.mavlink.streams import REQUESTABLE, MessageFactory, StreamScheduler
 from sim.mavlink.transport import Peer

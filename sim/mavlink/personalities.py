@@ -15,14 +15,28 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from enum import Enum, IntEnum
 from typing import ClassVar
 
 import numpy as np
 
 from companion.core.frames import euler_to_quat, quat_to_euler
+from companion.link._mav import mav
+from companion.link.modes import (
+    FLAG_ARMED,
+    FLAG_AUTO,
+    FLAG_CUSTOM,
+    FLAG_GUIDED,
+    FLAG_MANUAL,
+    FLAG_STABILIZE,
+    GUID_OPTIONS_THRUST_AS_THRUST,
+    GUIDED_MODES,
+    AutopilotKind,
+    CopterMode,
+    Px4AutoSubMode,
+    Px4MainMode,
+    px4_custom_mode,
+)
 from sim.autopilot import CommandResult, FlightMode, OffboardSetpoint, SetpointKind
-from sim.mavlink._mav import mav
 from sim.mavlink.msgids import MsgId
 from sim.mavlink.params import ParamDef, ParamEncoding, ParamStore, ParamType
 from sim.mavlink.setpoints import AttitudeTarget, PositionTarget, SetpointRejected
@@ -31,76 +45,6 @@ from sim.simulator import Simulator
 log = logging.getLogger(__name__)
 
 Notify = Callable[[int, str], None]  # (MAV_SEVERITY, text) -> STATUSTEXT
-
-# HEARTBEAT base_mode flags
-FLAG_CUSTOM = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-FLAG_AUTO = mav.MAV_MODE_FLAG_AUTO_ENABLED
-FLAG_GUIDED = mav.MAV_MODE_FLAG_GUIDED_ENABLED
-FLAG_STABILIZE = mav.MAV_MODE_FLAG_STABILIZE_ENABLED
-FLAG_MANUAL = mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-FLAG_ARMED = mav.MAV_MODE_FLAG_SAFETY_ARMED
-
-FORCE_MAGIC = (21196.0, 2989.0)  # MAVLink / PX4 and ArduPilot force-arm/disarm magic numbers
-
-
-class AutopilotKind(Enum):
-    PX4 = "px4"
-    ARDUPILOT = "ardupilot"
-
-
-class Px4MainMode(IntEnum):
-    """PX4 ``px4_custom_mode`` main modes (custom_mode bits 16..23)."""
-
-    MANUAL = 1
-    ALTCTL = 2
-    POSCTL = 3
-    AUTO = 4
-    ACRO = 5
-    OFFBOARD = 6
-    STABILIZED = 7
-    RATTITUDE = 8
-
-
-class Px4AutoSubMode(IntEnum):
-    """PX4 AUTO sub-modes (custom_mode bits 24..31)."""
-
-    NONE = 0
-    READY = 1
-    TAKEOFF = 2
-    LOITER = 3
-    MISSION = 4
-    RTL = 5
-    LAND = 6
-
-
-class CopterMode(IntEnum):
-    """ArduPilot Copter flight mode numbers (HEARTBEAT custom_mode, DO_SET_MODE param2)."""
-
-    STABILIZE = 0
-    ACRO = 1
-    ALT_HOLD = 2
-    AUTO = 3
-    GUIDED = 4
-    LOITER = 5
-    RTL = 6
-    CIRCLE = 7
-    LAND = 9
-    DRIFT = 11
-    SPORT = 13
-    FLIP = 14
-    AUTOTUNE = 15
-    POSHOLD = 16
-    BRAKE = 17
-    THROW = 18
-    AVOID_ADSB = 19
-    GUIDED_NOGPS = 20
-    SMART_RTL = 21
-
-
-def px4_custom_mode(main: Px4MainMode, sub: Px4AutoSubMode = Px4AutoSubMode.NONE) -> int:
-    """PX4 packs main_mode << 16 | sub_mode << 24 (the low 16 bits are reserved)."""
-    return (int(main) << 16) | (int(sub) << 24)
-
 
 PX4_MODE_OF: dict[FlightMode, tuple[Px4MainMode, Px4AutoSubMode]] = {
     FlightMode.MANUAL: (Px4MainMode.MANUAL, Px4AutoSubMode.NONE),
@@ -111,9 +55,6 @@ PX4_MODE_OF: dict[FlightMode, tuple[Px4MainMode, Px4AutoSubMode]] = {
     FlightMode.LAND: (Px4MainMode.AUTO, Px4AutoSubMode.LAND),
     FlightMode.OFFBOARD: (Px4MainMode.OFFBOARD, Px4AutoSubMode.NONE),
 }
-
-GUIDED_MODES = (CopterMode.GUIDED, CopterMode.GUIDED_NOGPS)
-GUID_OPTIONS_THRUST_AS_THRUST = 8  # GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust, not climb rate
 
 
 @dataclass(frozen=True, slots=True)

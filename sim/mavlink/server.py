@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
 
-from sim.mavlink._mav import Message, mav
+from companion.link._mav import Message, mav
 from sim.mavlink.codec import LinkCounters, MavCodec
 from sim.mavlink.handlers import Dispatcher
 from sim.mavlink.personalities import AutopilotKind, Personality, make_personality

@@ -17,9 +17,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from companion.core.frames import quat_to_euler, quat_to_rot
+from companion.link._mav import MAVLink, Message, mav
 from sim import kernel as K
 from sim.autopilot import FlightMode
-from sim.mavlink._mav import MAVLink, Message, mav
 from sim.mavlink.msgids import MsgId
 
 if TYPE_CHECKING:

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import cast
 
-from sim.mavlink._mav import MAVLink
+from companion.link._mav import MAVLink
 from sim.mavlink.codec import LinkCounters, bundle
 from sim.mavlink.urls import LinkKind, LinkUrl
 

@@ -1,4 +1,4 @@
-"""pymavlink's MAVLink 2 ``common`` dialect: the one import of pymavlink in ``sim.mavlink``."""
+"""pymavlink's MAVLink 2 ``common`` dialect: the one import of pymavlink in the link layer."""
 
 from __future__ import annotations
 

@@ -4,7 +4,8 @@
 that MAVSDK, pymavlink tools and the companion daemon can fly it. Everything
 here runs on the simulator's clock: each MAVLink timestamp is simulated time.
 See docs/MAVLINK_SIM.md for the contract (URLs, modes, streams, commands,
-parameters, offboard semantics, signing, tlog, counters).
+parameters, offboard semantics, signing, tlog, counters). The link itself (URLs,
+transports, framing, signing, tlog, mode tables) is ``companion.link``, shared with the daemon.
 """
 
 from __future__ import annotations
@@ -14,8 +15,6 @@ import os
 # pymavlink reads this at import time: MAVLink 2 framing for mavutil users in this process.
 os.environ["MAVLINK20"] = "1"
 
-from companion.link.modes import AutopilotKind
 from sim.mavlink.server import MavlinkSimServer, ServerConfig
-from sim.mavlink.urls import LinkKind, LinkUrl, parse_url
 
-__all__ = ["AutopilotKind", "LinkKind", "LinkUrl", "MavlinkSimServer", "ServerConfig", "parse_url"]
+__all__ = ["MavlinkSimServer", "ServerConfig"]

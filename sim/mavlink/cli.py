@@ -9,9 +9,9 @@ import time
 from pathlib import Path
 
 from companion.link.modes import AutopilotKind
+from companion.link.signing import load_signing_key
+from companion.link.urls import parse_url
 from sim.mavlink.server import MavlinkSimServer, ServerConfig
-from sim.mavlink.signing import load_signing_key
-from sim.mavlink.urls import parse_url
 from sim.runner import write_truth
 from sim.scenario import Scenario
 from sim.simulator import Simulator

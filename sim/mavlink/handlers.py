@@ -16,14 +16,14 @@ from typing import Protocol
 
 from companion.core.frames import quat_to_euler
 from companion.link._mav import Message, mav
+from companion.link.codec import LinkCounters
 from companion.link.modes import FORCE_MAGIC
-from sim.mavlink.codec import LinkCounters
-from sim.mavlink.msgids import MsgId
+from companion.link.msgids import MsgId
+from companion.link.transport import Peer
 from sim.mavlink.params import ParamSetError
 from sim.mavlink.personalities import Personality
 from sim.mavlink.setpoints import SetpointRejected, decode_attitude_target, decode_position_target
 from sim.mavlink.streams import REQUESTABLE, MessageFactory, StreamScheduler
-from sim.mavlink.transport import Peer
 from sim.simulator import Simulator
 
 log = logging.getLogger(__name__)

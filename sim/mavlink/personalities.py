@@ -36,8 +36,8 @@ from companion.link.modes import (
     Px4MainMode,
     px4_custom_mode,
 )
+from companion.link.msgids import MsgId
 from sim.autopilot import CommandResult, FlightMode, OffboardSetpoint, SetpointKind
-from sim.mavlink.msgids import MsgId
 from sim.mavlink.params import ParamDef, ParamEncoding, ParamStore, ParamType
 from sim.mavlink.setpoints import AttitudeTarget, PositionTarget, SetpointRejected
 from sim.simulator import Simulator

@@ -29,13 +29,14 @@ from enum import Enum
 from pathlib import Path
 
 from companion.link._mav import Message, mav
-from sim.mavlink.codec import LinkCounters, MavCodec
+from companion.link.codec import LinkCounters, MavCodec
+from companion.link.modes import AutopilotKind
+from companion.link.tlog import TlogWriter
+from companion.link.transport import Link, Peer, open_link
+from companion.link.urls import LinkUrl
 from sim.mavlink.handlers import Dispatcher
-from sim.mavlink.personalities import AutopilotKind, Personality, make_personality
+from sim.mavlink.personalities import Personality, make_personality
 from sim.mavlink.streams import MessageFactory, StreamScheduler, statustext_messages
-from sim.mavlink.tlog import TlogWriter
-from sim.mavlink.transport import Link, Peer, open_link
-from sim.mavlink.urls import LinkUrl
 from sim.simulator import SimImuSample, Simulator
 
 log = logging.getLogger(__name__)

@@ -18,9 +18,9 @@ import numpy as np
 
 from companion.core.frames import quat_to_euler, quat_to_rot
 from companion.link._mav import MAVLink, Message, mav
+from companion.link.msgids import MsgId
 from sim import kernel as K
 from sim.autopilot import FlightMode
-from sim.mavlink.msgids import MsgId
 
 if TYPE_CHECKING:
     from sim.mavlink.personalities import Personality

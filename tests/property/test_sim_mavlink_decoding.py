@@ -10,6 +10,7 @@ import pytest
 from hypothesis import assume, given
 from hypothesis import strategies as st
 
+from companion.link.urls import LinkKind, parse_url
 from sim.mavlink.params import ParamDef, ParamEncoding, ParamStore, ParamType
 from sim.mavlink.setpoints import (
     MAX_ACC_M_S2,
@@ -20,7 +21,6 @@ from sim.mavlink.setpoints import (
     decode_attitude_target,
     decode_position_target,
 )
-from sim.mavlink.urls import LinkKind, parse_url
 
 anyfloat = st.floats(allow_nan=True, allow_infinity=True, width=32)
 unitish = st.floats(-1.25, 1.25, width=32)

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 from typing import cast
 
 from companion.link._mav import MAVLink
-from sim.mavlink.codec import LinkCounters, bundle
-from sim.mavlink.urls import LinkKind, LinkUrl
+from companion.link.codec import LinkCounters, bundle
+from companion.link.urls import LinkKind, LinkUrl
 
 log = logging.getLogger(__name__)
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass, fields
 from typing import ClassVar
 
 from companion.link._mav import MAVLink, Message, mav
-from sim.mavlink.signing import signing_timestamp_now
+from companion.link.signing import signing_timestamp_now
 
 log = logging.getLogger(__name__)
 

@@ -24,7 +24,16 @@ from companion.core.estimation import (
     WrenchEstimate,
     make_estimator,
 )
-from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs, ThrustSetpoint
+from companion.core.samples import (
+    AttitudeSample,
+    AutopilotStateSample,
+    ImuSample,
+    LandedState,
+    LandedStateSample,
+    LocalPosition,
+    MotorOutputs,
+    ThrustSetpoint,
+)
 from companion.core.supervision.events import Event
 from companion.core.supervision.supervisor import Detection, Supervisor, SupervisorParams
 from companion.core.vehicle import VehicleParams
@@ -49,6 +58,8 @@ class PipelineOutput:
     events: list[Event]
     calibration: list[CalibrationEvent]
     detections: list[Detection] = field(default_factory=list)
+    position: LocalPosition | None = None  # the latest finite local position at this sample
+    armed: bool | None = None  # the autopilot's armed state (None: not known)
 
 
 class Pipeline:
@@ -70,8 +81,38 @@ class Pipeline:
         self.raw = make_estimator(EstimatorKind.HYBRID, vehicle, raw_params)
         self.supervisor = Supervisor(vehicle, self.config.supervisor)
         self._pos: LocalPosition | None = None
+        self.autopilot: AutopilotStateSample | None = None  # latest armed state and mode (None: not heard yet)
+        self.landed_state = LandedState.UNDEFINED  # the autopilot's own land detector
+        self.resets = 0
 
-    def push(self, sample: AttitudeSample | MotorOutputs | LocalPosition | ThrustSetpoint) -> None:
+    def reset(self) -> None:
+        """Forget everything (an autopilot reboot: its clock starts again); the configuration stays."""
+        self.estimator.reset()
+        self.raw.reset()
+        self.supervisor.reset()
+        self._pos = None
+        self.autopilot = None
+        self.landed_state = LandedState.UNDEFINED
+        self.resets += 1
+
+    @property
+    def position(self) -> LocalPosition | None:
+        """The latest finite local position (None before the first)."""
+        return self._pos
+
+    @property
+    def armed(self) -> bool | None:
+        """The autopilot's armed state (None: no HEARTBEAT decoded yet)."""
+        return None if self.autopilot is None else self.autopilot.armed
+
+    def push(self, sample: AttitudeSample | MotorOutputs | LocalPosition | ThrustSetpoint | AutopilotStateSample
+             | LandedStateSample) -> None:
+        if isinstance(sample, AutopilotStateSample):
+            self.autopilot = sample
+            return
+        if isinstance(sample, LandedStateSample):
+            self.landed_state = sample.state
+            return
         self.estimator.push(sample)
         self.raw.push(sample)
         if isinstance(sample, LocalPosition) and all(
@@ -88,5 +129,9 @@ class Pipeline:
                                           pos.pos_ned if pos is not None else None,
                                           pos.vel_ned if pos is not None else None,
                                           pos.t_s if pos is not None else None)
-        return PipelineOutput(imu.t_s, est, raw, events, self.estimator.drain_events(),
-                              self.supervisor.drain_detections())
+        detections = self.supervisor.drain_detections()
+        if detections and self.armed is False:
+            # a disarmed vehicle is not flying: a knock on the bench is reported (events) but starts no reflex
+            detections = []
+        return PipelineOutput(imu.t_s, est, raw, events, self.estimator.drain_events(), detections, self._pos,
+                              self.armed)

@@ -17,20 +17,17 @@ from typing import Any
 import numpy as np
 
 from companion.core.control.controller import (
-    Collision,
     ControllerParams,
     ControlOutput,
     InteractionController,
     Reference,
     Transition,
-    VehicleState,
 )
+from companion.core.driver import Driver, DriverParams
 from companion.core.pipeline import PipelineConfig, PipelineOutput
 from companion.evaluate.harness import EvaluationResult, Harness
 from sim.autopilot import FlightMode, OffboardSetpoint, SetpointKind
 from sim.scenario import Scenario
-
-OFFBOARD_STREAM_BEFORE_S = 1.1  # PX4: setpoints for > 1 s before OFFBOARD is accepted
 
 
 @dataclass(slots=True)
@@ -43,64 +40,34 @@ class ClosedLoopResult:
 
 
 class ClosedLoop:
+    """The simulator's autopilot flown by the one :class:`Driver` the daemon also runs: its commands are
+    applied as SET_ATTITUDE_TARGET would deliver them, its control requests as OFFBOARD mode switches."""
+
     def __init__(self, scenario: Scenario, config: PipelineConfig | None = None,
                  params: ControllerParams | None = None, *, offboard: bool = False, seed: int | None = None) -> None:
         self.params = params or ControllerParams()
         self.h = Harness(scenario, config, seed=seed, position_rate_hz=self.params.rate_hz)
         self.sim = self.h.sim
-        self.ctrl = InteractionController(self.sim.vehicle, self.params, offboard=offboard)
+        self.driver = Driver(self.sim.vehicle, self.params, DriverParams(fly_reference=offboard),
+                             reference=self._mission_reference)
         self.offboard = offboard
-        self._period = 1.0 / self.params.rate_hz
-        self._next_t = 0.0
-        self._last_t: float | None = None
-        self._f_hat = (0.0, 0.0, 0.0)
-        self._m_hat_z = 0.0
-        self._m_hat_b = (0.0, 0.0, 0.0)
-        self._gyro = (0.0, 0.0, 0.0)
-        self._att = (1.0, 0.0, 0.0, 0.0)
-        # before the harness's listener, which runs the pipeline and the controller on this sample
+        # before the harness's listener, which runs the pipeline and the driver on this sample
         self.sim.imu_listeners.insert(0, self._on_imu)
-        self._pending_collisions: list[Collision] = []
         self.transitions: list[Transition] = []
         self._sp_rows: list[tuple[float, ...]] = []
         self._ref_rows: list[tuple[float, ...]] = []
-        self._t_start_stream = -1.0
         self.h.output_listeners.append(self._on_output)
-        self.last: ControlOutput | None = None
+
+    @property
+    def ctrl(self) -> InteractionController:
+        return self.driver.controller
+
+    @property
+    def last(self) -> ControlOutput | None:
+        return self.driver.last.output if self.driver.last is not None else None
 
     def _on_imu(self, s: Any) -> None:
-        self._gyro = (float(s.gyro_b[0]), float(s.gyro_b[1]), float(s.gyro_b[2]))
-
-    def _on_output(self, out: PipelineOutput) -> None:
-        e = out.estimate
-        if e is not None and e.valid:
-            self._f_hat = e.force_ned
-            self._m_hat_z = e.torque_ned[2]
-            self._m_hat_b = e.torque_b
-        if out.per_sample is not None:
-            self._att = out.per_sample.q_ned_b
-        for d in out.detections:
-            self._pending_collisions.append(Collision(d.t_s, d.plane_normal_ned, d.plane_point_ned))
-        t = out.t_s
-        if t + 1e-9 < self._next_t and not self._pending_collisions:
-            return
-        self._next_t = t + self._period
-        self._control(t)
-
-    def _state(self, t: float) -> VehicleState:
-        pos = self.h.pipeline._pos
-        if pos is None:
-            est = self.sim.est
-            p, v = tuple(float(x) for x in est.pos_ned), tuple(float(x) for x in est.vel_ned)
-            pt = t
-        else:
-            p, v, pt = pos.pos_ned, pos.vel_ned, pos.t_s
-        lag = t - pt
-        if 0.0 < lag < 0.5:
-            p = (p[0] + v[0] * lag, p[1] + v[1] * lag, p[2] + v[2] * lag)
-        w, x, y, z = self._att
-        yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-        return VehicleState(t, p, v, self._att, yaw)  # type: ignore[arg-type]
+        self.driver.on_gyro((float(s.gyro_b[0]), float(s.gyro_b[1]), float(s.gyro_b[2])))
 
     def _mission_reference(self, t: float) -> Reference | None:
         tr = self.sim.trajectory
@@ -110,36 +77,24 @@ class ClosedLoop:
         return Reference(tuple(float(x) for x in p), tuple(float(x) for x in v),  # type: ignore[arg-type]
                          tuple(float(x) for x in a), yaw)  # type: ignore[arg-type]
 
-    def _control(self, t: float) -> None:
-        s = self._state(t)
+    def _on_output(self, out: PipelineOutput) -> None:
         ap = self.sim.autopilot
-        if not ap.armed:
+        tick = self.driver.on_output(out)
+        if tick is None:
             return
-        for c in self._pending_collisions:
-            self.ctrl.collide(c, s)
-        self._pending_collisions = []
-        dt = t - self._last_t if self._last_t is not None else self._period
-        self._last_t = t
-        ref = self._mission_reference(t) if (self.offboard or self.ctrl.state.name == "INTERACTION") else None
-        if self.ctrl.state.name == "INTERACTION" and not self.offboard:
-            ref = None
-        out = self.ctrl.step(s, self._f_hat, self._m_hat_z, ref, dt, self._m_hat_b, self._gyro)
-        self.last = out
-        self.transitions.extend(out.transitions)
-        sp = out.setpoint
-        if out.rates_b is not None:  # SET_ATTITUDE_TARGET with body rates (all-zero quaternion) + thrust
-            ap.set_offboard(OffboardSetpoint(kind=SetpointKind.RATES, t_s=t, rates_b=np.array(out.rates_b),
-                                             thrust_n=sp.thrust_n))
+        t = tick.command.t_s
+        self.transitions.extend(tick.transitions)
+        cmd = tick.command
+        if cmd.rates_b is not None:  # SET_ATTITUDE_TARGET with body rates (all-zero quaternion) + thrust
+            ap.set_offboard(OffboardSetpoint(kind=SetpointKind.RATES, t_s=t, rates_b=np.array(cmd.rates_b),
+                                             thrust_n=cmd.thrust_n))
         else:
-            ap.set_offboard(OffboardSetpoint(kind=SetpointKind.ATTITUDE, t_s=t, q_ned_b=np.array(sp.q_ned_b),
-                                             thrust_n=sp.thrust_n))
-        if self._t_start_stream < 0.0:
-            self._t_start_stream = t
-        want = out.engaged or (self.offboard and t - self._t_start_stream >= OFFBOARD_STREAM_BEFORE_S)
-        if want and ap.mode is not FlightMode.OFFBOARD:
+            ap.set_offboard(OffboardSetpoint(kind=SetpointKind.ATTITUDE, t_s=t, q_ned_b=np.array(cmd.q_ned_b),
+                                             thrust_n=cmd.thrust_n))
+        if tick.want_control and ap.mode is not FlightMode.OFFBOARD:
             ap.set_mode(FlightMode.OFFBOARD, t, self.sim.est)
-        self._sp_rows.append((t, *sp.q_ned_b, sp.thrust_n, sp.thrust_norm, 1.0 if out.engaged else 0.0))
-        r = out.reference
+        self._sp_rows.append((t, *cmd.q_ned_b, cmd.thrust_n, cmd.thrust_norm, 1.0 if cmd.engaged else 0.0))
+        r = tick.output.reference
         self._ref_rows.append((t, *r.pos_ned, *r.vel_ned, r.yaw_rad))
 
     def run(self, duration_s: float | None = None) -> ClosedLoopResult:

@@ -20,8 +20,16 @@ from pathlib import Path
 import numpy as np
 
 from companion.core.pipeline import Pipeline, PipelineConfig, PipelineOutput
-from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs
+from companion.core.samples import (
+    AttitudeSample,
+    AutopilotMode,
+    AutopilotStateSample,
+    ImuSample,
+    LocalPosition,
+    MotorOutputs,
+)
 from companion.core.supervision.events import Event, event_to_dict
+from sim.autopilot import FlightMode
 from sim.runner import write_truth
 from sim.scenario import Scenario
 from sim.simulator import SimImuSample, Simulator
@@ -46,6 +54,12 @@ class EvaluationResult:
     extra: dict = field(default_factory=dict)
 
 
+_MODE_OF = {FlightMode.MANUAL: AutopilotMode.MANUAL, FlightMode.TAKEOFF: AutopilotMode.TAKEOFF,
+            FlightMode.HOLD: AutopilotMode.HOLD, FlightMode.POSITION: AutopilotMode.POSITION,
+            FlightMode.MISSION: AutopilotMode.MISSION, FlightMode.LAND: AutopilotMode.LAND,
+            FlightMode.OFFBOARD: AutopilotMode.OFFBOARD}
+
+
 class Harness:
     """Couples one Simulator to one Pipeline."""
 
@@ -59,8 +73,14 @@ class Harness:
         self.output_listeners: list = []  # callables(PipelineOutput)
         self.sim.imu_listeners.append(self._on_imu)
         self.sim.step_listeners.append(self._on_step)
+        self.sim.autopilot.mode_listeners.append(self._on_mode)
+        self._on_mode(self.sim.autopilot.mode, self.sim.autopilot.armed)
         v = self.sim.vehicle
         self._out_of = v.output_from_omega
+
+    def _on_mode(self, mode: FlightMode, armed: bool) -> None:
+        """The autopilot's HEARTBEAT: armed state and mode, as the daemon decodes them."""
+        self.pipeline.push(AutopilotStateSample(self.sim.t_s, armed, _MODE_OF[mode], 0))
 
     def _on_step(self, t_start: float, omega_cmd: np.ndarray) -> None:
         """The motor outputs the autopilot applied during the step that starts at ``t_start``."""

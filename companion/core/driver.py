@@ -1,0 +1,192 @@
+"""The one driver loop between the pipeline and the interaction controller.
+
+Every driver (the daemon on a live link, ``companion evaluate`` coupled to the
+simulator in process) hands each :class:`PipelineOutput` to one :class:`Driver`
+and sends what it returns. The driver
+
+- latches the last valid wrench estimate, the attitude and the gyro rate (a
+  rejected or warming-up sample keeps the previous values);
+- turns the supervisor's prompt detections into reflex :class:`Collision` s;
+- runs a control tick every ``1 / rate_hz`` of *vehicle* time, or at once when a
+  collision is pending (a collision pre-empts the schedule: the reflex's first
+  setpoint leaves with the IMU sample that detected it);
+- assembles the :class:`VehicleState` from the pipeline's latest local position,
+  extrapolated to the tick's time with its velocity (the position stream is
+  slower than the IMU);
+- chooses the reference (the mission reference only when the companion flies
+  the vehicle from the start, ``fly_reference``);
+- emits a :class:`SetpointCommand` in attitude or body-rate form, and says when
+  the companion wants control: when the controller is engaged (a reflex, the
+  interaction modes, flying the reference) and setpoints have streamed for
+  ``prestream_s`` (PX4 refuses OFFBOARD without a stream of more than 1 s; in
+  monitor mode the hold-here stream runs from the start, so a reflex is never
+  delayed by it; ArduPilot's GUIDED needs none: ``prestream_s = 0``).
+
+No clock, socket or file: time comes with the samples; ``tick(t)`` may also be
+called directly by a driver with its own schedule.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from companion.core.control.command import SetpointCommand
+from companion.core.control.controller import (
+    Collision,
+    ControllerParams,
+    ControlOutput,
+    ControlState,
+    InteractionController,
+    Reference,
+    Transition,
+    VehicleState,
+)
+from companion.core.frames import Quat, Vec3
+from companion.core.pipeline import PipelineOutput
+from companion.core.vehicle import VehicleParams
+
+PRESTREAM_S = 1.1  # PX4: setpoints for more than 1 s before OFFBOARD is accepted
+POSITION_MAX_EXTRAPOLATION_S = 0.5  # older positions are used as they are (the stream has stalled)
+CLIMB_RATE_GAIN_1_S = 1.0  # climb-rate form: vertical position error (m) to climb rate (m/s)
+
+ReferenceSource = Callable[[float], Reference | None]
+
+
+@dataclass(frozen=True, slots=True)
+class DriverParams:
+    fly_reference: bool = False  # the companion flies the reference from the start (the paper's set-up)
+    prestream_s: float = PRESTREAM_S
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.prestream_s) and self.prestream_s >= 0.0):
+            raise ValueError(f"DriverParams.prestream_s must be a finite number >= 0, got {self.prestream_s!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class DriverTick:
+    """One control tick's result."""
+
+    command: SetpointCommand
+    output: ControlOutput
+    want_control: bool  # the companion must be flying the vehicle now (OFFBOARD / GUIDED)
+    transitions: tuple[Transition, ...] = field(default=())
+
+
+class Driver:
+    def __init__(self, vehicle: VehicleParams, params: ControllerParams | None = None,
+                 driver_params: DriverParams | None = None, reference: ReferenceSource | None = None) -> None:
+        self.vehicle = vehicle
+        self.params = params or ControllerParams()
+        self.dp = driver_params or DriverParams()
+        self.reference = reference
+        self.period_s = 1.0 / self.params.rate_hz
+        self.controller = InteractionController(vehicle, self.params, offboard=self.dp.fly_reference)
+        self.ticks = 0
+        self.hand_backs = 0
+        self._reset_state()
+
+    def _reset_state(self) -> None:
+        self._next_t = -math.inf
+        self._last_t: float | None = None
+        self._f_hat: Vec3 = (0.0, 0.0, 0.0)
+        self._m_hat_z = 0.0
+        self._m_hat_b: Vec3 = (0.0, 0.0, 0.0)
+        self._gyro: Vec3 = (0.0, 0.0, 0.0)
+        self._att: Quat | None = None
+        self._pending: list[Collision] = []
+        self._t_stream0: float | None = None
+        self._pos: tuple[float, Vec3, Vec3] | None = None  # t, pos, vel
+        self.last: DriverTick | None = None
+
+    # ---------------------------------------------------------------- inputs
+    def on_gyro(self, gyro_b: Vec3) -> None:
+        """The latest IMU angular rate (used by the rotational impedance of impedance-full)."""
+        if all(math.isfinite(x) for x in gyro_b):
+            self._gyro = gyro_b
+
+    def on_output(self, out: PipelineOutput) -> DriverTick | None:
+        """Latch the pipeline's output; run a tick when one is due or a collision is pending."""
+        e = out.estimate
+        if e is not None and e.valid:
+            self._f_hat = e.force_ned
+            self._m_hat_z = e.torque_ned[2]
+            self._m_hat_b = e.torque_b
+        if out.per_sample is not None:
+            self._att = out.per_sample.q_ned_b
+        pos = out.position
+        if pos is not None:
+            self._pos = (pos.t_s, pos.pos_ned, pos.vel_ned)
+        for d in out.detections:
+            self._pending.append(Collision(d.t_s, d.plane_normal_ned, d.plane_point_ned))
+        t = out.t_s
+        if out.armed is False:
+            return None  # nothing to fly: no setpoint stream, no reflex (detections wait for the next tick)
+        if t + 1e-9 < self._next_t and not self._pending:
+            return None
+        return self.tick(t)
+
+    @property
+    def ready(self) -> bool:
+        """An attitude and a position have been seen: a tick can build a vehicle state."""
+        return self._att is not None and self._pos is not None
+
+    @property
+    def collision_pending(self) -> bool:
+        return bool(self._pending)
+
+    # ------------------------------------------------------------------ tick
+    def state(self, t_s: float) -> VehicleState | None:
+        if self._att is None or self._pos is None:
+            return None
+        pt, p, v = self._pos
+        lag = t_s - pt
+        if 0.0 < lag < POSITION_MAX_EXTRAPOLATION_S:
+            p = (p[0] + v[0] * lag, p[1] + v[1] * lag, p[2] + v[2] * lag)
+        w, x, y, z = self._att
+        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        return VehicleState(t_s, p, v, self._att, yaw)
+
+    def tick(self, t_s: float) -> DriverTick | None:
+        """One control step at vehicle time ``t_s`` (None until a vehicle state can be built)."""
+        s = self.state(t_s)
+        if s is None:
+            return None
+        self._next_t = t_s + self.period_s
+        ctrl = self.controller
+        for c in self._pending:
+            ctrl.collide(c, s)
+        self._pending = []
+        dt = t_s - self._last_t if self._last_t is not None else self.period_s
+        if not dt > 0.0:
+            dt = self.period_s
+        self._last_t = t_s
+        ref = None
+        if self.dp.fly_reference and self.reference is not None:
+            ref = self.reference(t_s)
+        out = ctrl.step(s, self._f_hat, self._m_hat_z, ref, dt, self._m_hat_b, self._gyro)
+        sp = out.setpoint
+        r = out.reference
+        climb = -(r.vel_ned[2] + CLIMB_RATE_GAIN_1_S * (r.pos_ned[2] - s.pos_ned[2]))
+        cmd = SetpointCommand(t_s, sp.q_ned_b, sp.thrust_n, sp.thrust_norm, climb, out.rates_b, out.engaged)
+        if self._t_stream0 is None:
+            self._t_stream0 = t_s
+        # engaged, and setpoints have streamed long enough for the autopilot to accept the switch
+        want = out.engaged and t_s - self._t_stream0 >= self.dp.prestream_s - 1e-9
+        self.ticks += 1
+        tick = DriverTick(cmd, out, want, out.transitions)
+        self.last = tick
+        return tick
+
+    # --------------------------------------------------------------- control
+    @property
+    def engaged(self) -> bool:
+        return self.controller.state is not ControlState.MONITOR
+
+    def hand_back(self) -> None:
+        """The companion gives up control (stale input, a reboot, shutdown): a fresh controller in its base
+        state, nothing latched. Reflexes restart only from new detections on fresh data."""
+        self.controller = InteractionController(self.vehicle, self.params, offboard=self.dp.fly_reference)
+        self.hand_backs += 1
+        self._reset_state()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
@@ -49,7 +50,7 @@ def test_ticks_follow_the_vehicle_clock_at_the_control_rate(vehicle) -> None:  #
     d = Driver(vehicle, ControllerParams(rate_hz=100.0))
     ticks = run(d, 0.0, 2.0)
     assert len(ticks) == pytest.approx(2.0 / 0.012, rel=0.02)  # a tick on the first sample at or after each 10 ms
-    gaps = [b.command.t_s - a.command.t_s for a, b in zip(ticks, ticks[1:])]
+    gaps = [b.command.t_s - a.command.t_s for a, b in itertools.pairwise(ticks)]
     assert min(gaps) >= 0.01 - 1e-9
     assert max(gaps) <= 0.01 + 0.004 + 1e-9
 

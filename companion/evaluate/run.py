@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from companion.core.control.controller import ControllerParams, InteractionMode, ReactionKind
-from companion.core.estimation import EstimatorParams, parse_kind
+from companion.config.service import parse_service_config
+from companion.core.control.controller import ControllerParams
 from companion.core.pipeline import PipelineConfig
 from companion.core.supervision.supervisor import SupervisorParams
 from companion.evaluate.closed_loop import ClosedLoop, reaction_metrics
@@ -29,13 +30,7 @@ def evaluate(scenario: Scenario, *, estimator: str = "hybrid", k_force: float = 
     """Run ``scenario`` with the pipeline in the loop. With ``control`` (or ``offboard``) the companion
     flies: monitor mode takes over on a collision with ``control.reaction``; ``offboard`` flies the
     reference from the start; ``control.interaction`` switches on admittance/impedance."""
-    # the companion is configured for the vehicle it flies: with the scenario's motor model
-    cfg = PipelineConfig(
-        estimator=parse_kind(estimator),
-        estimator_params=EstimatorParams(k_i_force_rad_s=k_force, k_i_torque_rad_s=k_torque,
-                                         motor_lag=scenario.physics.motor_lag),
-        supervisor=supervisor or SupervisorParams(),
-    )
+    cfg = pipeline_config(scenario, estimator=estimator, k_force=k_force, k_torque=k_torque, supervisor=supervisor)
     closed = None
     if control is not None or offboard:
         closed = ClosedLoop(scenario, cfg, control, offboard=offboard, seed=seed).run(duration_s)
@@ -78,6 +73,23 @@ def evaluate(scenario: Scenario, *, estimator: str = "hybrid", k_force: float = 
     return res, _finite(metrics)
 
 
+def pipeline_config(scenario: Scenario, *, estimator: str = "hybrid", k_force: float = 3.0, k_torque: float = 12.0,
+                    supervisor: SupervisorParams | None = None) -> PipelineConfig:
+    """The daemon's pipeline configuration (``companion run``'s conversion) with these estimator settings."""
+    # the companion is configured for the vehicle it flies: with the scenario's motor model
+    svc = parse_service_config({"estimator": {"kind": estimator, "k_force_rad_s": k_force, "k_torque_rad_s": k_torque,
+                                              "motor_lag": scenario.physics.motor_lag}}, "companion evaluate")
+    cfg = svc.to_pipeline_config()
+    return cfg if supervisor is None else replace(cfg, supervisor=supervisor)
+
+
+def controller_params(reaction: str | None, mode: str | None, rate_hz: float) -> ControllerParams:
+    """``--reaction`` / ``--mode`` / ``--control-rate`` as the daemon's ``[control]`` table would give them."""
+    svc = parse_service_config({"control": {"reaction": reaction or "none", "mode": mode or "monitor",
+                                            "rate_hz": rate_hz}}, "companion evaluate")
+    return svc.to_controller_params()
+
+
 def _finite(x: Any) -> Any:
     if isinstance(x, float):
         return x if math.isfinite(x) else None
@@ -96,8 +108,7 @@ def run_cli(args: Any) -> int:
     scenario = load_scenario(args.scenario)
     control = None
     if args.reaction is not None or args.mode is not None or args.offboard:
-        control = ControllerParams(reaction=ReactionKind(args.reaction or "none"),
-                                   interaction=InteractionMode(args.mode or "off"), rate_hz=args.control_rate)
+        control = controller_params(args.reaction, args.mode, args.control_rate)
     res, m = evaluate(scenario, estimator=args.estimator, k_force=args.k_force, k_torque=args.k_torque,
                       seed=args.seed, duration_s=args.duration, control=control, offboard=args.offboard)
     out = Path(args.out)

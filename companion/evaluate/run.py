@@ -78,7 +78,7 @@ def pipeline_config(scenario: Scenario, *, estimator: str = "hybrid", k_force: f
     """The daemon's pipeline configuration (``companion run``'s conversion) with these estimator settings."""
     # the companion is configured for the vehicle it flies: with the scenario's motor model
     svc = parse_service_config({"estimator": {"kind": estimator, "k_force_rad_s": k_force, "k_torque_rad_s": k_torque,
-                                              "motor_lag": scenario.physics.motor_lag}}, "companion evaluate")
+                                              "motor_lag": scenario.physics.motor_lag}}, "options")
     cfg = svc.to_pipeline_config()
     return cfg if supervisor is None else replace(cfg, supervisor=supervisor)
 
@@ -86,7 +86,7 @@ def pipeline_config(scenario: Scenario, *, estimator: str = "hybrid", k_force: f
 def controller_params(reaction: str | None, mode: str | None, rate_hz: float) -> ControllerParams:
     """``--reaction`` / ``--mode`` / ``--control-rate`` as the daemon's ``[control]`` table would give them."""
     svc = parse_service_config({"control": {"reaction": reaction or "none", "mode": mode or "monitor",
-                                            "rate_hz": rate_hz}}, "companion evaluate")
+                                            "rate_hz": rate_hz}}, "options")
     return svc.to_controller_params()
 
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass, fields
 from typing import ClassVar
 
 from companion.link._mav import MAVLink, Message, mav
-from companion.link.signing import signing_timestamp_now
+from companion.link.signing import SigningTimestampStore, signing_timestamp_now
 
 log = logging.getLogger(__name__)
 
@@ -59,20 +59,30 @@ class LinkCounters:
 
 
 class MavCodec:
-    """One packer for everything we send; one parser per peer for what we receive."""
+    """One packer for everything we send; one parser per peer for what we receive.
 
-    def __init__(self, sysid: int, compid: int, counters: LinkCounters, signing_key: bytes | None = None) -> None:
+    With a ``signing_key`` everything sent is signed and unsigned input is refused. The outgoing
+    signing timestamp follows the wall clock and never goes backwards; with ``signing_timestamps``
+    (a :class:`SigningTimestampStore`, owned and closed by the caller) it also never goes
+    backwards across restarts, whatever the wall clock says at boot.
+    """
+
+    def __init__(self, sysid: int, compid: int, counters: LinkCounters, signing_key: bytes | None = None,
+                 signing_timestamps: SigningTimestampStore | None = None) -> None:
+        if signing_timestamps is not None and signing_key is None:
+            raise ValueError("a signing timestamp store needs a signing key")
         self.sysid = sysid
         self.compid = compid
         self.counters = counters
         self.signing_key = signing_key
+        self.signing_timestamps = signing_timestamps
         self._tx = MAVLink(None, srcSystem=sysid, srcComponent=compid)
         if signing_key is not None:
             s = self._tx.signing
             s.secret_key = signing_key
             s.sign_outgoing = True
             s.link_id = 0
-            s.timestamp = signing_timestamp_now()
+            s.timestamp = signing_timestamps.start() if signing_timestamps is not None else signing_timestamp_now()
         self._frames: list[bytes] = []
         self._stamps: list[int] = []
 
@@ -94,9 +104,13 @@ class MavCodec:
         frames, stamps = self._frames, self._stamps
         self._frames, self._stamps = [], []
         if self.signing_key is not None:
-            # never behind the wall clock (peers reject streams far behind their own time)
+            # never behind the wall clock (peers reject streams far behind their own time); pymavlink
+            # adds 1 per signed frame, so s.timestamp is already above every frame in this batch
             s = self._tx.signing
-            s.timestamp = max(s.timestamp, signing_timestamp_now())
+            if self.signing_timestamps is not None:
+                s.timestamp = self.signing_timestamps.advance(s.timestamp)
+            else:
+                s.timestamp = max(s.timestamp, signing_timestamp_now())
         return frames, stamps
 
     # --------------------------------------------------------------------- rx

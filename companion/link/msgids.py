@@ -1,4 +1,4 @@
-"""MAVLink message ids the simulator sends or streams."""
+"""MAVLink message ids by name: those the simulator streams and the daemon requests."""
 
 from __future__ import annotations
 

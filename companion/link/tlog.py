@@ -1,7 +1,8 @@
 """``.tlog`` recording: each frame preceded by its 8-byte big-endian timestamp (us since the Unix epoch).
 
-The timestamps are on the simulator's clock (Unix time at start + simulated time), so a
-log recorded at ``--speed 4`` replays consistently with the frames' own time fields.
+The owner chooses the timestamps: the simulator stamps on its own clock (Unix time at start +
+simulated time), so a log recorded at ``--speed 4`` replays consistently with the frames' own
+time fields; the daemon stamps on the wall clock.
 Files go to disk from a writer thread fed by a bounded queue, so the event loop never
 blocks on the disk.
 """

@@ -54,6 +54,7 @@ class StopReason(Enum):
     DURATION = "duration"
     SIGNAL = "signal"
     REQUESTED = "requested"
+    LINK_LOST = "link-lost"  # tcp client / serial: the peer or the device went away
 
 
 @dataclass(frozen=True, slots=True)
@@ -214,6 +215,11 @@ class MavlinkSimServer:
         if loop is not None:
             loop.call_soon_threadsafe(self.request_stop)
 
+    def _on_link_lost(self, _link: Link, reason: str) -> None:
+        # the simulator serves one link for one run: a vanished peer ends the run (the daemon reconnects)
+        log.warning("t=%.3f MAVLink link lost (%s): stopping", self.sim.t_s, reason)
+        self.request_stop(StopReason.LINK_LOST)
+
     @property
     def bound_url(self) -> str | None:
         return self.link.bound_url if self.link is not None else None
@@ -235,7 +241,8 @@ class MavlinkSimServer:
         wall0 = time.monotonic()
         sim_t0 = self.sim.t_s
         try:
-            self.link = await open_link(self.cfg.url, self.counters, self.codec.new_parser, self._on_rx)
+            self.link = await open_link(self.cfg.url, self.counters, self.codec.new_parser, self._on_rx,
+                                        on_lost=self._on_link_lost)
             log.info("MAVLink %s personality on %s, speed %gx", self.cfg.autopilot.value, self.link.bound_url,
                      self.cfg.speed)
             if self._on_ready is not None:

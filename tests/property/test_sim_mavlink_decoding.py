@@ -1,5 +1,6 @@
 """Properties of the MAVLink simulator's pure parts: setpoint validation never lets a
-non-finite or out-of-range value through, parameter wire encodings round-trip, URLs."""
+non-finite or out-of-range value through, parameter wire encodings round-trip.
+(Link URLs: tests/unit/test_link_urls.py.)"""
 
 from __future__ import annotations
 
@@ -10,7 +11,6 @@ import pytest
 from hypothesis import assume, given
 from hypothesis import strategies as st
 
-from companion.link.urls import LinkKind, parse_url
 from sim.mavlink.params import ParamDef, ParamEncoding, ParamStore, ParamType
 from sim.mavlink.setpoints import (
     MAX_ACC_M_S2,
@@ -112,33 +112,3 @@ def test_param_set_checks_range_type_and_read_only() -> None:
         with pytest.raises(ValueError):
             ps.set(name, ps.from_wire(name, value, wtype))
     assert ps.get("A") == 1.0 and ps.get("C") == 0.5
-
-
-@pytest.mark.parametrize(
-    ("url", "kind", "port"),
-    [
-        ("udpout:127.0.0.1:14540", LinkKind.UDP_OUT, 14540),
-        ("udpin://127.0.0.1:0", LinkKind.UDP_IN, 0),
-        ("tcpin:localhost:5760", LinkKind.TCP_IN, 5760),
-        ("udp:127.0.0.1:14550", LinkKind.UDP_IN, 14550),
-    ],
-)
-def test_parse_url(url: str, kind: LinkKind, port: int) -> None:
-    u = parse_url(url)
-    assert (u.kind, u.port) == (kind, port) and u.host.startswith("127.")
-
-
-@pytest.mark.parametrize(
-    "url",
-    [
-        "udpout:10.0.0.1:14540",
-        "udpout:127.0.0.1:0",
-        "serial:/dev/ttyS0:57600",
-        "udpin:127.0.0.1",
-        "tcpin:0.0.0.0:5760",
-        "udpin:255.255.255.255:1",
-    ],
-)
-def test_parse_url_rejects(url: str) -> None:
-    with pytest.raises(ValueError):
-        parse_url(url)

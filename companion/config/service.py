@@ -54,6 +54,13 @@ def _finite(v: float) -> float:
     return v
 
 
+def _non_empty_path(v: object) -> object:
+    # Path("") is the working directory: an empty value is a mistake, not a path
+    if isinstance(v, str) and not v.strip():
+        raise ValueError("must not be empty")
+    return v
+
+
 def _nonneg_vec3(v: list[float]) -> list[float]:
     if not all(math.isfinite(x) and x >= 0 for x in v):
         raise ValueError("values must be finite and >= 0")
@@ -137,6 +144,8 @@ class VehicleSection(_Strict):
     vehicle_id: str | None = None  # one chunk of the Zenoh keys; default: the vehicle's name
     sysid: int = Field(0, ge=0, le=255)  # the autopilot to follow; 0: the first autopilot heard
 
+    _file = field_validator("file", mode="before")(_non_empty_path)
+
     @field_validator("name")
     @classmethod
     def _name(cls, v: str | None) -> str | None:
@@ -180,6 +189,7 @@ class LinkSection(_Strict):
     autopilot_timeout_s: float = Field(3.0, gt=0, le=60)  # without the autopilot's HEARTBEAT: lost
 
     _url = field_validator("url")(check_link_url)
+    _paths = field_validator("signing_key_file", "signing_timestamp_file", mode="before")(_non_empty_path)
 
     @model_validator(mode="after")
     def _backoff(self) -> LinkSection:
@@ -361,6 +371,8 @@ class AutopilotSection(_Strict):
 class JournalSection(_Strict):
     path: Path | None = None  # events JSONL; none: no journal
     rotate_bytes: int = Field(64 * 1024 * 1024, ge=0)  # 0: never rotate
+
+    _path = field_validator("path", mode="before")(_non_empty_path)
 
     @field_validator("rotate_bytes")
     @classmethod
@@ -592,8 +604,9 @@ def load_service_config(path: Path | None, overrides: Sequence[str] = ()) -> Ser
         base = Path(path).resolve().parent
         for section, key in _PATH_KEYS:
             sect = data.get(section)
-            if isinstance(sect, dict) and isinstance(sect.get(key), str) and not Path(sect[key]).is_absolute():
-                sect[key] = str(base / sect[key])
+            value = sect.get(key) if isinstance(sect, dict) else None
+            if isinstance(sect, dict) and isinstance(value, str) and value.strip() and not Path(value).is_absolute():
+                sect[key] = str(base / value)
     if overrides:
         source += " with --set " + " ".join(overrides)
         data = apply_overrides(data, overrides)

@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import pytest
+from pydantic import BaseModel
 
 from companion.cli import build_parser
 from companion.config.errors import ConfigError
@@ -198,6 +199,8 @@ def test_unknown_key_anywhere_names_the_dotted_key(tmp_path: Path, text: str, ke
     ("[journal]\nrotate_bytes = 100\n", "journal.rotate_bytes"),
     ("[journal]\nrotate_bytes = -1\n", "journal.rotate_bytes"),
     ("[logging]\nlevel = 'loud'\n", "logging.level"),
+    ("[journal]\npath = ''\n", "journal.path"),
+    ("[vehicle]\nfile = ' '\n", "vehicle.file"),
     ("link = 3\n", "link"),
 ])
 def test_bad_value_names_the_dotted_key(tmp_path: Path, text: str, key: str) -> None:
@@ -294,6 +297,7 @@ def test_overrides_are_applied_in_order_and_do_not_touch_the_input() -> None:
     ("link.url=nowhere", "link.url"),
     ("control.envelope.tilt_max_deg=90", "control.envelope.tilt_max_deg"),
     ("control.envelope=3", "control.envelope"),
+    ("journal.path=", "journal.path"),
 ])
 def test_bad_override_value_names_the_key(override: str, key: str) -> None:
     with pytest.raises(ConfigError) as ei:
@@ -458,3 +462,35 @@ def test_the_model_is_frozen() -> None:
     cfg = ServiceConfig()
     with pytest.raises(ValueError):
         cfg.control.rate_hz = 10  # type: ignore[misc]
+
+
+# ----------------------------------------------------------------------------- docs/CONFIG.md
+
+DOC = Path(__file__).resolve().parents[2] / "docs" / "CONFIG.md"
+
+
+def _keys(model: type[BaseModel], prefix: str = "") -> list[str]:
+    out = []
+    for name, f in model.model_fields.items():
+        ann = f.annotation
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            out += _keys(ann, f"{prefix}{name}.")
+        else:
+            out.append(f"{prefix}{name}")
+    return out
+
+
+def test_every_key_is_documented() -> None:
+    text = DOC.read_text()
+    for key in _keys(ServiceConfig):
+        table, _, leaf = key.rpartition(".")
+        assert f"## `[{table}]`" in text or f"`[{table}]`" in text, table
+        assert f"`{leaf}`" in text, key
+
+
+def test_the_documented_example_loads(tmp_path: Path) -> None:
+    text = DOC.read_text().split("## Example", 1)[1].split("\n## ", 1)[0]
+    toml = "\n".join(line[4:] for line in text.splitlines() if line.startswith("    "))
+    cfg = load_service_config(_write(tmp_path, toml))
+    assert cfg.vehicle_settings().vehicle_id == "hexa1"
+    assert cfg.to_controller_params().reaction is ReactionKind.BOUNCE

@@ -6,6 +6,7 @@ Every subcommand has ``--help`` and exits non-zero with a one-line reason on bad
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from collections.abc import Sequence
@@ -35,6 +36,32 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from companion.evaluate.run import run_cli
 
     return run_cli(args)
+
+
+def _run_overrides(args: argparse.Namespace) -> list[str]:
+    """The daemon's flags as config overrides (after the file's values, before ``--set``)."""
+    out = []
+    if args.link:
+        out.append(f"link.url={json.dumps(args.link)}")
+    if args.reaction:
+        out.append(f"control.reaction={json.dumps(args.reaction)}")
+    if args.mode:
+        out.append(f"control.mode={json.dumps(args.mode)}")
+    if args.journal:
+        out.append(f"journal.path={json.dumps(args.journal)}")
+    if args.vehicle:
+        out.append(f"vehicle.name={json.dumps(args.vehicle)}")
+    return out + list(args.set or [])
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from companion.config.service import load_service_config
+    from companion.runtime.app import run_daemon
+
+    cfg = load_service_config(Path(args.config) if args.config else None, _run_overrides(args))
+    if not args.verbose:
+        logging.getLogger().setLevel(cfg.log_level)
+    return run_daemon(cfg, status_stream=sys.stdout if args.status_json else None)
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
@@ -109,6 +136,20 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--offboard", action="store_true", help="the companion flies the reference from the start")
     e.add_argument("--control-rate", type=float, default=100.0, help="companion control rate, Hz (60-250)")
     e.set_defaults(func=_cmd_evaluate)
+
+    d = sub.add_parser("run", help="the companion daemon: MAVLink in, estimation, supervision, reflexes, setpoints out")
+    d.add_argument("--config", metavar="FILE", help="service config TOML (docs/CONFIG.md); default: built-in defaults")
+    d.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)")
+    d.add_argument("--link", metavar="URL", help="MAVLink link: udpin:|udpout:|tcp:|tcpin:HOST:PORT or /dev/ttyX:BAUD")
+    d.add_argument("--reaction", choices=["none", "stop", "bounce", "admittance", "impedance"],
+                   help="collision reflex")
+    d.add_argument("--mode", choices=["monitor", "admittance", "impedance"],
+                   help="monitor: the autopilot flies, the companion reacts; admittance/impedance: interaction control")
+    d.add_argument("--journal", metavar="FILE", help="append events to this JSONL journal (docs/EVENTS.md)")
+    d.add_argument("--vehicle", metavar="NAME", help="vehicle file name (configs/vehicles)")
+    d.add_argument("--status-json", action="store_true",
+                   help="write status (10 Hz) and events as JSON lines on stdout")
+    d.set_defaults(func=_cmd_run)
 
     r = sub.add_parser("report", help="regenerate a results page (docs/ESTIMATION.md, docs/SUPERVISION.md)")
     r.add_argument("which", choices=["estimation", "supervision", "control"])

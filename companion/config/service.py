@@ -365,7 +365,7 @@ class AutopilotSection(_Strict):
     kind: AutopilotChoice = AutopilotChoice.AUTO
     # ArduPilot: GUID_OPTIONS bit 3 makes SET_ATTITUDE_TARGET's thrust a throttle, not a climb rate
     set_guid_options: bool = True
-    return_mode: ReturnMode = ReturnMode.PREVIOUS
+    return_mode: ReturnMode = ReturnMode.HOLD  # "previous" would resume a mission that flew into the obstacle
 
 
 class JournalSection(_Strict):

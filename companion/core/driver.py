@@ -153,7 +153,9 @@ class Driver:
         s = self.state(t_s)
         if s is None:
             return None
-        self._next_t = t_s + self.period_s
+        # anchored schedule: the mean rate is rate_hz even when the IMU period does not divide the control period
+        nxt = self._next_t + self.period_s
+        self._next_t = nxt if nxt > t_s else t_s + self.period_s
         ctrl = self.controller
         for c in self._pending:
             ctrl.collide(c, s)

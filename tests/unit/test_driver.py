@@ -49,10 +49,10 @@ def test_ticks_follow_the_vehicle_clock_at_the_control_rate(vehicle) -> None:  #
     # GIVEN a 250 Hz IMU and a 100 Hz control rate WHEN 2 s of samples arrive THEN one tick per 10 ms
     d = Driver(vehicle, ControllerParams(rate_hz=100.0))
     ticks = run(d, 0.0, 2.0)
-    assert len(ticks) == pytest.approx(2.0 / 0.012, rel=0.02)  # a tick on the first sample at or after each 10 ms
+    assert len(ticks) == pytest.approx(2.0 / 0.01, abs=2)  # the mean rate is the control rate
     gaps = [b.command.t_s - a.command.t_s for a, b in itertools.pairwise(ticks)]
-    assert min(gaps) >= 0.01 - 1e-9
-    assert max(gaps) <= 0.01 + 0.004 + 1e-9
+    assert min(gaps) >= 0.008 - 1e-9  # on the first IMU sample at or after each 10 ms mark
+    assert max(gaps) <= 0.012 + 1e-9
 
 
 def test_no_tick_without_a_state_or_when_disarmed(vehicle) -> None:  # type: ignore[no-untyped-def]

@@ -426,7 +426,7 @@ def test_typed_accessors_defaults() -> None:
                                                    min_rate_fraction=0.5, stale_timeout_s=0.1)
     assert cfg.journal_settings() == JournalSettings(path=None, rotate_bytes=64 * 1024 * 1024)
     ap = cfg.autopilot_settings()
-    assert (ap.kind, ap.set_guid_options, ap.return_mode) == (AutopilotChoice.AUTO, True, ReturnMode.PREVIOUS)
+    assert (ap.kind, ap.set_guid_options, ap.return_mode) == (AutopilotChoice.AUTO, True, ReturnMode.HOLD)
     loop = cfg.control_loop()
     assert (loop.mode, loop.rate_hz, loop.setpoint_rate_hz) == (ControlMode.MONITOR, 100.0, 100.0)
     vs = cfg.vehicle_settings()

@@ -11,6 +11,7 @@ from dataclasses import dataclass, fields
 from enum import Enum
 from typing import Any
 
+from companion.core.estimation.outputs import CalibrationEvent
 from companion.core.frames import Vec3
 
 EVENT_SCHEMA_VERSION = 1
@@ -23,6 +24,12 @@ class EventType(Enum):
     TAKEOFF = "takeoff"
     LANDING = "landing"
     FAULT = "fault"
+    # the daemon's own (docs/EVENTS.md): what the companion did and what happened to the link
+    REFLEX = "reflex"
+    REFLEX_END = "reflex_end"
+    MODE_CHANGE = "mode_change"
+    LINK = "link"
+    CALIBRATION = "calibration"
 
 
 class SurfaceClass(Enum):
@@ -37,6 +44,10 @@ class FaultKind(Enum):
     ISOLATION_FAILED = "isolation_failed"  # the line of action misses the hull
     STALE_INPUT = "stale_input"
     BAD_INPUT = "bad_input"
+    AUTOPILOT_REBOOT = "autopilot_reboot"  # the autopilot's clock went back: everything was reset
+    STREAM_RATE_LOW = "stream_rate_low"  # a requested stream arrives well below its rate (or not at all)
+    COMMAND_FAILED = "command_failed"  # a command to the autopilot was refused or never acknowledged
+    UNSAFE_SETPOINT = "unsafe_setpoint"  # a setpoint failed the encoder's checks and was not sent
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,7 +123,43 @@ class FaultEvent:
     type: EventType = EventType.FAULT
 
 
-Event = CollisionEvent | ContactEvent | TakeoffEvent | LandingEvent | FaultEvent
+@dataclass(frozen=True, slots=True)
+class ReflexEvent:
+    """The companion took over after a collision (``REFLEX``) or its reflex ended (``REFLEX_END``)."""
+
+    t_s: float
+    reaction: str  # none | stop | bounce | admittance | impedance
+    state: str  # the controller state entered (reflex, stabilised, hold, monitor, ...)
+    reason: str  # collision, second_collision, settled, reflex_timeout, ...
+    pos_ned: Vec3  # where the vehicle was, m
+    type: EventType = EventType.REFLEX
+
+
+@dataclass(frozen=True, slots=True)
+class ModeChangeEvent:
+    """The autopilot's flight mode or armed state changed (whoever changed it)."""
+
+    t_s: float
+    old_mode: str  # AutopilotMode values (docs/EVENTS.md)
+    new_mode: str
+    armed: bool
+    custom_mode: int  # the autopilot's own number
+    by_companion: bool  # the companion asked for this change
+    type: EventType = EventType.MODE_CHANGE
+
+
+@dataclass(frozen=True, slots=True)
+class LinkEvent:
+    """The link or the autopilot came or went (``what``: autopilot_found, autopilot_lost, link_lost, link_up)."""
+
+    t_s: float
+    what: str
+    detail: str
+    type: EventType = EventType.LINK
+
+
+Event = (CollisionEvent | ContactEvent | TakeoffEvent | LandingEvent | FaultEvent | ReflexEvent | ModeChangeEvent
+         | LinkEvent)
 
 
 def _plain(v: Any) -> Any:
@@ -127,9 +174,11 @@ def _plain(v: Any) -> Any:
     return v
 
 
-def event_to_dict(ev: Event) -> dict[str, Any]:
-    """JSON-ready dict: ``v``, ``type`` first, non-finite floats as null."""
-    d: dict[str, Any] = {"v": EVENT_SCHEMA_VERSION, "type": ev.type.value}
+def event_to_dict(ev: Event | CalibrationEvent) -> dict[str, Any]:
+    """JSON-ready dict: ``v``, ``type`` first, non-finite floats as null (the estimator's
+    :class:`CalibrationEvent` is type ``calibration``)."""
+    etype = ev.type if not isinstance(ev, CalibrationEvent) else EventType.CALIBRATION
+    d: dict[str, Any] = {"v": EVENT_SCHEMA_VERSION, "type": etype.value}
     for f in fields(ev):
         if f.name != "type":
             d[f.name] = _plain(getattr(ev, f.name))

@@ -1,0 +1,794 @@
+"""The companion daemon (``companion run``): MAVLink in, the one pipeline and driver, setpoints out.
+
+One asyncio loop and a TaskGroup of named tasks:
+
+- ``link``: opens the configured link (UDP, TCP, serial) and reopens it with capped
+  exponential backoff when it drops;
+- ``heartbeat``: our own HEARTBEAT as an onboard controller (component 191);
+- ``setpoints``: the fixed-rate sender on its own timer. Setpoints computed on an IMU
+  sample leave at once from the receive path (lowest latency); this task re-sends the
+  latest one when no new one went out for a period, and never sends one built from
+  stale input: without IMU data for ``stale_timeout_s`` it stops, inhibits reflexes
+  and hands control back;
+- ``watchdog``: the autopilot's HEARTBEAT timeout, measured stream rates against the
+  requested ones;
+- ``loop-lag``: how late the loop wakes up (a blocking call would show here);
+- ``status``: a periodic log line and, with ``status_stream``, machine-readable status.
+
+Received bytes are parsed in the transport callback and handled at once: decode →
+``Pipeline.step`` → ``Driver.on_output`` → encode → send, with no queue between a
+frame's arrival and its setpoint (the kernel's socket buffer is the only queue; a
+loop that falls behind loses datagrams there, counted by the sender's sequence
+numbers). Events are journaled (appended and flushed) before anything else sees
+them; the status stream is keep-latest.
+
+Everything on the vehicle's side runs on the autopilot's clock (message timestamps):
+the control ticks, the estimator, the supervisor. Wall time is used only for what is
+about the link itself: heartbeats, command time-outs, staleness of the stream.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import signal
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any, TextIO
+
+from companion.config.service import ControlMode, ReturnMode, ServiceConfig
+from companion.core.control.command import SetpointCommand
+from companion.core.control.controller import ControlState, Transition
+from companion.core.driver import PRESTREAM_S, Driver, DriverParams, DriverTick
+from companion.core.pipeline import Pipeline, PipelineOutput
+from companion.core.samples import AutopilotMode, AutopilotStateSample, ImuSample
+from companion.core.supervision.events import (
+    Event,
+    FaultEvent,
+    FaultKind,
+    LinkEvent,
+    ModeChangeEvent,
+    ReflexEvent,
+    event_to_dict,
+)
+from companion.io.decode import DecoderConfig, MavlinkDecoder
+from companion.io.encode import (
+    SetpointEncoder,
+    UnsafeSetpoint,
+    encode_set_mode,
+    px4_hold_custom_mode,
+    px4_offboard_custom_mode,
+    set_message_interval,
+)
+from companion.io.journal import Journal
+from companion.link._mav import Message, mav
+from companion.link.codec import LinkCounters, MavCodec
+from companion.link.modes import GUID_OPTIONS_THRUST_AS_THRUST, AutopilotKind, CopterMode
+from companion.link.signing import SigningTimestampStore, load_signing_key
+from companion.link.transport import Link, Peer, open_link
+from companion.link.urls import parse_url
+
+log = logging.getLogger(__name__)
+
+COMMAND_TIMEOUT_S = 1.0  # MAVSDK waits ~2 s; a reflex cannot: retry sooner
+COMMAND_RETRIES = 3
+PARAM_TIMEOUT_S = 1.0
+RATE_CHECK_PERIOD_S = 2.0  # wall seconds between stream-rate checks
+RATE_CHECK_MIN_VEHICLE_S = 1.0  # vehicle seconds a rate is measured over, at least
+LOOP_LAG_PERIOD_S = 0.02
+STATUS_PERIOD_S = 0.1  # status stream (the demo's live view)
+STATUS_LOG_PERIOD_S = 5.0
+RELEASE_ON_EXIT_TIMEOUT_S = 1.0  # hand-back at shutdown: exit within 2 s whatever the autopilot says
+TILT_ENCODER_MARGIN_DEG = 0.5  # the envelope clips to its limit exactly; the encoder's check must not trip on it
+MODE_REQUEST_RETRY_S = 0.2
+
+
+class Authority(Enum):
+    """Who flies the vehicle, as far as the companion knows."""
+
+    AUTOPILOT = "autopilot"
+    REQUESTING = "requesting"  # OFFBOARD / GUIDED asked for, not yet acknowledged
+    COMPANION = "companion"
+    RELEASING = "releasing"  # the hand-back mode asked for
+
+
+@dataclass(frozen=True, slots=True)
+class StreamRequest:
+    name: str
+    msg_id: int
+    hz: float
+
+
+@dataclass(slots=True)
+class DaemonStats:
+    imu_samples: int = 0
+    setpoints_sent: int = 0
+    setpoints_resent: int = 0
+    unsafe_setpoints: int = 0  # refused by the encoder, never sent
+    stale_inhibits: int = 0
+    mode_requests: int = 0
+    command_failures: int = 0
+    reboots: int = 0
+    link_opens: int = 0
+    link_losses: int = 0
+    autopilot_losses: int = 0
+    handler_errors: int = 0
+    events: int = 0
+    loop_lag_max_ms: float = 0.0
+    loop_lag_recent_ms: deque[float] = field(default_factory=lambda: deque(maxlen=500))
+
+    def as_dict(self) -> dict[str, Any]:
+        lag = sorted(self.loop_lag_recent_ms)
+        p99 = lag[min(len(lag) - 1, int(0.99 * len(lag)))] if lag else 0.0
+        return {"imu_samples": self.imu_samples, "setpoints_sent": self.setpoints_sent,
+                "setpoints_resent": self.setpoints_resent, "unsafe_setpoints": self.unsafe_setpoints,
+                "stale_inhibits": self.stale_inhibits, "mode_requests": self.mode_requests,
+                "command_failures": self.command_failures, "reboots": self.reboots, "link_opens": self.link_opens,
+                "link_losses": self.link_losses, "autopilot_losses": self.autopilot_losses,
+                "handler_errors": self.handler_errors, "events": self.events,
+                "loop_lag_max_ms": round(self.loop_lag_max_ms, 3), "loop_lag_p99_ms": round(p99, 3)}
+
+
+class Daemon:
+    """One vehicle, one link. ``await run()`` until SIGINT / SIGTERM / :meth:`request_stop`."""
+
+    def __init__(self, cfg: ServiceConfig, *, status_stream: TextIO | None = None,
+                 on_setpoint: Callable[[SetpointCommand, float], None] | None = None) -> None:
+        self.cfg = cfg
+        self.vehicle = cfg.vehicle_params()
+        self.vs = cfg.vehicle_settings()
+        self.ls = cfg.link_settings()
+        self.ss = cfg.stream_settings()
+        self.cl = cfg.control_loop()
+        self.aps = cfg.autopilot_settings()
+        self.url = parse_url(self.ls.url)
+        self.params = cfg.to_controller_params()
+        self.pipeline = Pipeline(self.vehicle, cfg.to_pipeline_config())
+        self.driver = Driver(self.vehicle, self.params, DriverParams(prestream_s=PRESTREAM_S))
+        self.status_stream = status_stream
+        self._on_setpoint = on_setpoint  # (command, perf_counter at send): benchmarks and tests
+        self.stats = DaemonStats()
+        self.counters = LinkCounters()
+        key = load_signing_key(self.ls.signing_key_file) if self.ls.signing_key_file is not None else None
+        self._ts_store = (SigningTimestampStore(self.ls.signing_timestamp_file)
+                          if key is not None and self.ls.signing_timestamp_file is not None else None)
+        self.codec = MavCodec(self.ls.own_sysid or 1, self.ls.own_compid, self.counters, key, self._ts_store)
+        kind = None if self.aps.kind.value == "auto" else AutopilotKind(self.aps.kind.value)
+        self.decoder = MavlinkDecoder(DecoderConfig(self.vehicle, sysid=self.vs.sysid or None, autopilot=kind,
+                                                    imu_period_s=1.0 / self.ss.imu_hz if self.ss.imu_hz > 0 else None))
+        js = cfg.journal_settings()
+        self.journal = (Journal(js.path, rotate_bytes=js.rotate_bytes or 1 << 62) if js.path is not None else None)
+        self.link: Link | None = None
+        self.authority = Authority.AUTOPILOT
+        self.autopilot_kind: AutopilotKind | None = kind
+        self.target: tuple[int, int] | None = None  # the followed autopilot (sysid, compid)
+        self.ap_state: AutopilotStateSample | None = None
+        self.encoder: SetpointEncoder | None = None
+        self.last_estimate: tuple[float, tuple[float, float, float], tuple[float, float, float]] | None = None
+        self.events: list[dict[str, Any]] = []  # this run's, for the summary (bounded by what a flight produces)
+        self._stop: asyncio.Event | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._acks: dict[int, asyncio.Future[int]] = {}
+        self._params: dict[str, asyncio.Future[tuple[float, int]]] = {}
+        self._last_imu_wall = -math.inf
+        self._last_hb_wall = -math.inf
+        self._autopilot_present = False
+        self._inhibited = False
+        self._override = False  # the operator took control away: interaction mode does not grab it back
+        self._last_cmd: SetpointCommand | None = None
+        self._last_sp_wall = -math.inf
+        self._mode_task: asyncio.Task[None] | None = None
+        self._config_task: asyncio.Task[None] | None = None
+        self._next_request_wall = 0.0
+        self._return_custom_mode: int | None = None
+        self._requested: list[StreamRequest] = []
+        self._rate_counts: dict[int, int] = {}
+        self._rate_window: tuple[float, dict[int, int]] | None = None
+        self.measured_hz: dict[str, float] = {}
+        self._low_streams: set[str] = set()
+        self._tasks: set[asyncio.Task[Any]] = set()
+
+    # ================================================================ events
+    def _emit(self, ev: Event | dict[str, Any]) -> None:
+        """Journal first (appended and flushed), then the status stream and the log."""
+        d = ev if isinstance(ev, dict) else event_to_dict(ev)
+        if self.journal is not None:
+            d["seq"] = self.journal.append(d)
+        self.stats.events += 1
+        self.events.append(d)
+        if self.status_stream is not None:
+            self._write_status({"kind": "event", **d})
+        log.info("event %s t=%.3f %s", d.get("type"), d.get("t_s") or 0.0,
+                 {k: v for k, v in d.items() if k not in ("v", "type", "t_s", "settings", "seq")})
+
+    def _write_status(self, d: dict[str, Any]) -> None:
+        s = self.status_stream
+        if s is None:
+            return
+        try:
+            s.write(json.dumps(d, separators=(",", ":")) + "\n")
+            s.flush()
+        except (OSError, ValueError):  # the reader went away: keep flying, stop writing
+            self.status_stream = None
+
+    def _t(self) -> float:
+        return self.decoder.t_latest_s if math.isfinite(self.decoder.t_latest_s) else 0.0
+
+    # ================================================================== send
+    def _send(self, msg: Message) -> None:
+        link = self.link
+        self.codec.send(msg, int(time.time() * 1e6))
+        frames, _ = self.codec.take()
+        if link is None or not frames:
+            return
+        link.send_frames(frames)
+        c = self.counters
+        c.tx_frames += len(frames)
+        c.tx_bytes += sum(len(f) for f in frames)
+
+    def _send_setpoint(self, cmd: SetpointCommand, resend: bool = False) -> bool:
+        enc = self.encoder
+        if enc is None or self.link is None:
+            return False
+        try:
+            msg = enc.encode(self.codec.mav, cmd, max(0, round(cmd.t_s * 1000.0)))
+        except UnsafeSetpoint as e:
+            self.stats.unsafe_setpoints += 1
+            if self.stats.unsafe_setpoints <= 10 or self.stats.unsafe_setpoints % 1000 == 0:
+                self._emit(FaultEvent(cmd.t_s, FaultKind.UNSAFE_SETPOINT, str(e)))
+            return False
+        self._send(msg)
+        now = time.perf_counter()
+        self._last_sp_wall = time.monotonic()
+        if resend:
+            self.stats.setpoints_resent += 1
+        else:
+            self.stats.setpoints_sent += 1
+        if self._on_setpoint is not None:
+            self._on_setpoint(cmd, now)
+        return True
+
+    async def _command(self, msg: Message, command: int, what: str) -> bool:
+        """Send a COMMAND_LONG and wait for its COMMAND_ACK (retried); a refusal is a fault event."""
+        assert self._loop is not None
+        result: int | None = None
+        for _ in range(COMMAND_RETRIES):
+            fut: asyncio.Future[int] = self._loop.create_future()
+            self._acks[command] = fut
+            self._send(msg)
+            try:
+                async with asyncio.timeout(COMMAND_TIMEOUT_S):
+                    result = await fut
+            except TimeoutError:
+                result = None
+                continue
+            finally:
+                self._acks.pop(command, None)
+            if result == mav.MAV_RESULT_ACCEPTED:
+                return True
+            break  # refused: retrying the same command will not change the answer now
+        self.stats.command_failures += 1
+        self._emit(FaultEvent(self._t(), FaultKind.COMMAND_FAILED,
+                              f"{what}: {'no COMMAND_ACK' if result is None else f'result {result}'}"))
+        return False
+
+    async def _param(self, name: str, value: float | None = None, ptype: int = mav.MAV_PARAM_TYPE_INT32
+                     ) -> tuple[float, int] | None:
+        """Read (``value`` None) or set a parameter; the PARAM_VALUE the autopilot answers with."""
+        assert self._loop is not None and self.target is not None
+        sysid, compid = self.target
+        for _ in range(COMMAND_RETRIES):
+            fut: asyncio.Future[tuple[float, int]] = self._loop.create_future()
+            self._params[name] = fut
+            if value is None:
+                self._send(self.codec.mav.param_request_read_encode(sysid, compid, name.encode(), -1))
+            else:
+                self._send(self.codec.mav.param_set_encode(sysid, compid, name.encode(), float(value), ptype))
+            try:
+                async with asyncio.timeout(PARAM_TIMEOUT_S):
+                    return await fut
+            except TimeoutError:
+                continue
+            finally:
+                self._params.pop(name, None)
+        return None
+
+    # ============================================================= receive
+    def _on_rx(self, peer: Peer, data: bytes) -> None:
+        for msg in self.codec.decode(peer.parser, data, peer.datagram):
+            try:
+                self._handle(msg)
+            except Exception:  # bad input never stops the daemon
+                self.stats.handler_errors += 1
+                if self.stats.handler_errors <= 10:
+                    log.exception("handling %s failed", msg.get_type())
+
+    def _handle(self, msg: Message) -> None:
+        mid = msg.get_msgId()
+        if mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
+            self._on_ack(msg)
+            return
+        if mid == mav.MAVLINK_MSG_ID_PARAM_VALUE:
+            self._on_param_value(msg)
+            return
+        sample = self.decoder.decode(msg)
+        if self.decoder.take_reboot():
+            self._on_reboot()
+        if mid == mav.MAVLINK_MSG_ID_HEARTBEAT and self.decoder.source is not None \
+                and (msg.get_srcSystem(), msg.get_srcComponent()) == self.decoder.source:
+            self._on_autopilot_heartbeat()
+        if sample is None:
+            return
+        self._rate_counts[mid] = self._rate_counts.get(mid, 0) + 1
+        if isinstance(sample, ImuSample):
+            self._on_imu(sample)
+        elif isinstance(sample, AutopilotStateSample):
+            self.pipeline.push(sample)
+            self._on_autopilot_state(sample)
+        else:
+            self.pipeline.push(sample)
+
+    def _on_ack(self, msg: Message) -> None:
+        if self.target is not None and msg.get_srcSystem() != self.target[0]:
+            return
+        if msg.result == mav.MAV_RESULT_IN_PROGRESS:
+            return
+        fut = self._acks.get(msg.command)
+        if fut is not None and not fut.done():
+            fut.set_result(int(msg.result))
+
+    def _on_param_value(self, msg: Message) -> None:
+        name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
+        fut = self._params.get(name.rstrip("\x00"))
+        if fut is not None and not fut.done():
+            fut.set_result((float(msg.param_value), int(msg.param_type)))
+
+    def _on_imu(self, s: ImuSample) -> None:
+        self._last_imu_wall = time.monotonic()
+        self.stats.imu_samples += 1
+        if self._inhibited:
+            self._inhibited = False
+            log.info("t=%.3f IMU stream back: reflexes enabled", s.t_s)
+        out = self.pipeline.step(s)
+        self.driver.on_gyro(s.gyro_b)
+        self._on_output(out)
+
+    def _on_output(self, out: PipelineOutput) -> None:
+        e = out.estimate
+        if e is not None and e.valid:
+            self.last_estimate = (e.t_s, e.force_ned, e.torque_ned)
+        for ev in out.events:
+            self._emit(ev)
+        for c in out.calibration:
+            self._emit(event_to_dict(c))
+        tick = self.driver.on_output(out)
+        if tick is not None:
+            self._on_tick(tick)
+
+    # =========================================================== control
+    def _on_tick(self, tick: DriverTick) -> None:
+        for tr in tick.transitions:
+            self._on_transition(tr)
+        cmd = tick.command
+        self._last_cmd = cmd
+        ardupilot = self.autopilot_kind is AutopilotKind.ARDUPILOT
+        flying_us = self.authority in (Authority.COMPANION, Authority.REQUESTING)
+        # PX4: stream from the start (OFFBOARD needs > 1 s of stream); ArduPilot's GUIDED needs none, and a
+        # hold-here stream would steer a vehicle someone else put in GUIDED
+        if not ardupilot or flying_us or tick.want_control:
+            self._send_setpoint(cmd)
+        state = tick.output.state
+        if flying_us and self.cl.mode is ControlMode.MONITOR and state in (ControlState.HOLD, ControlState.MONITOR):
+            self._release("reflex_end")
+        elif tick.want_control and self.authority is Authority.AUTOPILOT and not self._inhibited:
+            if self.cl.mode is not ControlMode.MONITOR and self._override:
+                return  # the operator took interaction control away: not grabbed back unasked
+            self._request_control()
+
+    def _on_transition(self, tr: Transition) -> None:
+        pos = self.driver.state(tr.t_s)
+        p = pos.pos_ned if pos is not None else (math.nan, math.nan, math.nan)
+        reaction = self.params.reaction.value
+        if tr.new is ControlState.REFLEX:
+            self._emit(ReflexEvent(tr.t_s, reaction, tr.new.value, tr.reason.value, p))
+        elif tr.old is ControlState.REFLEX:
+            from companion.core.supervision.events import EventType
+
+            self._emit(ReflexEvent(tr.t_s, reaction, tr.new.value, tr.reason.value, p, EventType.REFLEX_END))
+
+    def _takeover_mode(self) -> int:
+        if self.autopilot_kind is AutopilotKind.ARDUPILOT:
+            return int(CopterMode.GUIDED)
+        return px4_offboard_custom_mode()
+
+    def _hold_mode(self) -> int:
+        if self.autopilot_kind is AutopilotKind.ARDUPILOT:
+            return int(CopterMode.LOITER)
+        return px4_hold_custom_mode()
+
+    def _request_control(self) -> None:
+        now = time.monotonic()
+        if self.target is None or self.autopilot_kind is None or self.encoder is None:
+            return
+        if (self._mode_task is not None and not self._mode_task.done()) or now < self._next_request_wall:
+            return
+        st = self.ap_state
+        if st is not None and st.mode is not AutopilotMode.OFFBOARD:
+            self._return_custom_mode = st.custom_mode
+            self._return_mode = st.mode
+        self.authority = Authority.REQUESTING
+        self.stats.mode_requests += 1
+        self._mode_task = self._spawn(self._set_mode(self._takeover_mode(), Authority.COMPANION, "take control"),
+                                      "mode-request")
+
+    def _release(self, reason: str) -> None:
+        """Hand control back to the autopilot (the mode it was in, or its hold mode)."""
+        if self.authority in (Authority.AUTOPILOT, Authority.RELEASING):
+            return
+        self.driver.hand_back()
+        self._last_cmd = None
+        target = self._hold_mode()
+        prev = self._return_custom_mode
+        if (self.aps.return_mode is ReturnMode.PREVIOUS and prev is not None
+                and getattr(self, "_return_mode", None) not in (None, AutopilotMode.OFFBOARD, AutopilotMode.OTHER)):
+            target = prev
+        log.info("t=%.3f handing control back (%s)", self._t(), reason)
+        self.authority = Authority.RELEASING
+        if self._mode_task is not None and not self._mode_task.done():
+            self._mode_task.cancel()
+        self._mode_task = self._spawn(self._set_mode(target, Authority.AUTOPILOT, f"hand back ({reason})"),
+                                      "mode-release")
+
+    async def _set_mode(self, custom_mode: int, on_success: Authority, what: str) -> None:
+        assert self.target is not None and self.autopilot_kind is not None
+        msg = encode_set_mode(self.codec.mav, self.autopilot_kind, custom_mode, target_system=self.target[0],
+                              target_component=self.target[1])
+        ok = await self._command(msg, mav.MAV_CMD_DO_SET_MODE, what)
+        if ok:
+            self.authority = on_success
+        elif on_success is Authority.COMPANION:
+            self.authority = Authority.AUTOPILOT
+            self._next_request_wall = time.monotonic() + MODE_REQUEST_RETRY_S
+        else:
+            # the hand-back was refused or unanswered: stop streaming engaged setpoints either way; the
+            # autopilot's own offboard-loss failsafe takes over
+            self.authority = Authority.AUTOPILOT
+
+    def _on_autopilot_state(self, st: AutopilotStateSample) -> None:
+        old = self.ap_state
+        self.ap_state = st
+        if old is not None and old.mode is st.mode and old.armed == st.armed and old.custom_mode == st.custom_mode:
+            return
+        by_us = self.authority in (Authority.REQUESTING, Authority.RELEASING)
+        self._emit(ModeChangeEvent(st.t_s, old.mode.value if old is not None else "unknown", st.mode.value,
+                                   st.armed, st.custom_mode, by_us))
+        if st.mode is AutopilotMode.OFFBOARD and self.authority is Authority.REQUESTING:
+            self.authority = Authority.COMPANION
+        elif self.authority is Authority.COMPANION and st.mode is not AutopilotMode.OFFBOARD:
+            # the operator, an RC switch or a failsafe took over: respect it
+            log.warning("t=%.3f the autopilot left %s (%s): control is the autopilot's", st.t_s,
+                        AutopilotMode.OFFBOARD.value, st.mode.value)
+            self.authority = Authority.AUTOPILOT
+            self.driver.hand_back()
+            self._override = True
+        if not st.armed and self.authority is not Authority.AUTOPILOT:
+            self.authority = Authority.AUTOPILOT
+            self.driver.hand_back()
+
+    # ======================================================== autopilot
+    def _on_autopilot_heartbeat(self) -> None:
+        self._last_hb_wall = time.monotonic()
+        if self._autopilot_present:
+            return
+        self._autopilot_present = True
+        src = self.decoder.source
+        assert src is not None
+        self.target = src
+        self.autopilot_kind = self.decoder.autopilot or self.autopilot_kind
+        if self.ls.own_sysid is None:
+            self.codec.mav.srcSystem = src[0]
+        if self.autopilot_kind is AutopilotKind.ARDUPILOT:
+            self.driver.dp = DriverParams(fly_reference=self.driver.dp.fly_reference, prestream_s=0.0)
+        kind = self.autopilot_kind.value if self.autopilot_kind is not None else "unknown"
+        self._emit(LinkEvent(self._t(), "autopilot_found", f"{kind} system {src[0]} component {src[1]}"))
+        self._configure()
+
+    def _configure(self) -> None:
+        if self._config_task is not None and not self._config_task.done():
+            self._config_task.cancel()
+        self._config_task = self._spawn(self._configure_autopilot(), "configure")
+
+    def _streams(self) -> list[StreamRequest]:
+        ss = self.ss
+        outputs = (("SERVO_OUTPUT_RAW", mav.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW)
+                   if self.autopilot_kind is AutopilotKind.ARDUPILOT
+                   else ("ACTUATOR_OUTPUT_STATUS", mav.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS))
+        out = [StreamRequest("HIGHRES_IMU", mav.MAVLINK_MSG_ID_HIGHRES_IMU, ss.imu_hz),
+               StreamRequest("ATTITUDE_QUATERNION", mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, ss.attitude_hz),
+               StreamRequest("LOCAL_POSITION_NED", mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, ss.position_hz),
+               StreamRequest(outputs[0], outputs[1], ss.motor_outputs_hz),
+               StreamRequest("EXTENDED_SYS_STATE", mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, ss.extended_sys_state_hz)]
+        return [s for s in out if s.hz > 0]
+
+    async def _configure_autopilot(self) -> None:
+        """Streams by SET_MESSAGE_INTERVAL (each acknowledged), then the setpoint encoding."""
+        assert self.target is not None
+        sysid, compid = self.target
+        self._requested = self._streams()
+        for s in self._requested:
+            msg = set_message_interval(self.codec.mav, s.msg_id, s.hz, target_system=sysid, target_component=compid)
+            await self._command(msg, mav.MAV_CMD_SET_MESSAGE_INTERVAL, f"stream {s.name} at {s.hz:g} Hz")
+        climb_rate = False
+        up, down = 2.5, 1.5
+        if self.autopilot_kind is AutopilotKind.ARDUPILOT:
+            got = await self._param("GUID_OPTIONS")
+            opts = int(got[0]) if got is not None else 0
+            if not opts & GUID_OPTIONS_THRUST_AS_THRUST and self.aps.set_guid_options:
+                got = await self._param("GUID_OPTIONS", opts | GUID_OPTIONS_THRUST_AS_THRUST,
+                                        got[1] if got is not None else mav.MAV_PARAM_TYPE_INT32)
+                opts = int(got[0]) if got is not None else opts
+            climb_rate = not opts & GUID_OPTIONS_THRUST_AS_THRUST
+            if climb_rate:
+                for name in ("WPNAV_SPEED_UP", "WPNAV_SPEED_DN"):
+                    v = await self._param(name)
+                    if v is not None and math.isfinite(v[0]) and v[0] > 0:
+                        if name.endswith("UP"):
+                            up = v[0] / 100.0
+                        else:
+                            down = v[0] / 100.0
+                log.warning("ArduPilot GUID_OPTIONS bit 3 is clear: SET_ATTITUDE_TARGET thrust is sent as a climb "
+                            "rate (up %.2f m/s, down %.2f m/s at the limits)", up, down)
+        assert self.autopilot_kind is not None
+        self.encoder = SetpointEncoder(self.autopilot_kind, sysid, compid,
+                                       self.params.envelope.tilt_max_deg + TILT_ENCODER_MARGIN_DEG,
+                                       thrust_is_climb_rate=climb_rate, climb_up_m_s=up, climb_down_m_s=down,
+                                       max_rate_rad_s=self.params.max_rate_rad_s + 1e-6)
+        log.info("autopilot configured: %d streams, setpoints %s", len(self._requested),
+                 "as climb rate" if climb_rate else "as normalised thrust")
+
+    def _on_reboot(self) -> None:
+        self.stats.reboots += 1
+        t = self._t()
+        if self.authority is not Authority.AUTOPILOT:
+            self.authority = Authority.AUTOPILOT
+        self.pipeline.reset()
+        self.driver.hand_back()
+        self._last_cmd = None
+        self.ap_state = None
+        self._rate_window = None
+        self._emit(FaultEvent(t, FaultKind.AUTOPILOT_REBOOT, "the autopilot's clock went back: state reset"))
+        if self.target is not None:
+            self._configure()
+
+    # ============================================================== tasks
+    def _spawn(self, coro: Any, name: str) -> asyncio.Task[Any]:
+        t = asyncio.get_running_loop().create_task(coro, name=name)
+        self._tasks.add(t)
+        t.add_done_callback(self._tasks.discard)
+        return t
+
+    async def _sleep(self, s: float) -> bool:
+        """Sleep ``s`` or until stop; True if stopping."""
+        assert self._stop is not None
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(s):
+                await self._stop.wait()
+        return self._stop.is_set()
+
+    async def _link_task(self) -> None:
+        backoff = self.ls.reconnect_backoff_initial_s
+        while not self._stop.is_set():  # type: ignore[union-attr]
+            try:
+                link = await open_link(self.url, self.counters, self.codec.new_parser, self._on_rx)
+            except OSError as e:
+                log.warning("MAVLink %s: cannot open (%s); retrying in %.1f s", self.url, e, backoff)
+                if await self._sleep(backoff):
+                    return
+                backoff = min(2.0 * backoff, self.ls.reconnect_backoff_max_s)
+                continue
+            backoff = self.ls.reconnect_backoff_initial_s
+            self.link = link
+            self.stats.link_opens += 1
+            self._emit(LinkEvent(self._t(), "link_up", link.bound_url))
+            self._send(self._heartbeat())
+            stop_wait = asyncio.ensure_future(self._stop.wait())  # type: ignore[union-attr]
+            lost_wait = asyncio.ensure_future(link.lost.wait())
+            try:
+                await asyncio.wait({stop_wait, lost_wait}, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                stop_wait.cancel()
+                lost_wait.cancel()
+            if self._stop.is_set():  # type: ignore[union-attr]
+                return
+            self.stats.link_losses += 1
+            self.link = None
+            self._emit(LinkEvent(self._t(), "link_lost", link.lost_reason or "lost"))
+            link.close()
+            self._lose_autopilot("link lost")
+
+    def _heartbeat(self) -> Message:
+        state = mav.MAV_STATE_ACTIVE if self.authority is Authority.COMPANION else mav.MAV_STATE_STANDBY
+        return self.codec.mav.heartbeat_encode(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0,
+                                               state, 3)
+
+    async def _heartbeat_task(self) -> None:
+        period = 1.0 / self.ls.heartbeat_hz
+        while not await self._sleep(period):
+            self._send(self._heartbeat())
+
+    async def _setpoint_task(self) -> None:
+        period = 1.0 / self.cl.setpoint_rate_hz
+        while not await self._sleep(period):
+            now = time.monotonic()
+            stale = now - self._last_imu_wall > self.ss.stale_timeout_s
+            if stale:
+                if not self._inhibited and self._autopilot_present and self.stats.imu_samples > 0:
+                    self._inhibited = True
+                    self.stats.stale_inhibits += 1
+                    self._emit(FaultEvent(self._t(), FaultKind.STALE_INPUT,
+                                          f"no IMU sample for {self.ss.stale_timeout_s:g} s: reflexes inhibited"))
+                    if self.authority in (Authority.COMPANION, Authority.REQUESTING):
+                        self._release("stale input")
+                    else:
+                        self.driver.hand_back()
+                continue  # never a setpoint built from stale data
+            cmd = self._last_cmd
+            if cmd is None or now - self._last_sp_wall < period:
+                continue
+            flying_us = self.authority in (Authority.COMPANION, Authority.REQUESTING)
+            if self.autopilot_kind is AutopilotKind.ARDUPILOT and not flying_us:
+                continue
+            self._send_setpoint(cmd, resend=True)
+
+    async def _watchdog_task(self) -> None:
+        while not await self._sleep(RATE_CHECK_PERIOD_S / 4):
+            now = time.monotonic()
+            if self._autopilot_present and now - self._last_hb_wall > self.ls.autopilot_timeout_s:
+                self._lose_autopilot(f"no HEARTBEAT for {self.ls.autopilot_timeout_s:g} s")
+            self._check_rates()
+
+    def _lose_autopilot(self, why: str) -> None:
+        if not self._autopilot_present:
+            return
+        self._autopilot_present = False
+        self.stats.autopilot_losses += 1
+        self.authority = Authority.AUTOPILOT
+        self.driver.hand_back()
+        self._last_cmd = None
+        self._emit(LinkEvent(self._t(), "autopilot_lost", why))
+
+    def _check_rates(self) -> None:
+        t = self.decoder.t_latest_s
+        if not math.isfinite(t) or not self._requested:
+            return
+        if self._rate_window is None:
+            self._rate_window = (t, dict(self._rate_counts))
+            return
+        t0, c0 = self._rate_window
+        span = t - t0
+        if span < RATE_CHECK_MIN_VEHICLE_S:
+            return
+        self._rate_window = (t, dict(self._rate_counts))
+        for s in self._requested:
+            hz = (self._rate_counts.get(s.msg_id, 0) - c0.get(s.msg_id, 0)) / span
+            self.measured_hz[s.name] = round(hz, 1)
+            low = hz < self.ss.min_rate_fraction * s.hz
+            if low and s.name not in self._low_streams:
+                self._low_streams.add(s.name)
+                self._emit(FaultEvent(t, FaultKind.STREAM_RATE_LOW,
+                                      f"{s.name}: {hz:.1f} Hz measured, {s.hz:g} Hz requested"))
+            elif not low:
+                self._low_streams.discard(s.name)
+
+    async def _loop_lag_task(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            t0 = loop.time()
+            if await self._sleep(LOOP_LAG_PERIOD_S):
+                return
+            lag_ms = max(0.0, (loop.time() - t0 - LOOP_LAG_PERIOD_S) * 1e3)
+            self.stats.loop_lag_recent_ms.append(lag_ms)
+            if lag_ms > self.stats.loop_lag_max_ms:
+                self.stats.loop_lag_max_ms = lag_ms
+                if lag_ms > 50.0:
+                    log.warning("event loop stalled for %.0f ms", lag_ms)
+
+    def status(self) -> dict[str, Any]:
+        st = self.ap_state
+        e = self.last_estimate
+        return {
+            "kind": "status", "t_s": round(self._t(), 4), "authority": self.authority.value,
+            "control_state": self.driver.controller.state.value,
+            "autopilot": self.autopilot_kind.value if self.autopilot_kind is not None else None,
+            "mode": st.mode.value if st is not None else None, "armed": st.armed if st is not None else None,
+            "force_ned": [round(x, 4) for x in e[1]] if e is not None else None,
+            "torque_ned": [round(x, 5) for x in e[2]] if e is not None else None,
+            "inhibited": self._inhibited, "streams_hz": self.measured_hz,
+            "reflexes": self.driver.controller.reflexes, "stats": self.stats.as_dict(),
+            "link": self.counters.drops(),
+        }
+
+    async def _status_task(self) -> None:
+        last_log = time.monotonic()
+        period = STATUS_PERIOD_S if self.status_stream is not None else STATUS_LOG_PERIOD_S
+        while not await self._sleep(period):
+            if self.status_stream is not None:
+                self._write_status(self.status())
+            now = time.monotonic()
+            if now - last_log >= STATUS_LOG_PERIOD_S:
+                last_log = now
+                s = self.status()
+                log.info("t=%.1f %s/%s mode %s, imu %d, setpoints %d(+%d resent), streams %s, lag max %.1f ms",
+                         s["t_s"], s["authority"], s["control_state"], s["mode"], self.stats.imu_samples,
+                         self.stats.setpoints_sent, self.stats.setpoints_resent, self.measured_hz,
+                         self.stats.loop_lag_max_ms)
+
+    # ================================================================ run
+    def request_stop(self) -> None:
+        if self._stop is not None:
+            self._stop.set()
+
+    def request_stop_threadsafe(self) -> None:
+        loop = self._loop
+        if loop is not None:
+            loop.call_soon_threadsafe(self.request_stop)
+
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        self._loop = loop
+        self._stop = asyncio.Event()
+        signals: list[signal.Signals] = []
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, self.request_stop)
+                signals.append(sig)
+            except (NotImplementedError, RuntimeError, ValueError):
+                break  # not the main thread: stopped by request_stop_threadsafe()
+        log.info("companion daemon: link %s, mode %s, reaction %s, vehicle %s", self.url, self.cl.mode.value,
+                 self.params.reaction.value, self.vs.vehicle_id)
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._link_task(), name="link")
+                tg.create_task(self._heartbeat_task(), name="heartbeat")
+                tg.create_task(self._setpoint_task(), name="setpoints")
+                tg.create_task(self._watchdog_task(), name="watchdog")
+                tg.create_task(self._loop_lag_task(), name="loop-lag")
+                tg.create_task(self._status_task(), name="status")
+                await self._stop.wait()
+                await self._shutdown()
+        finally:
+            for sig in signals:
+                loop.remove_signal_handler(sig)
+            for t in list(self._tasks):
+                t.cancel()
+            if self.link is not None:
+                self.link.close()
+            if self.journal is not None:
+                self.journal.close()
+            if self._ts_store is not None:
+                self._ts_store.close()
+        log.info("companion daemon stopped: %s", self.stats.as_dict())
+        return 0
+
+    async def _shutdown(self) -> None:
+        """Control handed back (bounded wait), then the tasks end."""
+        if self.authority in (Authority.COMPANION, Authority.REQUESTING) and self.target is not None:
+            self.authority = Authority.COMPANION
+            self._release("shutdown")
+            if self._mode_task is not None:
+                with contextlib.suppress(TimeoutError, asyncio.CancelledError):
+                    async with asyncio.timeout(RELEASE_ON_EXIT_TIMEOUT_S):
+                        await asyncio.shield(self._mode_task)
+        if self.status_stream is not None:
+            self._write_status(self.status())
+
+
+def run_daemon(cfg: ServiceConfig, *, status_stream: TextIO | None = None) -> int:
+    return asyncio.run(Daemon(cfg, status_stream=status_stream).run())
+

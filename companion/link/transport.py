@@ -49,6 +49,9 @@ SERIAL_READ_BYTES = 4096
 # a deep queue means setpoints arriving seconds late, which is worse than losing them.
 SERIAL_MAX_BACKLOG_S = 0.25
 SERIAL_MIN_BACKLOG_BYTES = 2048  # at least a few whole frames, whatever the baud rate
+# A link must stay up this long before the reconnect backoff starts again from its initial delay:
+# a peer that accepts and drops at once must not be hammered at the shortest interval.
+LINK_STABLE_S = 5.0
 
 
 class TokenBucket:
@@ -604,8 +607,9 @@ class LinkKeeper:
 
     def __init__(self, url: LinkUrl, counters: LinkCounters, new_parser: ParserFactory, on_rx: RxCallback, *,
                  backoff: Backoff | None = None, on_up: Callable[[Link], None] | None = None,
-                 on_down: Callable[[str], None] | None = None) -> None:
+                 on_down: Callable[[str], None] | None = None, stable_s: float = LINK_STABLE_S) -> None:
         self.url = url
+        self.stable_s = stable_s
         self.counters = counters
         self._new_parser = new_parser
         self._on_rx = on_rx
@@ -641,7 +645,7 @@ class LinkKeeper:
                     await asyncio.sleep(delay)
                     continue
                 failing = False
-                self.backoff.reset()
+                t_up_s = time.monotonic()
                 self.link = link
                 self.opens += 1
                 self.up.set()
@@ -655,6 +659,8 @@ class LinkKeeper:
                     self.link = None
                     link.close()
                 reason = link.lost_reason or "lost"
+                if time.monotonic() - t_up_s >= self.stable_s:
+                    self.backoff.reset()
                 if self._on_down is not None:
                     self._on_down(reason)
                 await asyncio.sleep(self.backoff.next_delay_s())

@@ -11,7 +11,7 @@ from pathlib import Path
 from companion.link.modes import AutopilotKind
 from companion.link.signing import load_signing_key
 from companion.link.urls import parse_url
-from sim.mavlink.server import MavlinkSimServer, ServerConfig
+from sim.mavlink.server import MavlinkSimServer, ServerConfig, StopReason
 from sim.runner import write_truth
 from sim.scenario import Scenario
 from sim.simulator import Simulator
@@ -77,4 +77,4 @@ def run_mavlink_sim(scenario: Scenario, args: argparse.Namespace) -> int:
         log.info("truth written to %s", truth_dir)
     log.info("%s: %.2f s simulated in %.2f s wall (%.2fx); stopped by %s", scenario.name, stats.sim_time_s,
              stats.wall_time_s, stats.real_time_factor, stats.stop_reason.value)
-    return 0
+    return 1 if stats.stop_reason is StopReason.LINK_LOST else 0

@@ -1,0 +1,128 @@
+"""``companion replay LOG|DIR... [--config FILE] [--vehicle NAME|FILE] [--out DIR] [--plot] [--workers N]``.
+
+Register with ``add_replay_parser(subparsers)`` in ``companion/cli.py``. Each log gets
+``OUT/<log file name>/`` with events.jsonl, wrench.csv, summary.json (and replay.png with
+--plot). A directory is searched (recursively) for .ulg, .bin and .tlog files and replayed
+by ``--workers`` processes; one summary table at the end. Exit status: 0 when at least one log
+gave estimates, 1 (with a one-line reason) when nothing usable was left.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from companion.replay.config import load_replay_config
+from companion.replay.driver import LOG_SUFFIXES, ReplayOptions, replay_log
+from companion.replay.outputs import write_outputs
+
+
+def find_logs(inputs: list[str]) -> list[Path]:
+    logs: list[Path] = []
+    for s in inputs:
+        p = Path(s)
+        if p.is_dir():
+            logs.extend(sorted(q for q in p.rglob("*") if q.is_file() and q.suffix.lower() in LOG_SUFFIXES))
+        else:
+            logs.append(p)  # any file given by name is tried (and reported if it is no log)
+    seen: set[Path] = set()
+    out = []
+    for q in logs:
+        if q.resolve() not in seen:
+            seen.add(q.resolve())
+            out.append(q)
+    return out
+
+
+def _out_dir(root: Path, log: Path, names: dict[str, int]) -> Path:
+    name = log.name
+    k = names.get(name, 0)
+    names[name] = k + 1
+    return root / (name if k == 0 else f"{name}.{k}")
+
+
+def run_one(log: str, out: str, options: ReplayOptions, plot: bool) -> dict[str, Any]:
+    """Replay one log and write its outputs; returns the row of the summary table (picklable)."""
+    res = replay_log(log, options)
+    write_outputs(res, Path(out), plot=plot)
+    s = res.summary
+    return {"log": log, "out": out, "ok": res.ok, "reason": res.reason, "format": s.get("format", "?"),
+            "imu": (s.get("samples") or {}).get("imu", 0),
+            "duration_s": _dur(s), "scale": (s.get("calibration") or {}).get("thrust_scale"),
+            "scale_method": (s.get("calibration") or {}).get("method", ""),
+            "takeoffs": len(s.get("takeoffs", [])), "landings": len(s.get("landings", [])),
+            "collisions": len(s.get("collisions", [])), "contacts": (s.get("event_counts") or {}).get("contact", 0)}
+
+
+def _dur(s: dict[str, Any]) -> float:
+    sm = s.get("samples") or {}
+    a, b = sm.get("t_first_s"), sm.get("t_last_s")
+    return float(b - a) if a is not None and b is not None else 0.0
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.table import Table
+
+    logs = find_logs(args.logs)
+    if not logs:
+        print("companion replay: no logs found (.ulg, .bin, .tlog)", file=sys.stderr)
+        return 1
+    cfg = load_replay_config(args.config) if args.config else None
+    options = ReplayOptions(vehicle=args.vehicle, config=cfg)
+    root = Path(args.out)
+    names: dict[str, int] = {}
+    jobs = [(str(q), str(_out_dir(root, q, names))) for q in logs]
+    rows: list[dict[str, Any]] = []
+    con = Console(stderr=True)
+    cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*cols, console=con, transient=False) as prog:
+        task = prog.add_task("replay", total=len(jobs))
+        if args.workers > 1 and len(jobs) > 1:
+            with ProcessPoolExecutor(max_workers=args.workers) as ex:
+                futs = [ex.submit(run_one, log, out, options, args.plot) for log, out in jobs]
+                for f in futs:  # in submission order: the table is sorted whatever finishes first
+                    rows.append(f.result())
+                    prog.advance(task)
+        else:
+            for log, out in jobs:
+                prog.update(task, description=f"replay {Path(log).name}")
+                rows.append(run_one(log, out, options, args.plot))
+                prog.advance(task)
+    table = Table(title=f"companion replay: {len(rows)} logs -> {root}")
+    for c in ("log", "format", "s", "IMU", "thrust scale", "take-offs", "landings", "collisions", "contacts",
+              "status"):
+        table.add_column(c)
+    for r in rows:
+        scale = f"{r['scale']:.3f}" if isinstance(r["scale"], float) else "-"
+        table.add_row(Path(r["log"]).name, r["format"], f"{r['duration_s']:.1f}", str(r["imu"]), scale,
+                      str(r["takeoffs"]), str(r["landings"]), str(r["collisions"]), str(r["contacts"]),
+                      "ok" if r["ok"] else f"[red]{r['reason'].split(':')[0]}[/red]")
+    out_con = Console()
+    if not out_con.is_terminal:
+        out_con = Console(width=150)
+    out_con.print(table)
+    if not any(r["ok"] for r in rows):
+        reason = rows[0]["reason"] if len(rows) == 1 else "no log gave estimates"
+        print(f"companion replay: nothing usable: {reason}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``companion replay`` on the CLI's subparsers (sets ``func``)."""
+    r = subparsers.add_parser("replay", help="replay .ulg / .bin / .tlog logs through the pipeline: events, "
+                                             "wrench, summary (and a figure)")
+    r.add_argument("logs", nargs="+", metavar="LOG|DIR", help="log files, or directories searched for logs")
+    r.add_argument("--config", metavar="FILE", help="estimator and supervisor settings (TOML, docs/REPLAY.md)")
+    r.add_argument("--vehicle", metavar="NAME|FILE",
+                   help="vehicle file (default: a generic vehicle, thrust scale calibrated from the log)")
+    r.add_argument("--out", default="replay-out", metavar="DIR", help="output root (default: replay-out)")
+    r.add_argument("--plot", action="store_true", help="also write replay.png per log")
+    r.add_argument("--workers", type=int, default=1, help="parallel processes for several logs (default 1)")
+    r.set_defaults(func=_cmd_replay)
+    return r

@@ -1,0 +1,359 @@
+"""One log through the one Pipeline: read, pick the vehicle, calibrate the thrust scale from the
+log's own hover / landed windows, replay, collect what summary.json reports.
+
+Two passes over the same samples: (1) the user estimator with the prior thrust scale, only
+to collect the calibrator's hover windows; (2) the Pipeline with the calibrated scale.
+Everything is a function of the file's bytes and the options: no clocks, no randomness.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.config.vehicle import load_vehicle
+from companion.core.estimation import (
+    CalibrationEvent,
+    CalibrationKind,
+    CalibrationParams,
+    EstimatorKind,
+    EstimatorParams,
+    GatingParams,
+    make_estimator,
+)
+from companion.core.pipeline import Pipeline, PipelineConfig
+from companion.core.samples import (
+    AttitudeSample,
+    AutopilotStateSample,
+    ImuSample,
+    LandedState,
+    LandedStateSample,
+    LocalPosition,
+    MotorOutputs,
+    ThrustSetpoint,
+)
+from companion.core.supervision.events import CollisionEvent, Event, LandingEvent, TakeoffEvent
+from companion.core.supervision.supervisor import SupervisorParams
+from companion.core.vehicle import VehicleParams
+from companion.replay.config import ReplayConfigFile, supervisor_overrides
+from companion.replay.logdata import REBOOT, ImuSemantics, LogData, LogError, LogFormat, Stream, TlogSamples
+from companion.replay.streams import align, iter_samples
+from companion.replay.vehicles import NoVehicle, default_vehicle, resolve_vehicle
+
+log = logging.getLogger(__name__)
+
+ULOG_MAGIC = b"ULog\x01\x12\x35"
+DATAFLASH_MAGIC = b"\xa3\x95"
+LOG_SUFFIXES = (".ulg", ".bin", ".tlog")
+
+# Replay defaults for vehicles nobody described: real IMUs vibrate, and the default vehicle's geometry
+# and mass are guesses, so the thresholds scale with the weight (the paper's 0.6 N is ~11 % of its
+# 0.55 kg quad's weight and its contact threshold 0.4 N ~7 %).
+COLLISION_THRESHOLD_WEIGHT_FRAC = 0.11
+CONTACT_THRESHOLD_WEIGHT_FRAC = 0.07
+REPLAY_GATING = GatingParams(max_age_attitude_s=0.15, max_age_input_s=0.15, max_age_position_s=0.3)
+RELAXED_CALIBRATION = CalibrationParams(hover_window_s=0.5, max_accel_m_s2=1.0, max_rate_rad_s=0.4,
+                                        max_speed_m_s=1.5)
+
+
+@dataclass(frozen=True, slots=True)
+class ReplayOptions:
+    vehicle: str | None = None
+    config: ReplayConfigFile | None = None
+    keep_series: bool = True  # per-sample rows for the plot and wrench.csv
+
+
+@dataclass(slots=True)
+class ReplayResult:
+    path: str
+    ok: bool
+    reason: str  # one line when not ok
+    summary: dict[str, Any]
+    events: list[Event] = field(default_factory=list)
+    wrench: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))  # t_s, force_ned (3), torque_ned (3)
+    per_sample: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # t_s, force_ned (3), per-sample
+    position: Stream | None = None
+
+
+def detect_format(path: Path) -> LogFormat:
+    if not path.exists():
+        raise FileNotFoundError(f"no such file: {path}")
+    if path.stat().st_size == 0:
+        raise LogError("empty file")
+    with path.open("rb") as f:
+        head = f.read(16)
+    if head.startswith(ULOG_MAGIC):
+        return LogFormat.ULOG
+    if head.startswith(DATAFLASH_MAGIC):
+        return LogFormat.DATAFLASH
+    if path.suffix.lower() == ".tlog":
+        return LogFormat.TLOG
+    if path.suffix.lower() == ".ulg":
+        raise LogError("not a ULog (bad magic)")
+    if path.suffix.lower() == ".bin":
+        raise LogError("not a DataFlash log (bad magic)")
+    raise LogError("not a log: neither ULog nor DataFlash, and not named .tlog")
+
+
+def read_log(path: Path, vehicle_spec: str | None = None) -> LogData | TlogSamples:
+    fmt = detect_format(path)
+    if fmt is LogFormat.ULOG:
+        from companion.replay.ulog import read_ulog
+
+        return read_ulog(path)
+    if fmt is LogFormat.DATAFLASH:
+        from companion.replay.dataflash import read_dataflash
+
+        return read_dataflash(path)
+    from companion.replay.tlog import read_tlog
+
+    # the decoder maps PWM through the vehicle, so a .tlog needs its vehicle before reading
+    vehicle = load_vehicle(vehicle_spec) if vehicle_spec else default_vehicle(4)[0]
+    return read_tlog(path, vehicle)
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+InputSample = AttitudeSample | MotorOutputs | LocalPosition | ThrustSetpoint
+
+
+def _feed(samples: Iterable[object], push: Callable[[InputSample], object], step: Callable[[ImuSample], Any],
+          reset: Callable[[], None]) -> None:
+    """Push inputs and step on IMU samples, in order. The autopilot's armed state and land detector are kept
+    for the summary only (the supervisor decides from the wrench); a reboot marker resets."""
+    for s in samples:
+        if isinstance(s, ImuSample):
+            step(s)
+        elif isinstance(s, AttitudeSample | MotorOutputs | LocalPosition | ThrustSetpoint):
+            push(s)
+        elif isinstance(s, AutopilotStateSample | LandedStateSample):
+            continue
+        elif s == REBOOT:
+            reset()
+
+
+def _reset_pipeline(pipe: Pipeline) -> None:
+    reset = getattr(pipe, "reset", None)
+    if reset is not None:
+        reset()
+    else:  # an older Pipeline without reset(): its parts
+        pipe.estimator.reset()
+        pipe.raw.reset()
+        pipe.supervisor.reset()
+
+
+def _weighted_median(values: list[float], weights: list[float]) -> float:
+    order = np.argsort(values, kind="stable")
+    v = np.asarray(values)[order]
+    w = np.asarray(weights)[order]
+    c = np.cumsum(w)
+    return float(v[int(np.searchsorted(c, 0.5 * c[-1]))])
+
+
+def _transitions(st: Stream | None) -> tuple[list[float], list[float]]:
+    """(take-off times, landing times) of a landed 0/1 stream."""
+    if st is None or len(st) < 2:
+        return [], []
+    v = st.values[:, 0] > 0.5
+    ch = np.flatnonzero(v[1:] != v[:-1]) + 1
+    ups = [float(st.t_s[i]) for i in ch if not v[i]]
+    downs = [float(st.t_s[i]) for i in ch if v[i]]
+    return ups, downs
+
+
+def _r(x: float, nd: int = 6) -> float | None:
+    return round(float(x), nd) if math.isfinite(x) else None
+
+
+def _vec(v: Iterable[float] | None, nd: int = 4) -> list[float | None] | None:
+    return None if v is None else [_r(x, nd) for x in v]
+
+
+# ----------------------------------------------------------------------------------------------- replay
+def replay_log(path: str | Path, options: ReplayOptions | None = None,
+               progress: Callable[[float], None] | None = None) -> ReplayResult:
+    """Replay one log. Never raises for a bad log: ``ok`` False and ``reason`` say why."""
+    opts = options or ReplayOptions()
+    p = Path(path)
+    summary: dict[str, Any] = {"log": p.name, "schema": 1}
+    try:
+        got = read_log(p, opts.vehicle)
+    except (LogError, OSError) as e:
+        return _failed(p, summary, str(e))
+    if isinstance(got, TlogSamples):
+        data, stream = got.data, got.samples
+    else:
+        data, stream = got, None
+    summary.update(format=data.format.value, autopilot=data.autopilot, imu_semantics=data.imu_semantics.value,
+                   messages_read=data.messages_read, notes=list(data.notes), skipped=list(data.skipped))
+    if data.imu is None or len(data.imu) < 2:
+        return _failed(p, summary, "no IMU samples")
+    if data.attitude is None or len(data.attitude) == 0:
+        return _failed(p, summary, "no attitude samples")
+    if data.motors is None or len(data.motors) == 0:
+        return _failed(p, summary, "no motor outputs: " + (data.skipped[-1] if data.skipped else "none in the log"))
+    try:
+        vehicle, vdesc, is_default = resolve_vehicle(opts.vehicle, data)
+    except NoVehicle as e:
+        return _failed(p, summary, str(e))
+    motors = data.motors
+    if data.motors_are_pwm:
+        motors = Stream(motors.t_s, np.vectorize(vehicle.output_from_pwm)(motors.values))
+    if motors.values.shape[1] < vehicle.n_rotors:
+        return _failed(p, summary, f"{motors.values.shape[1]} motor outputs for a {vehicle.n_rotors}-rotor vehicle")
+
+    cfg = opts.config or ReplayConfigFile()
+    est_kind = cfg.estimator.kind
+    sup_over = supervisor_overrides(cfg.supervisor, "config")
+    w = vehicle.weight_n
+    sup = SupervisorParams(**{"f_c_n": (COLLISION_THRESHOLD_WEIGHT_FRAC * w,) * 3,
+                              "f_contact_n": CONTACT_THRESHOLD_WEIGHT_FRAC * w, **sup_over})
+    base_params = EstimatorParams(k_i_force_rad_s=cfg.estimator.k_force_rad_s,
+                                  k_i_torque_rad_s=cfg.estimator.k_torque_rad_s, gating=REPLAY_GATING)
+
+    def samples() -> Iterable[object]:
+        if stream is not None:
+            return stream
+        return iter_samples(al)
+
+    al = align(data, motors) if stream is None else None
+
+    # ---- thrust scale: the prior from the autopilot's hover thrust, then the log's hover windows
+    prior = 1.0
+    prior_src = "vehicle file"
+    if is_default and data.hover_thrust_norm is not None:
+        prior = w / (vehicle.thrust_max_n * vehicle.rel_thrust(data.hover_thrust_norm))
+        prior_src = "autopilot hover thrust"
+    prior = min(10.0, max(0.1, prior))
+    calib: dict[str, Any] = {"prior_thrust_scale": _r(prior), "prior_source": prior_src}
+    if cfg.estimator.thrust_scale is not None:
+        scale = cfg.estimator.thrust_scale
+        calib.update(method="fixed by --config", thrust_scale=_r(scale))
+    else:
+        scale, info = _calibrate(vehicle, base_params, prior, samples)
+        calib.update(info)
+    summary["vehicle"] = {"name": vdesc, "mass_kg": vehicle.mass_kg, "n_rotors": vehicle.n_rotors,
+                          "thrust_model_factor": vehicle.thrust_model_factor, "default": is_default}
+
+    # ---- the replay proper
+    params = replace(base_params, thrust_scale=scale)
+    pipe = Pipeline(vehicle, PipelineConfig(est_kind, params, sup))
+    events: list[Event] = []
+    rows: list[tuple[float, ...]] = []
+    raw_rows: list[tuple[float, ...]] = []
+    n_total = len(data.imu)
+    n_seen = 0
+    live_calib: list[CalibrationEvent] = []
+
+    def step(imu: ImuSample) -> None:
+        nonlocal n_seen
+        out = pipe.step(imu)
+        n_seen += 1
+        if out.events:
+            events.extend(out.events)
+        if out.calibration:
+            live_calib.extend(out.calibration)
+        e = out.estimate
+        if e is not None and e.valid:
+            rows.append((e.t_s, *e.force_ned, *e.torque_ned))
+        r = out.per_sample
+        if r is not None and opts.keep_series:
+            raw_rows.append((r.t_s, *r.force_ned))
+        if progress is not None and n_seen % 2000 == 0:
+            progress(n_seen / n_total)
+
+    _feed(samples(), pipe.push, step, lambda: _reset_pipeline(pipe))
+    if progress is not None:
+        progress(1.0)
+    stats = pipe.estimator.stats
+    thrust_final = [c for c in live_calib if c.kind is CalibrationKind.THRUST_SCALE]
+    calib["windows_after"] = [{"t_s": _r(c.t_s, 4), "relative_scale": _r(c.relative_scale, 4),
+                               "status": c.status.value} for c in thrust_final]
+    calib["status"] = pipe.estimator.calibration_status.value
+    summary["calibration"] = calib
+
+    rej = {k.value: v for k, v in sorted(stats.rejected_steps.items(), key=lambda kv: kv[0].value) if v}
+    rej_in = {k.value: v for k, v in sorted(stats.rejected_inputs.items(), key=lambda kv: kv[0].value) if v}
+    summary["samples"] = {"imu": n_total, "accepted": stats.accepted, "valid_estimates": len(rows),
+                          "rejected_steps": rej, "rejected_inputs": rej_in, "estimator_resets": stats.resets,
+                          "t_first_s": _r(float(data.imu.t_s[0])), "t_last_s": _r(float(data.imu.t_s[-1])),
+                          "imu_rate_hz": _r(1.0 / float(np.median(np.diff(data.imu.t_s))), 2)}
+    for k, v in rej.items():
+        summary["skipped"].append(f"estimator: {v} IMU samples rejected ({k})")
+    if not rows:
+        return _failed(p, summary, "no valid estimate: every IMU sample was rejected "
+                                   f"({', '.join(rej) or 'warm-up only'})", events=events)
+    summary.update(_event_summary(events, data))
+    summary["settings"] = {"estimator": est_kind.value, "k_force_rad_s": params.k_i_force_rad_s,
+                           "k_torque_rad_s": params.k_i_torque_rad_s, "thrust_scale": _r(scale),
+                           "f_c_n": [_r(x) for x in sup.f_c_n], "f_contact_n": _r(sup.f_contact_n),
+                           "k_detect_rad_s": sup.k_detect_rad_s, "k_baseline_rad_s": sup.k_baseline_rad_s,
+                           "inputs_resampled_to_imu": stream is None,
+                           "motor_filter_hz": data.imu_filter_hz if (
+                               stream is None and data.imu_semantics is ImuSemantics.FILTERED) else None}
+    res = ReplayResult(str(p), True, "", summary, events, np.array(rows), np.array(raw_rows).reshape(-1, 4),
+                       data.position)
+    summary["ok"] = True
+    return res
+
+
+def _calibrate(vehicle: VehicleParams, base: EstimatorParams, prior: float,
+               samples: Callable[[], Iterable[object]]) -> tuple[float, dict[str, Any]]:
+    info: dict[str, Any] = {}
+    for label, cp in (("hover windows", CalibrationParams()), ("short hover windows", RELAXED_CALIBRATION)):
+        est = make_estimator(EstimatorKind.HYBRID, vehicle, replace(base, thrust_scale=prior, calibration=cp))
+        _feed(samples(), est.push, est.step, est.reset)
+        evs = est.drain_events()
+        hover = [e for e in evs if e.kind is CalibrationKind.THRUST_SCALE]
+        landed = [e for e in evs if e.kind is CalibrationKind.ACCEL_OFFSET]
+        info["landed_windows"] = len(landed)
+        if landed:
+            info["accel_offset_n"] = _r(landed[-1].accel_offset_n, 4)
+        if hover:
+            s = _weighted_median([e.thrust_scale for e in hover], [e.duration_s for e in hover])
+            s = min(10.0, max(0.1, s))
+            info.update(method=label, thrust_scale=_r(s), hover_windows=len(hover),
+                        hover_window_scales=[_r(e.thrust_scale, 4) for e in hover][:50],
+                        hover_time_s=_r(sum(e.duration_s for e in hover), 3))
+            return s, info
+    info.update(method="prior only (no hover window in the log)", thrust_scale=_r(prior), hover_windows=0)
+    return prior, info
+
+
+def _event_summary(events: list[Event], data: LogData) -> dict[str, Any]:
+    coll = [e for e in events if isinstance(e, CollisionEvent)]
+    to = [e for e in events if isinstance(e, TakeoffEvent)]
+    la = [e for e in events if isinstance(e, LandingEvent)]
+    counts: dict[str, int] = {}
+    for e in events:
+        counts[e.type.value] = counts.get(e.type.value, 0) + 1
+    ap_to, ap_la = _transitions(data.landed)
+    out: dict[str, Any] = {
+        "event_counts": dict(sorted(counts.items())),
+        "collisions": [{"t_s": _r(e.t_s), "approach_speed_m_s": _r(e.approach_speed_m_s, 3),
+                        "contact_point_b": _vec(e.contact_point_b), "plane_point_ned": _vec(e.plane_point_ned),
+                        "plane_normal_ned": _vec(e.plane_normal_ned), "surface_class": e.surface_class.value,
+                        "force_ned": _vec(e.force_ned, 3), "confidence": _r(e.confidence, 3)} for e in coll],
+        "takeoffs": [{"t_s": _r(e.t_s), "t_detected_s": _r(e.t_detected_s)} for e in to],
+        "landings": [{"t_s": _r(e.t_s), "t_detected_s": _r(e.t_detected_s), "consistent": e.consistent}
+                     for e in la],
+        "autopilot_land_detector": None if data.landed is None else {"takeoffs_s": [_r(t) for t in ap_to],
+                                                                     "landings_s": [_r(t) for t in ap_la]},
+    }
+    return out
+
+
+def _failed(p: Path, summary: dict[str, Any], reason: str, events: list[Event] | None = None) -> ReplayResult:
+    summary["ok"] = False
+    summary["reason"] = reason
+    summary.setdefault("skipped", []).append(f"whole log: {reason}")
+    return ReplayResult(str(p), False, reason, summary, events or [])
+
+
+__all__ = ["LOG_SUFFIXES", "LandedState", "ReplayOptions", "ReplayResult", "TlogSamples", "detect_format",
+           "read_log", "replay_log"]

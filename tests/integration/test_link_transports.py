@@ -279,14 +279,21 @@ class PtyMaster:
         for m in self.parser.parse_buffer(data) or []:
             self.messages.put_nowait(m)
 
-    def write(self, data: bytes) -> None:
+    async def write(self, data: bytes) -> None:
+        """Write all of ``data``, waiting for room when the pty buffer is full (the link drains it)."""
+        loop = asyncio.get_running_loop()
         view = memoryview(data)
-        while view:  # the pty buffer holds a few kB: the link drains it as we go
+        while view:
             try:
-                n = os.write(self.fd, view)
+                view = view[os.write(self.fd, view):]
             except BlockingIOError:
-                continue
-            view = view[n:]
+                room = loop.create_future()
+                loop.add_writer(self.fd, room.set_result, None)
+                try:
+                    async with asyncio.timeout(WAIT_S):
+                        await room
+                finally:
+                    loop.remove_writer(self.fd)
 
     def close(self) -> None:
         if self._reading:
@@ -323,7 +330,7 @@ def test_serial_round_trip_through_a_pty_and_loss_when_the_far_end_closes() -> N
             # THEN the link hands them over intact
             fc = MAVLink(None, srcSystem=1, srcComponent=1)
             data = b"".join(fc.ping_encode(0x0D0A1113, i, 0x03, 0x11).pack(fc) for i in range(100))
-            pty.write(data)
+            await pty.write(data)
             assert await comp.expect_pings(100, src=1) == list(range(100))
             assert comp.counters.total_drops() == 0
             # WHEN the far end goes away THEN the link reports the loss
@@ -331,6 +338,38 @@ def test_serial_round_trip_through_a_pty_and_loss_when_the_far_end_closes() -> N
             await wait_for(link.lost)
             assert comp.lost_reasons == [link.lost_reason] and not link.has_destination
             link.close()
+            link.close()
+        finally:
+            pty.close()
+
+    run(body)
+
+
+def test_serial_backlog_drops_whole_frames_when_the_far_end_stops_reading() -> None:
+    async def body() -> None:
+        pty = PtyMaster()
+        comp = Endpoint(sysid=42)
+        try:
+            link = await comp.open(f"serial:{pty.slave_path}:57600")
+            assert isinstance(link, SerialLink)
+            pty.release_slave()
+            # GIVEN a far end that reads nothing WHEN far more is sent than the tty and the backlog hold
+            batches = 8000  # a PING and a HEARTBEAT each: ~350 kB, far beyond the pty buffer and the backlog
+            for i in range(batches):
+                link.send_frames(comp.frames(1, seq0=i))
+            dropped = comp.counters.tx_dropped
+            assert dropped > 0 and dropped % 2 == 0  # whole batches of whole frames
+            # WHEN the far end reads again THEN it gets every frame not counted as dropped, none corrupted
+            pty.start_reading()
+            expected = batches - dropped // 2
+            got: list[int] = []
+            async with asyncio.timeout(WAIT_S):
+                while len(got) < expected:
+                    m = await pty.messages.get()
+                    assert m.get_type() != "BAD_DATA", m
+                    if m.get_type() == "PING":
+                        got.append(m.seq)
+            assert got == sorted(got) and len(set(got)) == expected and got[0] == 0
             link.close()
         finally:
             pty.close()

@@ -32,6 +32,7 @@ from companion.core.estimation import EstimatorKind, EstimatorParams, GatingPara
 from companion.core.pipeline import PipelineConfig
 from companion.core.supervision.supervisor import SupervisorParams
 from companion.core.vehicle import VehicleParams
+from companion.link.urls import parse_url
 
 # Field defaults come from the core objects themselves, so a key left out means "what core does".
 _EP = EstimatorParams()
@@ -116,26 +117,13 @@ class LogLevel(Enum):
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 # Zenoh key expressions reserve / * $ ? # and whitespace; the id is one chunk of a key
 _KEY_CHUNK_RE = re.compile(r"^[A-Za-z0-9_-]+$")
-_HOST = r"(?:\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.-]*[A-Za-z0-9])?)"
-_NET_RE = re.compile(rf"^(?:udpin|udpout|udp|udpbcast|tcp|tcpin):(?://)?{_HOST}:(\d{{1,5}})$")
-_SERIAL_RE = re.compile(r"^(?:serial:(?://)?)?(/dev/[A-Za-z0-9_./-]+|COM\d+)[:,](\d+)$")
 
 
 def check_link_url(url: str) -> str:
-    """A plausible MAVLink address: ``udpin|udpout|udp|udpbcast|tcp|tcpin:HOST:PORT`` or ``/dev/tty..:BAUD``.
-    Any host is accepted (the field is not restricted to loopback); the link layer parses it for real."""
-    m = _NET_RE.match(url)
-    if m:
-        if not 1 <= int(m.group(1)) <= 65535:
-            raise ValueError(f"port {m.group(1)} is not within 1..65535")
-        return url
-    m = _SERIAL_RE.match(url)
-    if m:
-        if not 50 <= int(m.group(2)) <= 20_000_000:
-            raise ValueError(f"baud rate {m.group(2)} is not plausible")
-        return url
-    raise ValueError(f"{url!r} is not a MAVLink address (udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
-                     "tcpin:HOST:PORT or /dev/ttyX:BAUD)")
+    """A MAVLink address the link layer can open (``companion.link.urls``, the one parser): any host is
+    accepted, the field is not restricted to loopback."""
+    parse_url(url)
+    return url
 
 
 class VehicleSection(_Strict):

@@ -8,7 +8,7 @@ Network: ``SCHEME:HOST:PORT`` or ``SCHEME://HOST:PORT`` with SCHEME one of
 * ``tcpin``: a TCP server on HOST:PORT; every connected client gets the stream.
 
 Serial: ``serial:/dev/ttyACM0:57600``, ``serial:///dev/ttyACM0:57600`` (MAVSDK) or the
-bare ``/dev/ttyACM0:57600`` (pymavlink).
+bare ``/dev/ttyACM0:57600`` (pymavlink) or ``/dev/ttyACM0,57600`` (MAVProxy).
 
 Any address is accepted: a vehicle's flight controller may sit on its own Ethernet
 or Wi-Fi network. HOST is an IPv4 literal, an IPv6 literal in brackets
@@ -94,7 +94,8 @@ def parse_url(url: str) -> LinkUrl:
 
 
 def _parse_serial(url: str, rest: str) -> LinkUrl:
-    device, sep, baud_s = rest.rpartition(":")
+    # DEVICE:BAUD, or MAVProxy's DEVICE,BAUD
+    device, sep, baud_s = rest.rpartition(",") if "," in rest else rest.rpartition(":")
     if not sep or not device:
         raise ValueError(f"MAVLink URL {url!r}: a serial link needs DEVICE:BAUD, e.g. serial:/dev/ttyACM0:57600")
     try:

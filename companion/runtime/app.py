@@ -258,7 +258,8 @@ class Daemon:
         """Send a COMMAND_LONG and wait for its COMMAND_ACK (retried); a refusal is a fault event."""
         assert self._loop is not None
         result: int | None = None
-        for _ in range(COMMAND_RETRIES):
+        t0 = time.monotonic()
+        for attempt in range(COMMAND_RETRIES):
             fut: asyncio.Future[int] = self._loop.create_future()
             self._acks[command] = fut
             self._send(msg)
@@ -271,6 +272,7 @@ class Daemon:
             finally:
                 self._acks.pop(command, None)
             if result == mav.MAV_RESULT_ACCEPTED:
+                log.debug("%s: accepted after %.1f ms (attempt %d)", what, (time.monotonic() - t0) * 1e3, attempt + 1)
                 return True
             break  # refused: retrying the same command will not change the answer now
         self.stats.command_failures += 1

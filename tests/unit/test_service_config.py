@@ -237,7 +237,7 @@ def test_any_plausible_address_is_accepted(url: str) -> None:
     assert load_service_config(None, [f"link.url={url}"]).link_settings().url == url
 
 
-@pytest.mark.parametrize("url", ["", "127.0.0.1:14540", "udpin:127.0.0.1", "udpin:127.0.0.1:0", "ftp:host:21",
+@pytest.mark.parametrize("url", ["", "127.0.0.1:14540", "udpin:127.0.0.1", "udpout:127.0.0.1:0", "ftp:host:21",
                                  "/dev/ttyACM0", "/dev/ttyACM0:fast", "udpin:bad host:14540"])
 def test_implausible_addresses_are_refused(url: str) -> None:
     with pytest.raises(ValueError):

@@ -126,3 +126,12 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
     r.add_argument("--workers", type=int, default=1, help="parallel processes for several logs (default 1)")
     r.set_defaults(func=_cmd_replay)
     return r
+
+
+def _main_for_tests() -> int:
+    """``companion replay`` without the rest of the CLI (until companion/cli.py registers it)."""
+    p = argparse.ArgumentParser(prog="companion")
+    sub = p.add_subparsers(dest="command", required=True)
+    add_replay_parser(sub)
+    args = p.parse_args()
+    return int(args.func(args))

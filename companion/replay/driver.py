@@ -211,8 +211,10 @@ def replay_log(path: str | Path, options: ReplayOptions | None = None,
     est_kind = cfg.estimator.kind
     sup_over = supervisor_overrides(cfg.supervisor, "config")
     w = vehicle.weight_n
-    sup = SupervisorParams(**{"f_c_n": (COLLISION_THRESHOLD_WEIGHT_FRAC * w,) * 3,
-                              "f_contact_n": CONTACT_THRESHOLD_WEIGHT_FRAC * w, **sup_over})
+    scaled: dict[str, Any] = {}
+    if is_default:  # a guessed vehicle: thresholds relative to its weight; a described one: the live defaults
+        scaled = {"f_c_n": (COLLISION_THRESHOLD_WEIGHT_FRAC * w,) * 3, "f_contact_n": CONTACT_THRESHOLD_WEIGHT_FRAC * w}
+    sup = SupervisorParams(**{**scaled, **sup_over})
     base_params = EstimatorParams(k_i_force_rad_s=cfg.estimator.k_force_rad_s,
                                   k_i_torque_rad_s=cfg.estimator.k_torque_rad_s, gating=REPLAY_GATING)
 

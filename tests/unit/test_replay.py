@@ -1,0 +1,219 @@
+"""Log replay (companion/replay): real autopilot logs from tests/data/logs and a .tlog made from the
+simulator's own MAVLink messages."""
+
+from __future__ import annotations
+
+import json
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.core.supervision.events import CollisionEvent, EventType
+from companion.replay.driver import ReplayOptions, replay_log
+from companion.replay.outputs import write_outputs
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "logs"
+REAL_LOGS = sorted(p for p in DATA.iterdir() if p.suffix.lower() in (".ulg", ".bin"))
+
+# PX4's land detector vs the replay's supervisor (docs/REPLAY.md, "Take-off and landing"):
+# PX4 clears `landed` when the take-off starts (spool-up and the MPC_TKO_RAMP_T = 3 s thrust ramp), while
+# the replay's take-off is the moment the ground stops carrying the weight, so it comes later, by up to the
+# ramp time. PX4 sets `landed` after its detector's hysteresis (LNDMC_TRIG_TIME = 1 s per stage: ground
+# contact, maybe landed, landed), while the replay's landing time is the touchdown, so it comes earlier.
+TAKEOFF_AFTER_PX4_MAX_S = 3.0
+LANDING_BEFORE_PX4_MAX_S = 3.0
+
+
+@pytest.fixture(scope="module")
+def replays() -> dict[str, object]:
+    return {p.name: replay_log(p) for p in REAL_LOGS}
+
+
+def test_test_data_present() -> None:
+    assert {p.name for p in REAL_LOGS} >= {"sample_px4_events.ulg", "sample_log_small.ulg", "test.BIN"}
+
+
+@pytest.mark.parametrize("name", [p.name for p in REAL_LOGS])
+def test_every_real_log_opens_and_replays(replays: dict, name: str, tmp_path: Path) -> None:
+    # GIVEN a log written by a real autopilot WHEN it is replayed THEN it is read, and either gives
+    # estimates or says in one line why nothing was usable; outputs are written either way
+    res = replays[name]
+    assert res.summary["messages_read"] > 0
+    paths = write_outputs(res, tmp_path)
+    assert all(p.exists() for p in paths)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    if name == "test.BIN":  # an ArduPlane: no motors, nothing to estimate, and it says so
+        assert not res.ok
+        assert "not a multirotor" in res.reason
+        assert summary["imu_semantics"] == "filtered"
+    else:
+        assert res.ok, res.reason
+        assert summary["samples"]["valid_estimates"] > 0.5 * summary["samples"]["imu"]
+        assert summary["imu_semantics"] == "interval_mean"
+
+
+@pytest.mark.parametrize("name", [p.name for p in REAL_LOGS if p.name != "test.BIN"])
+def test_normal_flights_show_no_collision_and_no_standing_contact(replays: dict, name: str) -> None:
+    res = replays[name]
+    types = {e.type for e in res.events}
+    assert EventType.COLLISION not in types
+    assert EventType.CONTACT_START not in types
+    assert res.summary["collisions"] == []
+
+
+def test_takeoff_and_landing_against_px4_land_detector(replays: dict) -> None:
+    s = replays["sample_px4_events.ulg"].summary
+    px4 = s["autopilot_land_detector"]
+    assert len(px4["takeoffs_s"]) == 1 and len(px4["landings_s"]) == 1
+    assert len(s["takeoffs"]) == 1 and len(s["landings"]) == 1
+    d_to = s["takeoffs"][0]["t_s"] - px4["takeoffs_s"][0]
+    d_la = px4["landings_s"][0] - s["landings"][0]["t_s"]
+    assert 0.0 <= d_to <= TAKEOFF_AFTER_PX4_MAX_S, d_to
+    assert 0.0 <= d_la <= LANDING_BEFORE_PX4_MAX_S, d_la
+    assert s["landings"][0]["consistent"]
+
+
+def test_ground_run_up_is_no_takeoff(replays: dict) -> None:
+    # GIVEN a VTOL armed on the ground whose motors run up (PX4's land detector says "in air" for 1.1 s while
+    # the accelerometer never leaves -9.62 m/s^2) THEN the replay reports no take-off
+    res = replays["sample_log_small.ulg"]
+    s = res.summary
+    assert len(s["autopilot_land_detector"]["takeoffs_s"]) == 1
+    assert s["takeoffs"] == [] and s["landings"] == []
+
+
+def test_thrust_scale_calibrated_from_hover(replays: dict) -> None:
+    c = replays["sample_px4_events.ulg"].summary["calibration"]
+    assert c["method"] == "hover windows"
+    assert c["hover_windows"] >= 1
+    assert 0.8 < c["thrust_scale"] < 1.3
+    assert c["landed_windows"] >= 1
+
+
+def test_two_replays_are_byte_identical(tmp_path: Path) -> None:
+    log = DATA / "sample_px4_events.ulg"
+    for k in (1, 2):
+        write_outputs(replay_log(log), tmp_path / str(k))
+    for f in ("events.jsonl", "wrench.csv", "summary.json"):
+        assert (tmp_path / "1" / f).read_bytes() == (tmp_path / "2" / f).read_bytes(), f
+
+
+@pytest.mark.parametrize("content", [b"", b"this is not a log at all\n" * 10, b"ULog\x01\x12\x35\x01" + b"\x00" * 7])
+def test_bad_input_gives_a_reason(tmp_path: Path, content: bytes) -> None:
+    p = tmp_path / "bad.ulg"
+    p.write_bytes(content)
+    res = replay_log(p)
+    assert not res.ok and res.reason
+    assert "\n" not in res.reason
+
+
+def test_truncated_ulog_replays_what_is_left(tmp_path: Path) -> None:
+    data = (DATA / "sample_px4_events.ulg").read_bytes()
+    p = tmp_path / "cut.ulg"
+    p.write_bytes(data[: len(data) * 2 // 3])
+    res = replay_log(p)
+    assert res.ok, res.reason
+    assert res.summary["samples"]["imu"] > 3000
+
+
+def test_directory_with_workers_and_exit_status(tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    for name in ("sample_log_small.ulg", "test.BIN"):
+        (logs / name).write_bytes((DATA / name).read_bytes())
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-c", "import sys; from companion.replay.cli import _main_for_tests as m; sys.exit(m())",
+           "replay", str(logs), "--out", str(out), "--workers", "2"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert (out / "sample_log_small.ulg" / "summary.json").exists()
+    assert (out / "test.BIN" / "summary.json").exists()
+    # nothing usable: non-zero, one line
+    r = subprocess.run([*cmd[:3], "replay", str(logs / "test.BIN"), "--out", str(out)], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 1
+    assert r.stderr.strip().splitlines()[-1].startswith("companion replay: nothing usable")
+
+
+# --------------------------------------------------------------------------- a simulator .tlog
+def _write_sim_tlog(path: Path, duration_s: float) -> None:
+    """The wall scenario, recorded as the simulator's MAVLink autopilot would send it to a companion that
+    asked for every IMU sample: HIGHRES_IMU, ATTITUDE_QUATERNION and ACTUATOR_OUTPUT_STATUS per IMU sample,
+    LOCAL_POSITION_NED at 50 Hz, HEARTBEAT and EXTENDED_SYS_STATE at 1 Hz (8-byte big-endian µs + frame)."""
+    from companion.link._mav import MAVLink
+    from companion.link.modes import AutopilotKind
+    from sim.mavlink.personalities import make_personality
+    from sim.mavlink.streams import MessageFactory
+    from sim.scenario import load_scenario
+    from sim.simulator import Simulator
+
+    sim = Simulator(load_scenario("wall"), seed=1)
+    pers = make_personality(AutopilotKind.PX4, sim, lambda sev, text: None)
+    packer = MAVLink(None, srcSystem=1, srcComponent=1)
+    fac = MessageFactory(sim, pers, packer, 0, lambda: 0.0, lambda: (0, 0, 0, 0, 0, 0))
+    f = path.open("wb")
+
+    def send(msg) -> None:
+        f.write(struct.pack(">Q", round(sim.t_s * 1e6)) + msg.pack(packer))
+
+    state = {"next_hb": 0.0, "next_pos": 0.0}
+
+    def on_imu(s) -> None:
+        if sim.t_s >= state["next_hb"] - 1e-9:
+            send(fac.heartbeat())
+            send(fac.extended_sys_state())
+            state["next_hb"] += 1.0
+        if sim.t_s >= state["next_pos"] - 1e-9:
+            send(fac.local_position_ned())
+            state["next_pos"] += 0.02
+        send(fac.actuator_output_status())
+        send(fac.attitude_quaternion())
+        send(fac.highres_imu(s))
+
+    sim.imu_listeners.append(on_imu)
+    n = round(duration_s / sim.dt_s)
+    done = 0
+    while done < n:
+        done += sim.advance(n - done)
+    f.close()
+
+
+@pytest.fixture(scope="module")
+def sim_tlog(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    p = tmp_path_factory.mktemp("tlog") / "wall.tlog"
+    _write_sim_tlog(p, 4.5)
+    return p
+
+
+def test_simulator_tlog_replays_to_the_in_process_events(sim_tlog: Path, tmp_path: Path) -> None:
+    # GIVEN the wall scenario recorded as a .tlog WHEN replayed with the scenario's vehicle
+    res = replay_log(sim_tlog, ReplayOptions(vehicle="paper-quad"))
+    assert res.ok, res.reason
+    assert res.summary["format"] == "tlog"
+    coll = [e for e in res.events if isinstance(e, CollisionEvent)]
+    # THEN the wall is hit on the front arm tip (0.27, 0, 0), against a plane whose normal is -x
+    assert len(coll) >= 1
+    c = coll[0]
+    np.testing.assert_allclose(c.contact_point_b, (0.27, 0.0, 0.0), atol=0.01)
+    np.testing.assert_allclose(c.plane_normal_ned, (-1.0, 0.0, 0.0), atol=0.05)
+    assert 0.5 < c.approach_speed_m_s < 1.5
+    # AND the events are those of the same run with the pipeline in the simulator's process
+    # (companion evaluate's harness): same types in order, times within one IMU period, points within 1 cm
+    from companion.evaluate.harness import Harness
+    from sim.scenario import load_scenario
+
+    live = Harness(load_scenario("wall"), seed=1).run(4.5).events
+    assert [e.type for e in res.events] == [e.type for e in live]
+    imu_period_s = 1e-3
+    for a, b in zip(res.events, live):
+        assert abs(a.t_s - b.t_s) <= imu_period_s + 1e-9
+        if isinstance(a, CollisionEvent):
+            np.testing.assert_allclose(a.contact_point_b, b.contact_point_b, atol=0.01)
+    write_outputs(res, tmp_path)
+    ev = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
+    assert [e["type"] for e in ev].count("collision") == len(coll)
+    assert all(e["v"] == 1 for e in ev)

@@ -39,7 +39,7 @@ from companion.core.samples import (
     ThrustSetpoint,
 )
 from companion.core.supervision.events import CollisionEvent, Event, LandingEvent, TakeoffEvent
-from companion.core.supervision.supervisor import SupervisorParams
+from companion.core.supervision.supervisor import FlightPhase, Supervisor, SupervisorParams
 from companion.core.vehicle import VehicleParams
 from companion.replay.config import ReplayConfigFile, supervisor_overrides
 from companion.replay.logdata import REBOOT, ImuSemantics, LogData, LogError, LogFormat, Stream, TlogSamples
@@ -58,6 +58,7 @@ LOG_SUFFIXES = (".ulg", ".bin", ".tlog")
 COLLISION_THRESHOLD_WEIGHT_FRAC = 0.11
 CONTACT_THRESHOLD_WEIGHT_FRAC = 0.07
 REPLAY_GATING = GatingParams(max_age_attitude_s=0.15, max_age_input_s=0.15, max_age_position_s=0.3)
+MIN_AIRBORNE_BEFORE_HOVER_S = 2.0
 RELAXED_CALIBRATION = CalibrationParams(hover_window_s=0.5, max_accel_m_s2=1.0, max_rate_rad_s=0.4,
                                         max_speed_m_s=1.5)
 
@@ -66,7 +67,6 @@ RELAXED_CALIBRATION = CalibrationParams(hover_window_s=0.5, max_accel_m_s2=1.0, 
 class ReplayOptions:
     vehicle: str | None = None
     config: ReplayConfigFile | None = None
-    keep_series: bool = True  # per-sample rows for the plot and wrench.csv
 
 
 @dataclass(slots=True)
@@ -77,7 +77,8 @@ class ReplayResult:
     summary: dict[str, Any]
     events: list[Event] = field(default_factory=list)
     wrench: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))  # t_s, force_ned (3), torque_ned (3)
-    per_sample: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # t_s, force_ned (3), per-sample
+    # per IMU sample the supervisor saw: t_s, detection signal max_i |s_i| (N, (18)), airborne (0/1)
+    detection: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     position: Stream | None = None
 
 
@@ -135,6 +136,16 @@ def _feed(samples: Iterable[object], push: Callable[[InputSample], object], step
             continue
         elif s == REBOOT:
             reset()
+
+
+def _signal(sv: Supervisor) -> float:
+    """max_i |LPF_det(f_i) - LPF_base(f_i)|, the band-passed force the supervisor compares with f_c (18).
+    (read from the supervisor's filter state: there is no public accessor)"""
+    fd = getattr(sv, "_f_det", None)
+    fb = getattr(sv, "_f_base", None)
+    if fd is None or fb is None:
+        return math.nan
+    return max(abs(fd[0] - fb[0]), abs(fd[1] - fb[1]), abs(fd[2] - fb[2]))
 
 
 def _reset_pipeline(pipe: Pipeline) -> None:
@@ -237,7 +248,7 @@ def replay_log(path: str | Path, options: ReplayOptions | None = None,
         scale = cfg.estimator.thrust_scale
         calib.update(method="fixed by --config", thrust_scale=_r(scale))
     else:
-        scale, info = _calibrate(vehicle, base_params, prior, samples)
+        scale, info = _calibrate(vehicle, base_params, prior, samples, data)
         calib.update(info)
     summary["vehicle"] = {"name": vdesc, "mass_kg": vehicle.mass_kg, "n_rotors": vehicle.n_rotors,
                           "thrust_model_factor": vehicle.thrust_model_factor, "default": is_default}
@@ -248,6 +259,7 @@ def replay_log(path: str | Path, options: ReplayOptions | None = None,
     events: list[Event] = []
     rows: list[tuple[float, ...]] = []
     raw_rows: list[tuple[float, ...]] = []
+    sv = pipe.supervisor
     n_total = len(data.imu)
     n_seen = 0
     live_calib: list[CalibrationEvent] = []
@@ -264,8 +276,8 @@ def replay_log(path: str | Path, options: ReplayOptions | None = None,
         if e is not None and e.valid:
             rows.append((e.t_s, *e.force_ned, *e.torque_ned))
         r = out.per_sample
-        if r is not None and opts.keep_series:
-            raw_rows.append((r.t_s, *r.force_ned))
+        if r is not None and r.valid and r.dt_s > 0.0:
+            raw_rows.append((r.t_s, _signal(sv), 1.0 if sv.phase is FlightPhase.AIRBORNE else 0.0))
         if progress is not None and n_seen % 2000 == 0:
             progress(n_seen / n_total)
 
@@ -298,24 +310,78 @@ def replay_log(path: str | Path, options: ReplayOptions | None = None,
                            "inputs_resampled_to_imu": stream is None,
                            "motor_filter_hz": data.imu_filter_hz if (
                                stream is None and data.imu_semantics is ImuSemantics.FILTERED) else None}
-    res = ReplayResult(str(p), True, "", summary, events, np.array(rows), np.array(raw_rows).reshape(-1, 4),
-                       data.position)
+    det = np.array(raw_rows).reshape(-1, 3)
+    air = det[:, 2] > 0.5
+    summary["detection"] = {
+        "signal_max_airborne_n": _r(float(det[air, 1].max()), 4) if air.any() else None,
+        "airborne_s": _r(float(np.diff(det[:, 0])[air[1:]].sum()) if len(det) > 1 else 0.0, 2),
+        "threshold_n": _r(min(sup.f_c_n), 4)}
+    res = ReplayResult(str(p), True, "", summary, events, np.array(rows), det, data.position)
     summary["ok"] = True
     return res
 
 
+def _calibration_pass(vehicle: VehicleParams, params: EstimatorParams,
+                      samples: Callable[[], Iterable[object]]) -> list[CalibrationEvent]:
+    est = make_estimator(EstimatorKind.HYBRID, vehicle, params)
+    evs: list[CalibrationEvent] = []
+    n = 0
+
+    def step(imu: ImuSample) -> None:
+        nonlocal n
+        est.step(imu)
+        n += 1
+        if n % 1000 == 0:  # the calibrator keeps a bounded queue
+            evs.extend(est.drain_events())
+
+    _feed(samples(), est.push, step, est.reset)
+    evs.extend(est.drain_events())
+    return evs
+
+
+def _in_air(t0: float, t1: float, landed: Stream | None, position: Stream | None) -> bool:
+    """The autopilot's land detector says in air over [t0, t1]; without one, the vehicle is > 0.5 m above
+    the lowest height of the log."""
+    if landed is not None and len(landed):
+        i0 = int(np.searchsorted(landed.t_s, t0, side="right")) - 1
+        i1 = int(np.searchsorted(landed.t_s, t1, side="right"))
+        if i0 < 0 or not np.all(landed.values[i0:i1, 0] < 0.5):
+            return False
+        # a land detector clears "landed" at spool-up, and a ground run-up can fool it: only a hover well
+        # after its take-off counts (in air from the log's start is fine)
+        was_landed = np.flatnonzero(landed.values[: i0 + 1, 0] >= 0.5)
+        if was_landed.size == 0:
+            return True
+        t_takeoff = float(landed.t_s[was_landed[-1] + 1])
+        return t0 - t_takeoff >= MIN_AIRBORNE_BEFORE_HOVER_S
+    if position is not None and len(position):
+        m = (position.t_s >= t0) & (position.t_s <= t1)
+        z_ground = float(np.max(position.values[:, 2]))
+        return bool(m.any() and np.all(position.values[m, 2] < z_ground - 0.5))
+    return False
+
+
 def _calibrate(vehicle: VehicleParams, base: EstimatorParams, prior: float,
-               samples: Callable[[], Iterable[object]]) -> tuple[float, dict[str, Any]]:
+               samples: Callable[[], Iterable[object]], data: LogData) -> tuple[float, dict[str, Any]]:
+    """The thrust scale from hover windows (the calibrator's own, then shorter ones). If the prior is so far off
+    that no window passes the calibrator's thrust-ratio gate, a wide gate with the windows checked against
+    the autopilot's land detector (or the height), so a vehicle resting on idle motors is not taken for
+    hovering."""
     info: dict[str, Any] = {}
-    for label, cp in (("hover windows", CalibrationParams()), ("short hover windows", RELAXED_CALIBRATION)):
-        est = make_estimator(EstimatorKind.HYBRID, vehicle, replace(base, thrust_scale=prior, calibration=cp))
-        _feed(samples(), est.push, est.step, est.reset)
-        evs = est.drain_events()
+    wide = replace(RELAXED_CALIBRATION, min_hover_thrust_ratio=0.2, max_hover_thrust_ratio=5.0,
+                   max_landed_thrust_ratio=0.1)
+    for label, cp, check in (("hover windows", CalibrationParams(), False),
+                             ("short hover windows", RELAXED_CALIBRATION, False),
+                             ("wide thrust gate, in-air windows", wide, True)):
+        evs = _calibration_pass(vehicle, replace(base, thrust_scale=prior, calibration=cp), samples)
         hover = [e for e in evs if e.kind is CalibrationKind.THRUST_SCALE]
+        if check:
+            hover = [e for e in hover if _in_air(e.t_s - e.duration_s, e.t_s, data.landed, data.position)]
         landed = [e for e in evs if e.kind is CalibrationKind.ACCEL_OFFSET]
-        info["landed_windows"] = len(landed)
-        if landed:
-            info["accel_offset_n"] = _r(landed[-1].accel_offset_n, 4)
+        if "landed_windows" not in info:
+            info["landed_windows"] = len(landed)
+            if landed:
+                info["accel_offset_n"] = _r(landed[-1].accel_offset_n, 4)
         if hover:
             s = _weighted_median([e.thrust_scale for e in hover], [e.duration_s for e in hover])
             s = min(10.0, max(0.1, s))

@@ -3,40 +3,15 @@ the flight shaded and collisions marked. matplotlib with the Agg backend (no dis
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
-import numpy as np
 
 from companion.core.supervision.events import CollisionEvent, ContactEvent, EventType
 from companion.replay.driver import ReplayResult
-
-
-def detection_signal(per_sample: np.ndarray, k_detect: float, k_base: float) -> tuple[np.ndarray, np.ndarray]:
-    """|LPF_{K_det}(f) - LPF_{K_base}(f)| of the per-sample force, the supervisor's (18) band-pass
-    (the same exact first-order discretisation; without its baseline freeze during impacts)."""
-    t = per_sample[:, 0]
-    f = per_sample[:, 1:4]
-    out = np.zeros(len(t))
-    if len(t) == 0:
-        return t, out
-    det = f[0].copy()
-    base = f[0].copy()
-    for i in range(1, len(t)):
-        dt = t[i] - t[i - 1]
-        if not dt > 0.0:
-            continue
-        if dt > 0.1:  # a gap: the supervisor restarts too
-            det = f[i].copy()
-            base = f[i].copy()
-        det += -math.expm1(-k_detect * dt) * (f[i] - det)
-        base += -math.expm1(-k_base * dt) * (f[i] - base)
-        out[i] = float(np.max(np.abs(det - base)))
-    return t, out
 
 
 def plot_replay(res: ReplayResult, path: Path) -> Path:
@@ -55,9 +30,8 @@ def plot_replay(res: ReplayResult, path: Path) -> Path:
         ax[2].plot(w[:, 0] - t0, w[:, 4 + k], lw=0.7, label=rf"$\tau_{labels[k]}$")
     ax[1].set_ylabel("force NED [N]")
     ax[2].set_ylabel("torque NED [N m]")
-    ts, sig = detection_signal(res.per_sample, settings.get("k_detect_rad_s", 100.0),
-                               settings.get("k_baseline_rad_s", 20.0))
-    ax[3].plot(ts - t0, sig, lw=0.7, color="k", label="max |band-passed force|")
+    d = res.detection
+    ax[3].plot(d[:, 0] - t0, d[:, 1], lw=0.7, color="k", label="max |band-passed force| (18)")
     ax[3].axhline(min(settings["f_c_n"]), color="r", ls="--", lw=0.8, label="$f_c$")
     ax[3].set_ylabel("detection [N]")
     ax[3].set_xlabel(f"time since log start [s] (vehicle clock {t0:.3f} s)")

@@ -217,3 +217,20 @@ def test_simulator_tlog_replays_to_the_in_process_events(sim_tlog: Path, tmp_pat
     ev = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
     assert [e["type"] for e in ev].count("collision") == len(coll)
     assert all(e["v"] == 1 for e in ev)
+
+
+def test_simulator_tlog_with_the_default_vehicle(sim_tlog: Path) -> None:
+    # GIVEN the same .tlog and no vehicle file (a .tlog carries no hover-thrust parameter)
+    res = replay_log(sim_tlog)
+    assert res.ok, res.reason
+    c = res.summary["calibration"]
+    # THEN the thrust scale comes from the log's in-air hover (the paper quad hovers at ~22 % output, the
+    # default vehicle at ~52 %: a scale of ~2.3)
+    assert c["hover_windows"] >= 1 and 1.8 < c["thrust_scale"] < 2.8, c
+    # AND the wall impacts are found at the same times as with the right vehicle
+    ref = [e.t_s for e in replay_log(sim_tlog, ReplayOptions(vehicle="paper-quad")).events
+           if isinstance(e, CollisionEvent)]
+    got = [e for e in res.events if isinstance(e, CollisionEvent)]
+    assert len(got) == len(ref)
+    np.testing.assert_allclose([e.t_s for e in got], ref, atol=1e-3)
+    assert got[0].plane_normal_ned[0] < -0.9

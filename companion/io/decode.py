@@ -10,7 +10,7 @@ What is read, per quantity (one stream per quantity reaches the pipeline; a less
 preferred stream is used only until the preferred one appears, then counted as
 ``superseded``):
 
-* IMU: HIGHRES_IMU > SCALED_IMU > RAW_IMU (RAW_IMU only from ArduPilot, which fills it
+* IMU (the one with ``id`` ``imu_id``): HIGHRES_IMU > SCALED_IMU > RAW_IMU (RAW_IMU only from ArduPilot, which fills it
   with SCALED_IMU's units, mG and mrad/s, from the same filtered ``ins.get_accel()`` /
   ``get_gyro()``; PX4's RAW_IMU carries raw sensor counts and is ignored).
 * Attitude: ATTITUDE_QUATERNION > ATTITUDE (Euler angles).
@@ -121,6 +121,7 @@ class DecoderConfig:
     actuator_output_status_is_pwm: bool = False  # True: ACTUATOR_OUTPUT_STATUS carries PWM us (actuator_outputs)
     imu_is_interval_mean: bool | None = None  # None: by autopilot (PX4 True, ArduPilot False: low-passed)
     imu_period_s: float | None = None  # the IMU stream's requested period, s (None: unknown)
+    imu_id: int = 0  # HIGHRES_IMU / RAW_IMU ``id`` of the IMU to use (0: the first); others are superseded
     reboot_tolerance_s: float = 0.5  # vehicle time may step back this much (stream reordering) without a reboot
     quat_norm_tol: float = 0.01  # |q| within 1 +- this (float32 on the wire), then normalised
     max_accel_m_s2: float = 50.0 * G_M_S2  # beyond any MEMS accelerometer's full scale
@@ -437,6 +438,9 @@ class MavlinkDecoder:
         return ImuSample(t_s=t, accel_b=a, gyro_b=g)
 
     def _highres_imu(self, msg: Any) -> ImuSample | None:
+        if msg.id != self.cfg.imu_id:  # the field ``id`` (IMU index), which shadows the class's message id
+            self._supersede(mav.MAVLINK_MSG_ID_HIGHRES_IMU)
+            return None
         if msg.fields_updated & _HIGHRES_ACCEL_GYRO != _HIGHRES_ACCEL_GYRO:
             raise _Reject(_NOT_UPDATED)
         return self._imu(mav.MAVLINK_MSG_ID_HIGHRES_IMU, msg.time_usec * 1e-6, (msg.xacc, msg.yacc, msg.zacc),
@@ -449,6 +453,9 @@ class MavlinkDecoder:
     def _raw_imu(self, msg: Any) -> ImuSample | None:
         if self._kind is not AutopilotKind.ARDUPILOT:
             self.counters.ignored += 1  # raw sensor counts (PX4 and others): no unit to convert
+            return None
+        if msg.id != self.cfg.imu_id:
+            self._supersede(mav.MAVLINK_MSG_ID_RAW_IMU)
             return None
         return self._imu(mav.MAVLINK_MSG_ID_RAW_IMU, msg.time_usec * 1e-6, (msg.xacc, msg.yacc, msg.zacc),
                          (msg.xgyro, msg.ygyro, msg.zgyro), _MG_TO_M_S2, _MRAD_TO_RAD)

@@ -198,6 +198,15 @@ def test_highres_imu_supersedes_scaled_and_raw_imu() -> None:
     assert rig.dec.counters.decoded["HIGHRES_IMU"] == 1
 
 
+def test_only_the_configured_imu_is_used() -> None:
+    rig = make_rig(PX4)
+    second = rig.tx.highres_imu_encode(T_US, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 25, 0x3F, 1)
+    assert rig.feed(second) is None
+    first = rig.tx.highres_imu_encode(T_US, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 25, 0x3F, 0)
+    assert isinstance(rig.feed(first), ImuSample)
+    assert rig.dec.counters.superseded == {"HIGHRES_IMU": 1}
+
+
 def test_px4_raw_imu_is_raw_counts_and_ignored() -> None:
     rig = make_rig(PX4)
     assert rig.feed(rig.tx.raw_imu_encode(10_000, 10, -20, -1000, 100, -200, 300, 0, 0, 0)) is None

@@ -259,13 +259,14 @@ class MavlinkDecoder:
         self._out_rank: dict[int, int] = {}
         self._set_output_ranks()
         self._reboot_pending = False
+        # best stream rank seen per quantity; kept across a reboot (the same streams come back), cleared by reset()
+        self._best: dict[Quantity, int] = {}
         self._clear_time_state()
 
     # ------------------------------------------------------------------ state
     def _clear_time_state(self) -> None:
         self._t_max_s = -math.inf  # latest (largest) vehicle time seen since boot
         self._t_last: dict[Quantity | int, float] = {}  # per quantity (or message id): last accepted sample time
-        self._best: dict[Quantity, int] = {}  # best rank seen per quantity
         self._imu_msg: str | None = None
         self._imu_dt_mean_s: float | None = None
 
@@ -280,6 +281,7 @@ class MavlinkDecoder:
     def reset(self) -> None:
         """Forget times and stream choices (keeps the followed autopilot); idempotent."""
         self._clear_time_state()
+        self._best.clear()
         self._reboot_pending = False
 
     def take_reboot(self) -> bool:
@@ -376,7 +378,8 @@ class MavlinkDecoder:
         return True
 
     def _time(self, t_s: float, key: Quantity | int) -> float:
-        """Check a vehicle time against the clock (reboot) and this quantity's last sample (stale)."""
+        """Check a vehicle time against the clock (a reboot restarts it) and this quantity's last sample
+        (stale: rejected); advance the clock."""
         if t_s < self._t_max_s - self.cfg.reboot_tolerance_s:
             self.counters.reboots += 1
             log.warning("autopilot time went back from %.3f s to %.3f s: reboot", self._t_max_s, t_s)
@@ -399,7 +402,7 @@ class MavlinkDecoder:
         if self._src is None:
             c = self.cfg
             if (src[1] != c.compid or (c.sysid is not None and src[0] != c.sysid) or kind is None
-                    or msg.type in _NOT_AUTOPILOT_TYPES):
+                    or (c.autopilot is not None and kind is not c.autopilot) or msg.type in _NOT_AUTOPILOT_TYPES):
                 self.counters.other_system += 1
                 return None
             self._src = src

@@ -427,3 +427,21 @@ def test_counters_as_dict_is_flat() -> None:
     assert d["decoded.HEARTBEAT"] == 1 and d["decoded.ATTITUDE_QUATERNION"] == 1
     assert {"other_system", "awaiting_autopilot", "ignored", "reboots", "time_wraps"} <= d.keys()
     assert all(isinstance(v, int) for v in d.values())
+
+
+def test_reset_forgets_times_and_stream_choices() -> None:
+    rig = make_rig(AP)
+    assert isinstance(rig.feed(rig.tx.highres_imu_encode(T_US, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 25, 0x3F)),
+                      ImuSample)
+    assert rig.feed(rig.tx.scaled_imu_encode(T_US // 1000 + 1, 0, 0, -1000, 0, 0, 0, 0, 0, 0)) is None
+    rig.dec.reset()
+    rig.dec.reset()  # idempotent
+    assert rig.dec.t_latest_s == 0.0 and not rig.dec.take_reboot()
+    assert isinstance(rig.feed(rig.tx.scaled_imu_encode(5, 0, 0, -1000, 0, 0, 0, 0, 0, 0)), ImuSample)
+    assert rig.dec.source == (1, 1)  # still following the same autopilot
+
+
+def test_a_configured_autopilot_kind_must_match_the_heartbeat() -> None:
+    rig = make_rig(PX4, heartbeat=False, autopilot=AP)
+    assert rig.feed(rig.f.heartbeat()) is None  # a PX4 heartbeat, but ArduPilot was asked for
+    assert rig.dec.source is None and rig.dec.counters.other_system == 1

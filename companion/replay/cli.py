@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -44,9 +45,10 @@ def _out_dir(root: Path, log: Path, names: dict[str, int]) -> Path:
     return root / (name if k == 0 else f"{name}.{k}")
 
 
-def run_one(log: str, out: str, options: ReplayOptions, plot: bool) -> dict[str, Any]:
+def run_one(log: str, out: str, options: ReplayOptions, plot: bool,
+            progress: Callable[[float], None] | None = None) -> dict[str, Any]:
     """Replay one log and write its outputs; returns the row of the summary table (picklable)."""
-    res = replay_log(log, options)
+    res = replay_log(log, options, progress)
     write_outputs(res, Path(out), plot=plot)
     s = res.summary
     return {"log": log, "out": out, "ok": res.ok, "reason": res.reason, "format": s.get("format", "?"),
@@ -90,8 +92,10 @@ def _cmd_replay(args: argparse.Namespace) -> int:
                     prog.advance(task)
         else:
             for log, out in jobs:
-                prog.update(task, description=f"replay {Path(log).name}")
-                rows.append(run_one(log, out, options, args.plot))
+                sub = prog.add_task(f"  {Path(log).name}", total=1.0)
+                rows.append(run_one(log, out, options, args.plot,
+                                    lambda f, sub=sub: prog.update(sub, completed=f)))
+                prog.update(sub, completed=1.0)
                 prog.advance(task)
     table = Table(title=f"companion replay: {len(rows)} logs -> {root}")
     for c in ("log", "format", "s", "IMU", "thrust scale", "take-offs", "landings", "collisions", "contacts",

@@ -196,6 +196,13 @@ def replay_log(path: str | Path, options: ReplayOptions | None = None,
         got = read_log(p, opts.vehicle)
     except (LogError, OSError) as e:
         return _failed(p, summary, str(e))
+    return replay_data(p, got, opts, progress)
+
+
+def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
+                progress: Callable[[float], None] | None = None) -> ReplayResult:
+    """Replay what a reader returned (tests build incomplete logs this way)."""
+    summary: dict[str, Any] = {"log": p.name, "schema": 1}
     if isinstance(got, TlogSamples):
         data, stream = got.data, got.samples
     else:
@@ -424,4 +431,4 @@ def _failed(p: Path, summary: dict[str, Any], reason: str, events: list[Event] |
 
 
 __all__ = ["LOG_SUFFIXES", "LandedState", "ReplayOptions", "ReplayResult", "TlogSamples", "detect_format",
-           "read_log", "replay_log"]
+           "read_log", "replay_data", "replay_log"]

@@ -234,3 +234,102 @@ def test_simulator_tlog_with_the_default_vehicle(sim_tlog: Path) -> None:
     assert len(got) == len(ref)
     np.testing.assert_allclose([e.t_s for e in got], ref, atol=1e-3)
     assert got[0].plane_normal_ned[0] < -0.9
+
+
+def test_missing_streams_and_gaps(tmp_path: Path) -> None:
+    from dataclasses import replace as dc_replace
+
+    from companion.replay.driver import replay_data
+    from companion.replay.logdata import Stream
+    from companion.replay.ulog import read_ulog
+
+    log = DATA / "sample_px4_events.ulg"
+    full = read_ulog(log)
+    # no motor outputs: nothing to estimate, one line says so
+    res = replay_data(log, dc_replace(full, motors=None, skipped=[]), ReplayOptions())
+    assert not res.ok and "no motor outputs" in res.reason
+    res = replay_data(log, dc_replace(full, attitude=None, skipped=[]), ReplayOptions())
+    assert not res.ok and "attitude" in res.reason
+    # no position: replays (no drag term, no plane points), same take-off and landing
+    res = replay_data(log, dc_replace(full, position=None, skipped=[]), ReplayOptions())
+    assert res.ok and len(res.summary["takeoffs"]) == 1 and len(res.summary["landings"]) == 1
+    # a 2 s hole in the IMU during the hover: the estimator restarts after it and says so
+    imu = full.imu
+    t_rel = imu.t_s - imu.t_s[0]
+    keep = (t_rel < 21.0) | (t_rel > 23.0)
+    res = replay_data(log, dc_replace(full, imu=Stream(imu.t_s[keep], imu.values[keep]), skipped=[]),
+                      ReplayOptions())
+    assert res.ok
+    assert res.summary["samples"]["rejected_steps"].get("gap", 0) >= 1
+    assert any("gap" in s for s in res.summary["skipped"])
+    assert res.summary["collisions"] == []
+
+
+def test_corrupted_ulog_replays(tmp_path: Path) -> None:
+    data = bytearray((DATA / "sample_px4_events.ulg").read_bytes())
+    rng = np.random.default_rng(7)
+    for i in rng.integers(len(data) // 2, len(data) - 1, size=40):  # 40 random bytes in the second half
+        data[int(i)] = int(rng.integers(0, 256))
+    p = tmp_path / "corrupt.ulg"
+    p.write_bytes(bytes(data))
+    res = replay_log(p)
+    assert res.ok, res.reason
+    assert res.summary["samples"]["imu"] > 3000
+
+
+def test_garbage_tlog_and_truncated_bin(tmp_path: Path, sim_tlog: Path) -> None:
+    raw = sim_tlog.read_bytes()
+    p = tmp_path / "cut.tlog"
+    p.write_bytes(raw[: len(raw) // 2] + bytes(range(256)) * 4 + raw[len(raw) // 2 : -7])
+    res = replay_log(p, ReplayOptions(vehicle="paper-quad"))
+    assert res.ok, res.reason
+    b = tmp_path / "cut.BIN"
+    b.write_bytes((DATA / "test.BIN").read_bytes()[:20000])
+    res = replay_log(b)
+    assert not res.ok and res.summary["messages_read"] > 0
+
+
+def test_ardupilot_motor_mapping_follows_the_thrust_curve() -> None:
+    from companion.replay.dataflash import _motors
+    from companion.replay.logdata import ImuSemantics, LogData, LogFormat
+
+    # GIVEN ArduCopter parameters (motors on SERVO1..4, PWM 1000..2000, spin 0.15..0.95, expo 0.65)
+    params = {f"SERVO{i}_FUNCTION": 32.0 + i for i in range(1, 5)}
+    params.update(MOT_PWM_MIN=1000.0, MOT_PWM_MAX=2000.0, MOT_SPIN_ARM=0.1, MOT_SPIN_MIN=0.15, MOT_SPIN_MAX=0.95,
+                  MOT_THST_EXPO=0.65, MOT_THST_HOVER=0.35)
+    data = LogData("x.bin", LogFormat.DATAFLASH, "ardupilot", ImuSemantics.FILTERED, params=params)
+    rows = [(1_000_000 * k, *([pwm] * 4), *([0.0] * 12)) for k, pwm in enumerate((1000.0, 1100.0, 1150.0, 1550.0,
+                                                                                  1950.0))]
+    _motors(rows, params, "ArduCopter", data)
+    u = data.motors.values[:, 0]
+    # THEN disarmed is stopped, armed idle spins (tiny positive), and the rest is the position in the spin range
+    assert u[0] == 0.0
+    assert 0.0 < u[1] < 1e-3 and 0.0 < u[2] < 1e-3
+    np.testing.assert_allclose(u[3:], [(0.55 - 0.15) / 0.8, 1.0], atol=1e-9)
+    assert data.thrust_model_factor == pytest.approx(0.65)
+    assert data.hover_thrust_norm == pytest.approx(0.35)
+    assert data.n_motors == 4
+
+
+def test_inputs_are_resampled_onto_the_imu_clock() -> None:
+    from companion.replay.logdata import ImuSemantics, LogData, LogFormat, Stream
+    from companion.replay.streams import align, lowpass2
+
+    t_imu = np.arange(0.0, 1.0, 0.004)
+    data = LogData("x.ulg", LogFormat.ULOG, "px4", ImuSemantics.INTERVAL_MEAN,
+                   imu=Stream(t_imu, np.zeros((t_imu.size, 6))),
+                   attitude=Stream(np.array([0.0, 0.5]), np.array([[1.0, 0, 0, 0], [0.0, 0, 0, 1.0]])))
+    motors = Stream(np.array([0.0, 0.1, 0.2]), np.array([[0.0], [1.0], [1.0]]))  # a 10 Hz ramp
+    al = align(data, motors)
+    # the motor value held over [t_i, t_i+1) is the ramp's value at the interval's middle
+    i = 10
+    assert al.u_ok[i]
+    assert al.u[i, 0] == pytest.approx((t_imu[i] + 0.002) / 0.1)
+    # the attitude is interpolated between its samples (yaw 0 -> 180 deg: 90 deg at t = 0.25), held 0.1 s after
+    q = al.q[np.searchsorted(t_imu, 0.25)]
+    np.testing.assert_allclose(q, [np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)], atol=0.01)
+    assert al.q_ok[t_imu <= 0.6].all() and not al.q_ok[t_imu > 0.61].any()
+    assert not al.u_ok[t_imu > 0.31].any()
+    # the filtered-IMU low-pass: unity gain, 2nd order (-3 dB at the corner)
+    x = np.ones((500, 1))
+    np.testing.assert_allclose(lowpass2(x, np.ones(500, bool), 20.0, 400.0), x, atol=1e-9)

@@ -160,7 +160,7 @@ class DecodeCounters:
     awaiting_autopilot: int = 0  # before the followed autopilot's first HEARTBEAT
     ignored: int = 0  # message types the decoder does not read
     reboots: int = 0
-    time_wraps: int = 0  # SERVO_OUTPUT_RAW uint32 time_usec unwrapped past a wrap
+    time_wraps: int = 0  # SERVO_OUTPUT_RAW's uint32 time_usec carried into the next 2^32 us window
 
     @property
     def rejected_total(self) -> int:
@@ -227,7 +227,7 @@ _NAMES = {
 # preference within a quantity: lower rank wins
 _IMU_RANK = {mav.MAVLINK_MSG_ID_HIGHRES_IMU: 0, mav.MAVLINK_MSG_ID_SCALED_IMU: 1, mav.MAVLINK_MSG_ID_RAW_IMU: 2}
 _ATT_RANK = {mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 0, mav.MAVLINK_MSG_ID_ATTITUDE: 1}
-_MAX_PORT_OUTPUTS = 16  # SERVO_OUTPUT_RAW servo1..16 of port 0
+_SERVO_FIELDS = tuple(f"servo{i}_raw" for i in range(1, 17))  # SERVO_OUTPUT_RAW outputs 1..16 of port 0
 
 
 class MavlinkDecoder:
@@ -547,10 +547,9 @@ class MavlinkDecoder:
         if not self._preferred(Quantity.OUTPUTS, self._out_rank[mid], mid):
             return None
         n = self._n_out
-        if n > _MAX_PORT_OUTPUTS or msg.port != 0:
+        if n > len(_SERVO_FIELDS) or msg.port != 0:
             raise _Reject(_TOO_FEW)
-        raw = [getattr(msg, f"servo{i + 1}_raw") for i in range(n)]
-        outs = self._from_pwm(raw)
+        outs = self._from_pwm([getattr(msg, name) for name in _SERVO_FIELDS[:n]])
         return self._outputs(mid, self._unwrap_us(int(msg.time_usec)) * 1e-6, outs)
 
     def _unwrap_us(self, raw_us: int) -> int:

@@ -10,21 +10,25 @@ What is read, per quantity (one stream per quantity reaches the pipeline; a less
 preferred stream is used only until the preferred one appears, then counted as
 ``superseded``):
 
-* IMU (the one with ``id`` ``imu_id``): HIGHRES_IMU > SCALED_IMU > RAW_IMU (RAW_IMU only from ArduPilot, which fills it
-  with SCALED_IMU's units, mG and mrad/s, from the same filtered ``ins.get_accel()`` /
-  ``get_gyro()``; PX4's RAW_IMU carries raw sensor counts and is ignored).
+* IMU (the one with ``id`` ``imu_id``): HIGHRES_IMU > SCALED_IMU > RAW_IMU. RAW_IMU is read only
+  from ArduPilot, which fills it exactly like SCALED_IMU (mG and mrad/s from its filtered
+  ``ins.get_accel()`` / ``get_gyro()``; the MAVLink definition says so: "On ArduPilot platforms,
+  this message is identical to SCALED_IMU"); from PX4 and others it carries raw sensor counts
+  and is ignored.
 * Attitude: ATTITUDE_QUATERNION > ATTITUDE (Euler angles).
-* Motor outputs: PX4 prefers ACTUATOR_OUTPUT_STATUS, ArduPilot SERVO_OUTPUT_RAW (PWM,
-  through the vehicle's output map). SERVO_OUTPUT_RAW's ``time_usec`` is a uint32 that
-  wraps every 71.6 min: it is unwrapped against the latest full vehicle time.
+* Motor outputs (the vehicle's rotor count, or up to its highest ``motor_order`` index, in
+  autopilot output order): PX4 prefers ACTUATOR_OUTPUT_STATUS (normalised, or PWM with
+  ``actuator_output_status_is_pwm``), ArduPilot SERVO_OUTPUT_RAW (PWM, through the vehicle's
+  output map; at or below ``pwm_min_us`` a motor is stopped). SERVO_OUTPUT_RAW's ``time_usec``
+  is a uint32 that wraps every 71.6 min: it is unwrapped against the latest full vehicle time.
 * LOCAL_POSITION_NED, EXTENDED_SYS_STATE (landed state), HEARTBEAT (armed, mode).
 
 What the IMU numbers mean (the estimator must model the same thing, so the decoder
 exposes the facts in :class:`ImuStreamInfo` without acting on them):
 
 * PX4 sends ``sensor_combined``: accel and gyro are the *mean over the sensor's
-  integration interval* (delta velocity / delta angle over its dt, ~4 ms at the default
-  IMU_INTEG_RATE). At a MAVLink rate below that (250/100/50 Hz) each message is one such
+  integration interval* (delta velocity / delta angle over its dt: IMU_INTEG_RATE, 200 Hz
+  by default). At a MAVLink rate below that (250/100/50 Hz) each message is one such
   sample, the latest, *not* the mean over the message interval: the samples in between
   are not seen.
 * ArduPilot sends its filtered ``ins.get_accel()`` / ``get_gyro()``: low-passed at
@@ -41,7 +45,8 @@ autopilot restarted; it is counted and :meth:`MavlinkDecoder.take_reboot` return
 once, so the daemon can reset its pipeline before feeding the next sample.
 
 Bad input (non-finite or implausible fields, non-unit quaternions, stale timestamps)
-is rejected and counted per message type and :class:`RejectReason`. The one exception
+is rejected and counted per message type and :class:`RejectReason`; only the fields the
+decoder reads are checked (a NaN magnetometer does not cost an IMU sample). The one exception
 is PX4's disarmed-output convention: NaN (and values <= 0, e.g. -1 of a reversible
 motor) in ACTUATOR_OUTPUT_STATUS is a stopped motor, 0.0.
 

@@ -91,6 +91,9 @@ class Personality(ABC):
     origin: GeoOrigin
     flight_sw_version: int
     capabilities: int
+    # HIGHRES_IMU: the mean over the stream interval (PX4's sensor_combined integrates delta velocity and
+    # delta angle), or one IMU sample (ArduPilot sends its latest, filtered, sample)
+    imu_interval_mean: bool = False
 
     def __init__(self, sim: Simulator, notify: Notify) -> None:
         self.sim = sim
@@ -205,6 +208,7 @@ class Personality(ABC):
 # ============================================================================ PX4
 class Px4Personality(Personality):
     kind = AutopilotKind.PX4
+    imu_interval_mean = True
     mav_autopilot = mav.MAV_AUTOPILOT_PX4
     param_encoding = ParamEncoding.BYTEWISE
     rejected_result = mav.MAV_RESULT_TEMPORARILY_REJECTED

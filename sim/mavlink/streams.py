@@ -21,10 +21,11 @@ from companion.link._mav import MAVLink, Message, mav
 from companion.link.msgids import MsgId
 from sim import kernel as K
 from sim.autopilot import FlightMode
+from sim.simulator import SimImuSample
 
 if TYPE_CHECKING:
     from sim.mavlink.personalities import Personality
-    from sim.simulator import SimImuSample, Simulator
+    from sim.simulator import Simulator
 
 EPS_S = 1e-7  # time comparisons on the simulation grid
 PWM_DISARMED_US = 1000
@@ -258,6 +259,7 @@ class StreamScheduler:
         self.defaults_hz = dict(personality.default_rates_hz())
         self.streams: dict[int, Stream] = {MsgId.HEARTBEAT: Stream(MsgId.HEARTBEAT, 1.0, now_s)}
         self.imu: Stream | None = None
+        self._imu_sum = [0.0] * 7  # samples, accel sum (3), gyro sum (3) since the last HIGHRES_IMU
         self.next_due_s = now_s
         for mid, hz in self.defaults_hz.items():
             self._start(mid, 1.0 / hz, now_s)
@@ -333,8 +335,22 @@ class StreamScheduler:
 
     def on_imu(self, sample: SimImuSample, send: SendFn) -> None:
         s = self.imu
+        if self.p.imu_interval_mean:
+            # PX4 streams sensor_combined: the mean over its integration interval, here the whole time
+            # since the previous HIGHRES_IMU (delta velocity and delta angle over dt), not one sample of it
+            acc = self._imu_sum
+            a, g = sample.accel_b, sample.gyro_b
+            acc[0] += 1.0
+            for i in range(3):
+                acc[1 + i] += float(a[i])
+                acc[4 + i] += float(g[i])
         if s is None or sample.t_s + EPS_S < s.next_t_s:
             return
+        if self.p.imu_interval_mean:
+            acc = self._imu_sum
+            n = acc[0]
+            sample = SimImuSample(sample.t_s, np.array(acc[1:4]) / n, np.array(acc[4:7]) / n)
+            self._imu_sum = [0.0] * 7
         send(self.f.highres_imu(sample))
         s.next_t_s += s.interval_s
         if s.next_t_s <= sample.t_s + EPS_S:

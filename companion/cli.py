@@ -64,6 +64,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return run_daemon(cfg, status_stream=sys.stdout if args.status_json else None)
 
 
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from companion.demo.view import run_demo_cli
+
+    return run_demo_cli(args)
+
+
 def _cmd_report(args: argparse.Namespace) -> int:
     if args.which == "supervision":
         from companion.evaluate.report_supervision import build
@@ -150,6 +156,17 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--status-json", action="store_true",
                    help="write status (10 Hz) and events as JSON lines on stdout")
     d.set_defaults(func=_cmd_run)
+
+    m = sub.add_parser("demo", help="the simulator and the daemon in two processes over UDP loopback, live")
+    m.add_argument("--scenario", default="wall", help="scenario name (configs/scenarios) or TOML file")
+    m.add_argument("--reaction", default="bounce", choices=["none", "stop", "bounce", "admittance", "impedance"])
+    m.add_argument("--mode", choices=["monitor", "admittance", "impedance"], default=None)
+    m.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
+    m.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
+    m.add_argument("--seed", type=int, default=None)
+    m.add_argument("--out", metavar="DIR", help="keep truth.csv, contacts.jsonl, sim.tlog, events.jsonl and the logs")
+    m.add_argument("--no-ui", action="store_true", help="print events as lines instead of the live view")
+    m.set_defaults(func=_cmd_demo)
 
     r = sub.add_parser("report", help="regenerate a results page (docs/ESTIMATION.md, docs/SUPERVISION.md)")
     r.add_argument("which", choices=["estimation", "supervision", "control"])

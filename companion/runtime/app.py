@@ -139,7 +139,8 @@ class Daemon:
     """One vehicle, one link. ``await run()`` until SIGINT / SIGTERM / :meth:`request_stop`."""
 
     def __init__(self, cfg: ServiceConfig, *, status_stream: TextIO | None = None,
-                 on_setpoint: Callable[[SetpointCommand, float], None] | None = None) -> None:
+                 on_setpoint: Callable[[SetpointCommand, float], None] | None = None,
+                 on_event: Callable[[dict[str, Any]], None] | None = None) -> None:
         self.cfg = cfg
         self.vehicle = cfg.vehicle_params()
         self.vs = cfg.vehicle_settings()
@@ -153,6 +154,7 @@ class Daemon:
         self.driver = Driver(self.vehicle, self.params, DriverParams(prestream_s=PRESTREAM_S))
         self.status_stream = status_stream
         self._on_setpoint = on_setpoint  # (command, perf_counter at send): benchmarks and tests
+        self._on_event = on_event  # every event after it is journaled (in-process subscribers)
         self.stats = DaemonStats()
         self.counters = LinkCounters()
         key = load_signing_key(self.ls.signing_key_file) if self.ls.signing_key_file is not None else None
@@ -204,6 +206,8 @@ class Daemon:
         self.events.append(d)
         if self.status_stream is not None:
             self._write_status({"kind": "event", **d})
+        if self._on_event is not None:
+            self._on_event(d)
         log.info("event %s t=%.3f %s", d.get("type"), d.get("t_s") or 0.0,
                  {k: v for k, v in d.items() if k not in ("v", "type", "t_s", "settings", "seq")})
 
@@ -216,6 +220,15 @@ class Daemon:
             s.flush()
         except (OSError, ValueError):  # the reader went away: keep flying, stop writing
             self.status_stream = None
+
+    @property
+    def imu_age_s(self) -> float:
+        """Wall seconds since the last accepted IMU sample (inf before the first)."""
+        return time.monotonic() - self._last_imu_wall
+
+    @property
+    def bound_url(self) -> str | None:
+        return self.link.bound_url if self.link is not None else None
 
     def _t(self) -> float:
         return self.decoder.t_latest_s if math.isfinite(self.decoder.t_latest_s) else 0.0

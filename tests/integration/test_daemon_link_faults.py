@@ -1,0 +1,212 @@
+"""Bad link input against the daemon (in this process, a real Daemon on a real UDP socket) with the
+simulator in its own process: garbage, a second system, the link dropping and coming back, the
+autopilot rebooting (its clock going back). The daemon keeps running, says what happened, and no
+setpoint leaves that was built from stale data."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import random
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from companion.config.service import load_service_config
+from companion.core.control.command import SetpointCommand
+from companion.runtime.app import Daemon
+from tests.integration.sim_mavlink_support import SimProcess, mav
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
+
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "companion" / "sim.toml"
+STALE_S = 0.1
+
+
+class Watcher:
+    """Events and setpoints of one in-process daemon; waits on events with timeouts."""
+
+    def __init__(self) -> None:
+        self.events: list[dict[str, Any]] = []
+        self.setpoints: list[tuple[SetpointCommand, float]] = []
+        self.stale_sends = 0
+        self._waiters: list[tuple[Callable[[dict[str, Any]], bool], asyncio.Future[dict[str, Any]]]] = []
+        self.daemon: Daemon | None = None
+
+    def on_event(self, e: dict[str, Any]) -> None:
+        self.events.append(e)
+        for w in list(self._waiters):
+            pred, fut = w
+            if not fut.done() and pred(e):
+                fut.set_result(e)
+                self._waiters.remove(w)
+
+    def on_setpoint(self, cmd: SetpointCommand, _t: float) -> None:
+        assert self.daemon is not None
+        self.setpoints.append((cmd, time.monotonic()))
+        if self.daemon.imu_age_s > STALE_S:
+            self.stale_sends += 1
+
+    async def wait(self, pred: Callable[[dict[str, Any]], bool], timeout_s: float) -> dict[str, Any]:
+        for e in self.events:
+            if pred(e):
+                return e
+        fut: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
+        self._waiters.append((pred, fut))
+        async with asyncio.timeout(timeout_s):
+            return await fut
+
+    def of(self, t: str, **kw: Any) -> list[dict[str, Any]]:
+        return [e for e in self.events if e.get("type") == t and all(e.get(k) == v for k, v in kw.items())]
+
+
+def is_(t: str, **kw: Any) -> Callable[[dict[str, Any]], bool]:
+    return lambda e: e.get("type") == t and all(e.get(k) == v for k, v in kw.items())
+
+
+async def start_daemon(tmp_path: Path, *extra: str) -> tuple[Daemon, Watcher, asyncio.Task[int], int]:
+    cfg = load_service_config(CONFIG, ["link.url=\"udpin:127.0.0.1:0\"", f"journal.path=\"{tmp_path / 'j.jsonl'}\"",
+                                       "control.reaction=\"stop\"", "link.autopilot_timeout_s=1.5", *extra])
+    w = Watcher()
+    d = Daemon(cfg, on_setpoint=w.on_setpoint, on_event=w.on_event)
+    w.daemon = d
+    task = asyncio.create_task(d.run(), name="daemon-under-test")
+    up = await w.wait(is_("link", what="link_up"), 10.0)
+    return d, w, task, int(str(up["detail"]).rsplit(":", 1)[1])
+
+
+async def stop_daemon(d: Daemon, task: asyncio.Task[int]) -> int:
+    d.request_stop()
+    async with asyncio.timeout(5.0):
+        return await task
+
+
+class Injector(asyncio.DatagramProtocol):
+    """A hostile peer on the daemon's UDP port."""
+
+    def __init__(self, sysid: int, compid: int = 1) -> None:
+        self.mav = mav.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.transport: asyncio.DatagramTransport | None = None
+
+    async def open(self, port: int) -> Injector:
+        loop = asyncio.get_running_loop()
+        await loop.create_datagram_endpoint(lambda: self, remote_addr=("127.0.0.1", port))
+        return self
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+
+    def send(self, data: bytes) -> None:
+        assert self.transport is not None
+        self.transport.sendto(data)
+
+    def frame(self, msg: Any) -> bytes:
+        return bytes(msg.pack(self.mav))
+
+    def close(self) -> None:
+        if self.transport is not None:
+            self.transport.close()
+
+
+def test_garbage_and_a_second_system_are_counted_and_ignored(tmp_path: Path) -> None:
+    async def body() -> None:
+        d, w, task, port = await start_daemon(tmp_path)
+        sim = SimProcess(tmp_path / "sim.log", mavlink=f"udpout:127.0.0.1:{port}", scenario="hover",
+                         extra=["--duration", "30"])
+        inj = await Injector(sysid=2).open(port)
+        try:
+            async with sim:
+                await w.wait(is_("link", what="autopilot_found"), 60.0)
+                await asyncio.sleep(0.5)  # streams configured and flowing (the rate check needs a window)
+                imu0 = d.stats.imu_samples
+                rng = random.Random(7)
+                m = inj.mav
+                good = inj.frame(m.highres_imu_encode(10_000_000, float("nan"), 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+                                                      20.0, 0x3F, 0))
+                hb2 = inj.frame(m.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0x81, 0, 4, 3))
+                for i in range(2000):
+                    kind = i % 5
+                    if kind == 0:
+                        inj.send(bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300))))
+                    elif kind == 1:
+                        b = bytearray(good)
+                        b[rng.randrange(10, len(b))] ^= 0xFF  # a CRC failure
+                        inj.send(bytes(b))
+                    elif kind == 2:
+                        inj.send(good[: rng.randint(1, len(good) - 1)])  # truncated
+                    elif kind == 3:
+                        inj.send(hb2 + good)  # another autopilot, with a NaN IMU
+                    else:
+                        inj.send(good + bytes(rng.getrandbits(8) for _ in range(20)) + hb2)
+                    if i % 100 == 0:
+                        await asyncio.sleep(0.01)
+                await asyncio.sleep(1.0)
+                # THEN the followed autopilot is still system 1, its IMU keeps flowing at the requested rate
+                assert d.target == (1, 1)
+                assert d.stats.imu_samples - imu0 > 300
+                assert d.measured_hz.get("HIGHRES_IMU", 0.0) > 200.0
+                c = d.counters
+                assert c.rx_bad_crc > 0 and c.rx_junk + c.rx_truncated + c.rx_malformed > 0
+                assert d.decoder.counters.other_system > 0
+                rejected = {k: v for k, v in d.decoder.counters.as_dict().items() if k.startswith("rejected.")}
+                assert "rejected.HIGHRES_IMU.non_finite" not in rejected, rejected  # system 2's NaN was never decoded
+                assert d.stats.handler_errors == 0 and d.stats.unsafe_setpoints == 0
+                assert w.of("fault", fault="autopilot_reboot") == []
+                assert len(w.setpoints) > 50 and w.stale_sends == 0
+        finally:
+            inj.close()
+            rc = await stop_daemon(d, task)
+        assert rc == 0
+
+    asyncio.run(body())
+
+
+def test_link_drop_reboot_and_return(tmp_path: Path) -> None:
+    async def body() -> None:
+        d, w, task, port = await start_daemon(tmp_path)
+        try:
+            # GIVEN an autopilot that flies for 3 s and goes away (the link drops: nothing arrives any more)
+            sim_a = SimProcess(tmp_path / "sim_a.log", mavlink=f"udpout:127.0.0.1:{port}", scenario="hover",
+                               extra=["--duration", "3"])
+            async with sim_a:
+                await w.wait(is_("link", what="autopilot_found"), 60.0)
+                assert await sim_a.wait(30.0) == 0
+            n_sp = len(w.setpoints)
+            # THEN the daemon says so: stale input within the timeout, then the autopilot is lost
+            await w.wait(is_("fault", fault="stale_input"), 2.0)
+            await w.wait(is_("link", what="autopilot_lost"), 5.0)
+            assert len(w.setpoints) == n_sp  # nothing sent on stale data
+            # WHEN it comes back rebooted (a new process: its clock starts again at zero)
+            sim_b = SimProcess(tmp_path / "sim_b.log", mavlink=f"udpout:127.0.0.1:{port}", scenario="hover",
+                               extra=["--duration", "4"])
+            async with sim_b:
+                await w.wait(is_("fault", fault="autopilot_reboot"), 60.0)
+                found = [e for e in w.events if e.get("what") == "autopilot_found"]
+                await w.wait(lambda e: e.get("what") == "autopilot_found" and e not in found[:1], 10.0)
+                imu0 = d.stats.imu_samples
+                assert await sim_b.wait(30.0) == 0
+            # THEN data flowed again after the reboot, setpoints resumed, every one built on fresh data
+            assert d.stats.imu_samples - imu0 > 200
+            assert len(w.setpoints) > n_sp
+            assert w.stale_sends == 0
+            assert d.stats.reboots >= 1 and d.pipeline.resets >= 1
+            assert d.stats.handler_errors == 0
+            assert not task.done()  # still running
+        finally:
+            rc = await stop_daemon(d, task)
+        assert rc == 0
+
+    asyncio.run(body())
+
+
+def test_unknown_config_key_is_a_clear_error(tmp_path: Path) -> None:
+    from companion.config.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="control.reacton"):
+        load_service_config(CONFIG, ["control.reacton=\"stop\""])
+    with contextlib.suppress(FileNotFoundError):
+        os.remove(tmp_path / "none")

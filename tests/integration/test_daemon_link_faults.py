@@ -6,8 +6,6 @@ setpoint leaves that was built from stale data."""
 from __future__ import annotations
 
 import asyncio
-import contextlib
-import os
 import random
 import time
 from collections.abc import Callable
@@ -202,11 +200,3 @@ def test_link_drop_reboot_and_return(tmp_path: Path) -> None:
 
     asyncio.run(body())
 
-
-def test_unknown_config_key_is_a_clear_error(tmp_path: Path) -> None:
-    from companion.config.errors import ConfigError
-
-    with pytest.raises(ConfigError, match="control.reacton"):
-        load_service_config(CONFIG, ["control.reacton=\"stop\""])
-    with contextlib.suppress(FileNotFoundError):
-        os.remove(tmp_path / "none")

@@ -122,7 +122,8 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
     r = subparsers.add_parser("replay", help="replay .ulg / .bin / .tlog logs through the pipeline: events, "
                                              "wrench, summary (and a figure)")
     r.add_argument("logs", nargs="+", metavar="LOG|DIR", help="log files, or directories searched for logs")
-    r.add_argument("--config", metavar="FILE", help="estimator and supervisor settings (TOML, docs/REPLAY.md)")
+    r.add_argument("--config", metavar="FILE",
+                   help="the daemon's configuration file (docs/CONFIG.md): its [vehicle], [estimator], [supervisor]")
     r.add_argument("--vehicle", metavar="NAME|FILE",
                    help="vehicle file (default: a generic vehicle, thrust scale calibrated from the log)")
     r.add_argument("--out", default="replay-out", metavar="DIR", help="output root (default: replay-out)")

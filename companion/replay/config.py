@@ -1,72 +1,61 @@
-"""``companion replay --config FILE``: the estimator and supervisor settings of a replay (TOML).
+"""``companion replay --config FILE``: the daemon's own configuration file (docs/CONFIG.md,
+``companion.config.service``), so a log replays with the settings the vehicle flies with.
 
-    [estimator]
-    kind = "hybrid"          # hybrid | momentum | acceleration | kalman
-    k_force_rad_s = 3.0
-    k_torque_rad_s = 12.0
-    thrust_scale = 1.1       # optional: fixed, no calibration from the log
-
-    [supervisor]             # any field of SupervisorParams, e.g.
-    f_c_n = [2.0, 2.0, 2.0]
-
-Unknown keys and bad values are errors naming the key.
+Replay reads ``[vehicle]``, ``[estimator]`` (with ``[estimator.gating]``) and ``[supervisor]``;
+the other tables are validated and ignored. Only the keys the file *sets* replace the
+replay's own choices: a vehicle left out is the replay's default vehicle (not the daemon's
+paper-quad), a ``thrust_scale`` left out is calibrated from the log, thresholds left out
+follow the vehicle (docs/REPLAY.md, "Vehicle and thrust scale").
 """
 
 from __future__ import annotations
 
 import tomllib
-from dataclasses import fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
-
-from companion.config.errors import ConfigError, format_validation_error
-from companion.core.estimation import EstimatorKind
-from companion.core.supervision.supervisor import SupervisorParams
+from companion.config.errors import ConfigError
+from companion.config.service import ServiceConfig, load_service_config
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+@dataclass(frozen=True, slots=True)
+class ReplayConfig:
+    source: str
+    service: ServiceConfig
+    set_keys: frozenset[str] = field(default_factory=frozenset)  # dotted keys the file sets
+
+    def sets(self, key: str) -> bool:
+        return key in self.set_keys
+
+    def set_under(self, prefix: str) -> list[str]:
+        """The keys set directly under ``prefix`` (e.g. ``supervisor``), without the prefix."""
+        n = len(prefix) + 1
+        return sorted(k[n:] for k in self.set_keys if k.startswith(prefix + ".") and "." not in k[n:])
+
+    @property
+    def vehicle_path(self) -> Path | None:
+        if self.sets("vehicle.name") or self.sets("vehicle.file"):
+            return self.service.vehicle_settings().path
+        return None
 
 
-class EstimatorSection(_Strict):
-    kind: EstimatorKind = EstimatorKind.HYBRID
-    k_force_rad_s: float = Field(3.0, gt=0)
-    k_torque_rad_s: float = Field(12.0, gt=0)
-    thrust_scale: float | None = Field(None, ge=0.1, le=10.0)
-
-
-class ReplayConfigFile(_Strict):
-    estimator: EstimatorSection = Field(default_factory=EstimatorSection)
-    supervisor: dict[str, Any] = Field(default_factory=dict)
-
-
-def supervisor_overrides(values: dict[str, Any], source: str) -> dict[str, Any]:
-    known = {f.name for f in fields(SupervisorParams)}
-    out: dict[str, Any] = {}
-    for k, v in sorted(values.items()):
-        if k not in known:
-            raise ConfigError(f"{source}: supervisor.{k}: unknown key")
-        out[k] = tuple(float(x) for x in v) if isinstance(v, list) else v
-    try:
-        SupervisorParams(**out)
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"{source}: supervisor: {e}") from None
+def _keys(d: dict[str, Any], prefix: str = "") -> set[str]:
+    out: set[str] = set()
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out |= _keys(v, key + ".")
+        else:
+            out.add(key)
     return out
 
 
-def load_replay_config(path: str | Path) -> ReplayConfigFile:
+def load_replay_config(path: str | Path) -> ReplayConfig:
     p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"config file not found: {p}")
+    service = load_service_config(p)  # validates everything, names the key on errors
     try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{p}: not valid TOML: {e}") from None
-    try:
-        cfg = ReplayConfigFile.model_validate(data)
-    except ValidationError as e:
-        raise format_validation_error(str(p), e) from None
-    supervisor_overrides(cfg.supervisor, str(p))
-    return cfg
+        raw = tomllib.loads(p.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:  # pragma: no cover - load_service_config read it already
+        raise ConfigError(f"{p}: {e}") from None
+    return ReplayConfig(str(p), service, frozenset(_keys(raw)))

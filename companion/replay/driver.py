@@ -41,7 +41,7 @@ from companion.core.samples import (
 from companion.core.supervision.events import CollisionEvent, Event, LandingEvent, TakeoffEvent
 from companion.core.supervision.supervisor import FlightPhase, Supervisor, SupervisorParams
 from companion.core.vehicle import VehicleParams
-from companion.replay.config import ReplayConfigFile, supervisor_overrides
+from companion.replay.config import ReplayConfig
 from companion.replay.logdata import REBOOT, ImuSemantics, LogData, LogError, LogFormat, Stream, TlogSamples
 from companion.replay.streams import align, iter_samples
 from companion.replay.vehicles import NoVehicle, default_vehicle, resolve_vehicle
@@ -66,7 +66,15 @@ RELAXED_CALIBRATION = CalibrationParams(hover_window_s=0.5, max_accel_m_s2=1.0, 
 @dataclass(frozen=True, slots=True)
 class ReplayOptions:
     vehicle: str | None = None
-    config: ReplayConfigFile | None = None
+    config: ReplayConfig | None = None  # the daemon's configuration file, if given
+
+    @property
+    def vehicle_spec(self) -> str | None:
+        """--vehicle, else the vehicle the configuration file names (else None: the replay's default)."""
+        if self.vehicle:
+            return self.vehicle
+        vp = self.config.vehicle_path if self.config is not None else None
+        return str(vp) if vp is not None else None
 
 
 @dataclass(slots=True)
@@ -193,7 +201,7 @@ def replay_log(path: str | Path, options: ReplayOptions | None = None,
     p = Path(path)
     summary: dict[str, Any] = {"log": p.name, "schema": 1}
     try:
-        got = read_log(p, opts.vehicle)
+        got = read_log(p, opts.vehicle_spec)
     except (LogError, OSError) as e:
         return _failed(p, summary, str(e))
     return replay_data(p, got, opts, progress)
@@ -216,7 +224,7 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
     if data.motors is None or len(data.motors) == 0:
         return _failed(p, summary, "no motor outputs: " + (data.skipped[-1] if data.skipped else "none in the log"))
     try:
-        vehicle, vdesc, is_default = resolve_vehicle(opts.vehicle, data)
+        vehicle, vdesc, is_default = resolve_vehicle(opts.vehicle_spec, data)
     except NoVehicle as e:
         return _failed(p, summary, str(e))
     motors = data.motors
@@ -225,16 +233,21 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
     if motors.values.shape[1] < vehicle.n_rotors:
         return _failed(p, summary, f"{motors.values.shape[1]} motor outputs for a {vehicle.n_rotors}-rotor vehicle")
 
-    cfg = opts.config or ReplayConfigFile()
-    est_kind = cfg.estimator.kind
-    sup_over = supervisor_overrides(cfg.supervisor, "config")
+    cfg = opts.config
+    live = cfg.service.to_pipeline_config() if cfg is not None else PipelineConfig()
+    est_kind = live.estimator
     w = vehicle.weight_n
-    scaled: dict[str, Any] = {}
+    sup = SupervisorParams()
     if is_default:  # a guessed vehicle: thresholds relative to its weight; a described one: the live defaults
-        scaled = {"f_c_n": (COLLISION_THRESHOLD_WEIGHT_FRAC * w,) * 3, "f_contact_n": CONTACT_THRESHOLD_WEIGHT_FRAC * w}
-    sup = SupervisorParams(**{**scaled, **sup_over})
-    base_params = EstimatorParams(k_i_force_rad_s=cfg.estimator.k_force_rad_s,
-                                  k_i_torque_rad_s=cfg.estimator.k_torque_rad_s, gating=REPLAY_GATING)
+        sup = replace(sup, f_c_n=(COLLISION_THRESHOLD_WEIGHT_FRAC * w,) * 3,
+                      f_contact_n=CONTACT_THRESHOLD_WEIGHT_FRAC * w)
+    if cfg is not None:  # what the file sets wins
+        sup = replace(sup, **{k: getattr(live.supervisor, k) for k in cfg.set_under("supervisor")})
+    # inputs resampled onto the IMU clock are always fresh; a .tlog is gated as live
+    gating = GatingParams() if stream is not None else REPLAY_GATING
+    if cfg is not None and any(k.startswith("estimator.gating.") for k in cfg.set_keys):
+        gating = live.estimator_params.gating
+    base_params = replace(live.estimator_params, gating=gating, thrust_scale=1.0)
 
     def samples() -> Iterable[object]:
         if stream is not None:
@@ -251,9 +264,9 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
         prior_src = "autopilot hover thrust"
     prior = min(10.0, max(0.1, prior))
     calib: dict[str, Any] = {"prior_thrust_scale": _r(prior), "prior_source": prior_src}
-    if cfg.estimator.thrust_scale is not None:
-        scale = cfg.estimator.thrust_scale
-        calib.update(method="fixed by --config", thrust_scale=_r(scale))
+    if cfg is not None and cfg.sets("estimator.thrust_scale"):
+        scale = live.estimator_params.thrust_scale
+        calib.update(method=f"fixed by {cfg.source}", thrust_scale=_r(scale))
     else:
         scale, info = _calibrate(vehicle, base_params, prior, samples, data)
         calib.update(info)
@@ -310,7 +323,8 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
         return _failed(p, summary, "no valid estimate: every IMU sample was rejected "
                                    f"({', '.join(rej) or 'warm-up only'})", events=events)
     summary.update(_event_summary(events, data))
-    summary["settings"] = {"estimator": est_kind.value, "k_force_rad_s": params.k_i_force_rad_s,
+    summary["settings"] = {"config": Path(cfg.source).name if cfg is not None else None,
+                           "estimator": est_kind.value, "k_force_rad_s": params.k_i_force_rad_s,
                            "k_torque_rad_s": params.k_i_torque_rad_s, "thrust_scale": _r(scale),
                            "f_c_n": [_r(x) for x in sup.f_c_n], "f_contact_n": _r(sup.f_contact_n),
                            "k_detect_rad_s": sup.k_detect_rad_s, "k_baseline_rad_s": sup.k_baseline_rad_s,

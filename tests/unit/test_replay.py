@@ -333,3 +333,30 @@ def test_inputs_are_resampled_onto_the_imu_clock() -> None:
     # the filtered-IMU low-pass: unity gain, 2nd order (-3 dB at the corner)
     x = np.ones((500, 1))
     np.testing.assert_allclose(lowpass2(x, np.ones(500, bool), 20.0, 400.0), x, atol=1e-9)
+
+
+def test_config_file_is_the_daemons(tmp_path: Path) -> None:
+    from companion.config.errors import ConfigError
+    from companion.replay.config import load_replay_config
+
+    # GIVEN the daemon's configuration format: only the keys it sets replace the replay's choices
+    cfg_path = tmp_path / "c.toml"
+    cfg_path.write_text('[vehicle]\nname = "hexa-x"\n[estimator]\nthrust_scale = 1.25\nk_force_rad_s = 5.0\n'
+                        "[supervisor]\nf_c_n = 2.5\n[control]\nreaction = \"stop\"\n")
+    cfg = load_replay_config(cfg_path)
+    res = replay_log(DATA / "sample_px4_events.ulg", ReplayOptions(config=cfg))
+    s = res.summary
+    # the hexa needs 6 motor outputs, the log has 4: said in one line
+    assert not res.ok and "6-rotor" in res.reason
+    cfg_path.write_text("[estimator]\nthrust_scale = 1.25\nk_force_rad_s = 5.0\n[supervisor]\nf_c_n = 2.5\n")
+    res = replay_log(DATA / "sample_px4_events.ulg", ReplayOptions(config=load_replay_config(cfg_path)))
+    s = res.summary
+    assert res.ok
+    assert s["vehicle"]["default"] is True  # no vehicle in the file: the replay's default
+    assert s["settings"]["thrust_scale"] == 1.25 and s["calibration"]["method"].startswith("fixed by")
+    assert s["settings"]["k_force_rad_s"] == 5.0
+    assert s["settings"]["f_c_n"] == [2.5, 2.5, 2.5]
+    assert s["settings"]["f_contact_n"] == pytest.approx(0.07 * 1.5 * 9.80665, rel=1e-3)  # not set: scaled
+    cfg_path.write_text("[supervisor]\nf_c = 2.5\n")
+    with pytest.raises(ConfigError, match=r"supervisor\.f_c"):
+        load_replay_config(cfg_path)

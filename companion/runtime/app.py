@@ -71,7 +71,7 @@ from companion.link._mav import Message, mav
 from companion.link.codec import LinkCounters, MavCodec
 from companion.link.modes import GUID_OPTIONS_THRUST_AS_THRUST, AutopilotKind, CopterMode
 from companion.link.signing import SigningTimestampStore, load_signing_key
-from companion.link.transport import Link, Peer, open_link
+from companion.link.transport import Backoff, Link, LinkKeeper, Peer
 from companion.link.urls import parse_url
 
 log = logging.getLogger(__name__)
@@ -597,35 +597,31 @@ class Daemon:
         return self._stop.is_set()
 
     async def _link_task(self) -> None:
-        backoff = self.ls.reconnect_backoff_initial_s
-        while not self._stop.is_set():  # type: ignore[union-attr]
-            try:
-                link = await open_link(self.url, self.counters, self.codec.new_parser, self._on_rx)
-            except OSError as e:
-                log.warning("MAVLink %s: cannot open (%s); retrying in %.1f s", self.url, e, backoff)
-                if await self._sleep(backoff):
-                    return
-                backoff = min(2.0 * backoff, self.ls.reconnect_backoff_max_s)
-                continue
-            backoff = self.ls.reconnect_backoff_initial_s
-            self.link = link
-            self.stats.link_opens += 1
-            self._emit(LinkEvent(self._t(), "link_up", link.bound_url))
-            self._send(self._heartbeat())
-            stop_wait = asyncio.ensure_future(self._stop.wait())  # type: ignore[union-attr]
-            lost_wait = asyncio.ensure_future(link.lost.wait())
-            try:
-                await asyncio.wait({stop_wait, lost_wait}, return_when=asyncio.FIRST_COMPLETED)
-            finally:
-                stop_wait.cancel()
-                lost_wait.cancel()
-            if self._stop.is_set():  # type: ignore[union-attr]
-                return
-            self.stats.link_losses += 1
+        """The link layer's keeper opens the link and reopens it with capped backoff when it drops."""
+        keeper = LinkKeeper(self.url, self.counters, self.codec.new_parser, self._on_rx,
+                            backoff=Backoff(self.ls.reconnect_backoff_initial_s, self.ls.reconnect_backoff_max_s),
+                            on_up=self._on_link_up, on_down=self._on_link_down)
+        self._keeper = keeper
+        run = asyncio.ensure_future(keeper.run())
+        try:
+            await self._stop.wait()  # type: ignore[union-attr]
+        finally:
+            run.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await run
             self.link = None
-            self._emit(LinkEvent(self._t(), "link_lost", link.lost_reason or "lost"))
-            link.close()
-            self._lose_autopilot("link lost")
+
+    def _on_link_up(self, link: Link) -> None:
+        self.link = link
+        self.stats.link_opens += 1
+        self._emit(LinkEvent(self._t(), "link_up", link.bound_url))
+        self._send(self._heartbeat())
+
+    def _on_link_down(self, reason: str) -> None:
+        self.stats.link_losses += 1
+        self.link = None
+        self._emit(LinkEvent(self._t(), "link_lost", reason))
+        self._lose_autopilot("link lost")
 
     def _heartbeat(self) -> Message:
         state = mav.MAV_STATE_ACTIVE if self.authority is Authority.COMPANION else mav.MAV_STATE_STANDBY

@@ -200,3 +200,49 @@ def test_link_drop_reboot_and_return(tmp_path: Path) -> None:
 
     asyncio.run(body())
 
+
+
+def free_tcp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_tcp_link_reconnects_after_the_autopilot_restarts(tmp_path: Path) -> None:
+    async def body() -> None:
+        port = free_tcp_port()
+        # GIVEN an autopilot serving TCP (as a flight controller on Ethernet or mavlink-router does)
+        sim_a = SimProcess(tmp_path / "sim_a.log", mavlink=f"tcpin:127.0.0.1:{port}", scenario="hover",
+                           extra=["--duration", "30"])
+        async with sim_a:
+            cfg = load_service_config(CONFIG, [f"link.url=\"tcp:127.0.0.1:{port}\"", "control.reaction=\"stop\"",
+                                               "link.reconnect_backoff_initial_s=0.2",
+                                               "link.reconnect_backoff_max_s=1.0"])
+            w = Watcher()
+            d = Daemon(cfg, on_setpoint=w.on_setpoint, on_event=w.on_event)
+            w.daemon = d
+            task = asyncio.create_task(d.run(), name="daemon-under-test")
+            try:
+                await w.wait(is_("link", what="autopilot_found"), 30.0)
+                # WHEN the autopilot goes away: the TCP connection closes
+                assert await sim_a.stop() == 0
+                await w.wait(is_("link", what="link_lost"), 5.0)
+                # AND comes back on the same port
+                sim_b = SimProcess(tmp_path / "sim_b.log", mavlink=f"tcpin:127.0.0.1:{port}", scenario="hover",
+                                   extra=["--duration", "3"])
+                async with sim_b:
+                    # THEN the daemon reconnects by itself and follows the autopilot again
+                    await w.wait(lambda e: len(w.of("link", what="link_up")) >= 2, 15.0)
+                    imu0 = d.stats.imu_samples
+                    await w.wait(is_("fault", fault="autopilot_reboot"), 15.0)
+                    await sim_b.wait(30.0)  # it flies its 3 s and closes the link
+                    assert d.stats.imu_samples - imu0 >= 300
+                    assert d.stats.link_opens >= 2 and d.stats.link_losses >= 1
+                    assert w.stale_sends == 0
+            finally:
+                rc = await stop_daemon(d, task)
+            assert rc == 0
+
+    asyncio.run(body())

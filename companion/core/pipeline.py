@@ -14,7 +14,8 @@ Two estimators see the same inputs:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields, replace
 
 from companion.core.estimation import (
     CalibrationEvent,
@@ -62,6 +63,35 @@ class PipelineOutput:
     armed: bool | None = None  # the autopilot's armed state (None: not known)
 
 
+def _output_factory() -> Callable[..., PipelineOutput]:
+    """A positional PipelineOutput constructor that fills the slots directly (per IMU sample: the frozen
+    dataclass ``__init__`` goes through ``object.__setattr__`` per field); the object is identical (==)."""
+    names = tuple(f.name for f in fields(PipelineOutput))
+    if names != PipelineOutput.__slots__:  # pragma: no cover - guards the positional order below
+        raise RuntimeError("PipelineOutput slots and fields disagree")
+    new = object.__new__
+    s0, s1, s2, s3, s4, s5, s6, s7 = (getattr(PipelineOutput, n).__set__ for n in names)
+
+    def make(t_s: float, estimate: WrenchEstimate | None, per_sample: WrenchEstimate | None, events: list[Event],
+             calibration: list[CalibrationEvent], detections: list[Detection], position: LocalPosition | None,
+             armed: bool | None) -> PipelineOutput:
+        o = new(PipelineOutput)
+        s0(o, t_s)
+        s1(o, estimate)
+        s2(o, per_sample)
+        s3(o, events)
+        s4(o, calibration)
+        s5(o, detections)
+        s6(o, position)
+        s7(o, armed)
+        return o
+
+    return make
+
+
+_make_output = _output_factory()
+
+
 class Pipeline:
     def __init__(self, vehicle: VehicleParams, config: PipelineConfig | None = None) -> None:
         self.vehicle = vehicle
@@ -79,6 +109,8 @@ class Pipeline:
             gating=replace(ep.gating, max_accel_m_s2=max(ep.gating.max_accel_m_s2, IMPACT_ACCEL_LIMIT_M_S2)),
         )
         self.raw = make_estimator(EstimatorKind.HYBRID, vehicle, raw_params)
+        # both estimators check and convert inputs alike (the usual case): each sample is converted once
+        self._twin: StreamingEstimator | None = self.raw if self.estimator.shares_inputs_with(self.raw) else None
         self.supervisor = Supervisor(vehicle, self.config.supervisor)
         self._pos: LocalPosition | None = None
         self.autopilot: AutopilotStateSample | None = None  # latest armed state and mode (None: not heard yet)
@@ -107,31 +139,52 @@ class Pipeline:
 
     def push(self, sample: AttitudeSample | MotorOutputs | LocalPosition | ThrustSetpoint | AutopilotStateSample
              | LandedStateSample) -> None:
+        tp = type(sample)
+        twin = self._twin
+        if twin is not None:
+            # the per-sample path: one conversion feeds both estimators
+            if tp is AttitudeSample:
+                self.estimator.push_attitude(sample, twin)  # type: ignore[arg-type]
+                return
+            if tp is MotorOutputs:
+                self.estimator.push_motors(sample, twin)  # type: ignore[arg-type]
+                return
         if isinstance(sample, AutopilotStateSample):
             self.autopilot = sample
             return
         if isinstance(sample, LandedStateSample):
             self.landed_state = sample.state
             return
-        self.estimator.push(sample)
-        self.raw.push(sample)
-        if isinstance(sample, LocalPosition) and all(
-                math.isfinite(x) for x in (sample.t_s, *sample.pos_ned, *sample.vel_ned)):
-            self._pos = sample
+        if twin is not None:
+            self.estimator.push(sample, twin)
+        else:
+            self.estimator.push(sample)
+            self.raw.push(sample)
+        if isinstance(sample, LocalPosition):
+            t = sample.t_s
+            p = sample.pos_ned
+            v = sample.vel_ned
+            # a finite sum means every term is finite; otherwise look closer (a sum of huge values can overflow)
+            if math.isfinite(t + p[0] + p[1] + p[2] + v[0] + v[1] + v[2]) or all(
+                    math.isfinite(x) for x in (t, *p, *v)):
+                self._pos = sample
 
     def step(self, imu: ImuSample) -> PipelineOutput:
         est = self.estimator.step(imu)
         raw = self.raw.step(imu)
         events: list[Event] = []
+        sup = self.supervisor
+        pos = self._pos
         if raw is not None and raw.valid and raw.dt_s > 0.0:
-            pos = self._pos
-            events = self.supervisor.step(raw.t_s, raw.dt_s, raw.force_ned, raw.torque_b, raw.q_ned_b,
-                                          pos.pos_ned if pos is not None else None,
-                                          pos.vel_ned if pos is not None else None,
-                                          pos.t_s if pos is not None else None)
-        detections = self.supervisor.drain_detections()
-        if detections and self.armed is False:
+            if pos is not None:
+                events = sup.step(raw.t_s, raw.dt_s, raw.force_ned, raw.torque_b, raw.q_ned_b,
+                                  pos.pos_ned, pos.vel_ned, pos.t_s)
+            else:
+                events = sup.step(raw.t_s, raw.dt_s, raw.force_ned, raw.torque_b, raw.q_ned_b, None, None, None)
+        detections = sup.drain_detections()
+        ap = self.autopilot
+        armed = None if ap is None else ap.armed
+        if detections and armed is False:
             # a disarmed vehicle is not flying: a knock on the bench is reported (events) but starts no reflex
             detections = []
-        return PipelineOutput(imu.t_s, est, raw, events, self.estimator.drain_events(), detections, self._pos,
-                              self.armed)
+        return _make_output(imu.t_s, est, raw, events, self.estimator.drain_events(), detections, pos, armed)

@@ -197,12 +197,24 @@ class InputChannel:
             mz += col[5] * u
         return (fx, fy, fz, mx, my, mz)
 
-    def push(self, t_s: float, cmd: tuple[float, ...]) -> None:
+    @property
+    def cols(self) -> tuple[Wrench6, ...]:
+        """The allocation's columns (one wrench per rotor speed squared)."""
+        return self._cols
+
+    def push(self, t_s: float, cmd: tuple[float, ...]) -> tuple[float, tuple[float, ...], Wrench6]:
+        """Queue a command sampled at ``t_s``; returns the queued entry (for :meth:`push_entry`)."""
+        entry = (t_s, cmd, self.wrench_of(cmd))
+        self.push_entry(entry)
+        return entry
+
+    def push_entry(self, entry: tuple[float, tuple[float, ...], Wrench6]) -> None:
+        """Queue an entry :meth:`push` of a channel with the same columns returned."""
         pend = self.pending
         if len(pend) >= self.max_pending:  # fold the oldest into the held value (counted)
             self.held_t, self.held_cmd, self.held_w = pend.popleft()
             self.dropped += 1
-        pend.append((t_s, cmd, self.wrench_of(cmd)))
+        pend.append(entry)
 
     def time_at(self, t_s: float) -> float:
         """Timestamp of the sample in effect at ``t_s`` (-inf if none); consumes nothing."""

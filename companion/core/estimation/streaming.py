@@ -176,67 +176,97 @@ class StreamingEstimator:
         raise NotImplementedError
 
     # ------------------------------------------------------------------ inputs
-    def push(self, sample: InputSample) -> RejectReason | None:
-        """Queue an attitude, motor-output, setpoint or position sample; the reason if rejected."""
+    def push(self, sample: InputSample, twin: StreamingEstimator | None = None) -> RejectReason | None:
+        """Queue an attitude, motor-output, setpoint or position sample; the reason if rejected.
+
+        ``twin``: another estimator for which :meth:`shares_inputs_with` holds; the sample is
+        checked and converted once and queued in both (each counts its own rejections).
+        """
         if isinstance(sample, AttitudeSample):
-            return self.push_attitude(sample)
+            return self.push_attitude(sample, twin)
         if isinstance(sample, MotorOutputs):
-            return self.push_motors(sample)
+            return self.push_motors(sample, twin)
         if isinstance(sample, LocalPosition):
-            return self.push_position(sample)
+            return self.push_position(sample, twin)
         if isinstance(sample, ThrustSetpoint):
-            return self.push_setpoint(sample)
+            return self.push_setpoint(sample, twin)
         raise TypeError(f"cannot push a {type(sample).__name__}; IMU samples go to step()")
 
-    def _reject_input(self, reason: RejectReason) -> RejectReason:
+    def shares_inputs_with(self, other: StreamingEstimator) -> bool:
+        """True when ``other`` checks and converts every input sample exactly as this estimator does
+        (same vehicle, input gates and allocation), so one push may feed both (``twin``)."""
+        def same(a: InputChannel | None, b: InputChannel | None) -> bool:
+            return (a is None) == (b is None) and (a is None or b is None or a.cols == b.cols)
+
+        return (
+            self.vehicle is other.vehicle
+            and self._quat_tol == other._quat_tol
+            and self._max_v2 == other._max_v2
+            and self._max_thrust == other._max_thrust
+            and same(self._motors, other._motors)
+            and same(self._setpoint, other._setpoint)
+        )
+
+    def _reject_input(self, reason: RejectReason, twin: StreamingEstimator | None = None) -> RejectReason:
         self._rej_inputs[reason] += 1
+        if twin is not None:
+            twin._rej_inputs[reason] += 1
         return reason
 
-    def push_attitude(self, s: AttitudeSample) -> RejectReason | None:
+    def push_attitude(self, s: AttitudeSample, twin: StreamingEstimator | None = None) -> RejectReason | None:
         t = s.t_s
         w, x, y, z = s.q_ned_b
         n2 = w * w + x * x + y * y + z * z
         if not (math.isfinite(t) and math.isfinite(w) and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-            return self._reject_input(RejectReason.NON_FINITE)
+            return self._reject_input(RejectReason.NON_FINITE, twin)
         n = math.sqrt(n2)
         if not abs(n - 1.0) <= self._quat_tol:
-            return self._reject_input(RejectReason.BAD_QUATERNION)
+            return self._reject_input(RejectReason.BAD_QUATERNION, twin)
         q: Quat = s.q_ned_b
         if abs(n - 1.0) > 1e-12:
             q = (w / n, x / n, y / n, z / n)
             self._renorm += 1
-        self._att.push(t, (q, rot_f(q)))
+            if twin is not None:
+                twin._renorm += 1
+        payload = (q, rot_f(q))
+        self._att.push(t, payload)
+        if twin is not None:
+            twin._att.push(t, payload)
         return None
 
-    def push_motors(self, s: MotorOutputs) -> RejectReason | None:
+    def push_motors(self, s: MotorOutputs, twin: StreamingEstimator | None = None) -> RejectReason | None:
         ch = self._motors
         if ch is None:
             return None  # not used by this input model
         t = s.t_s
         if not math.isfinite(t):
-            return self._reject_input(RejectReason.NON_FINITE)
+            return self._reject_input(RejectReason.NON_FINITE, twin)
         for v in s.outputs:
             if not math.isfinite(v):
-                return self._reject_input(RejectReason.NON_FINITE)
+                return self._reject_input(RejectReason.NON_FINITE, twin)
         cmd = self._motor_map.commands(s.outputs)
         if cmd is None:
-            return self._reject_input(RejectReason.WRONG_SIZE)
-        ch.push(t, cmd)
+            return self._reject_input(RejectReason.WRONG_SIZE, twin)
+        entry = ch.push(t, cmd)
+        if twin is not None and twin._motors is not None:
+            twin._motors.push_entry(entry)
         return None
 
-    def push_setpoint(self, s: ThrustSetpoint) -> RejectReason | None:
+    def push_setpoint(self, s: ThrustSetpoint, twin: StreamingEstimator | None = None) -> RejectReason | None:
         ch = self._setpoint
         if ch is None:
             return None
         t, thrust = s.t_s, s.thrust_n
         if not (math.isfinite(t) and math.isfinite(thrust)):
-            return self._reject_input(RejectReason.NON_FINITE)
+            return self._reject_input(RejectReason.NON_FINITE, twin)
         if not -1e-6 <= thrust <= self._max_thrust:
-            return self._reject_input(RejectReason.OUT_OF_RANGE)
-        ch.push(t, setpoint_command(self.vehicle, thrust))
+            return self._reject_input(RejectReason.OUT_OF_RANGE, twin)
+        entry = ch.push(t, setpoint_command(self.vehicle, thrust))
+        if twin is not None and twin._setpoint is not None:
+            twin._setpoint.push_entry(entry)
         return None
 
-    def push_position(self, s: LocalPosition) -> RejectReason | None:
+    def push_position(self, s: LocalPosition, twin: StreamingEstimator | None = None) -> RejectReason | None:
         t = s.t_s
         vx, vy, vz = s.vel_ned
         px, py, pz = s.pos_ned
@@ -244,10 +274,12 @@ class StreamingEstimator:
         if not (math.isfinite(t) and math.isfinite(vx + vy + vz) and math.isfinite(px + py + pz)) and not all(
             math.isfinite(v) for v in (t, vx, vy, vz, px, py, pz)
         ):
-            return self._reject_input(RejectReason.NON_FINITE)
+            return self._reject_input(RejectReason.NON_FINITE, twin)
         if not vx * vx + vy * vy + vz * vz <= self._max_v2:
-            return self._reject_input(RejectReason.OUT_OF_RANGE)
+            return self._reject_input(RejectReason.OUT_OF_RANGE, twin)
         self._pos.push(t, s.vel_ned)
+        if twin is not None:
+            twin._pos.push(t, s.vel_ned)
         return None
 
     # ------------------------------------------------------------------- step

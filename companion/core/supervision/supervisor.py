@@ -191,6 +191,8 @@ class Supervisor:
         self._contact_start_t = -1.0
         self.in_contact = False
         self._detections: list[Detection] = []
+        self._dt_alpha = math.nan  # the sample period self._alphas were computed for
+        self._alphas = (0.0, 0.0, 0.0)  # 1 - e^{-K dt} of the detection, baseline and contact filters
 
     def drain_detections(self) -> list[Detection]:
         d, self._detections = self._detections, []
@@ -205,39 +207,47 @@ class Supervisor:
         (default ``t_s``); the position is extrapolated to the sample time with that velocity.
         """
         out: list[Event] = []
-        # a non-finite position or velocity (an autopilot whose position estimate is invalid) is no position
-        if pos_ned is not None and not all(math.isfinite(x) for x in pos_ned):
+        isfinite = math.isfinite
+        # a non-finite position or velocity (an autopilot whose position estimate is invalid) is no position.
+        # (A finite sum means finite terms; a sum of huge finite values can overflow: look closer then.)
+        if pos_ned is not None and not isfinite(pos_ned[0] + pos_ned[1] + pos_ned[2]) \
+                and not all(isfinite(x) for x in pos_ned):
             pos_ned = None
-        if vel_ned is not None and not all(math.isfinite(x) for x in vel_ned):
+        if vel_ned is not None and not isfinite(vel_ned[0] + vel_ned[1] + vel_ned[2]) \
+                and not all(isfinite(x) for x in vel_ned):
             vel_ned = None
-        if pos_t_s is not None and not math.isfinite(pos_t_s):
+        if pos_t_s is not None and not isfinite(pos_t_s):
             pos_t_s = None
         if pos_ned is not None and vel_ned is not None and pos_t_s is not None:
             lag = t_s - pos_t_s
             if 0.0 < lag < 0.5:
                 pos_ned = (pos_ned[0] + vel_ned[0] * lag, pos_ned[1] + vel_ned[1] * lag, pos_ned[2] + vel_ned[2] * lag)
-        vals = (*force_ned, *torque_b, *q_ned_b, t_s, dt_s)
-        if not all(math.isfinite(v) for v in vals) or dt_s <= 0.0:
-            out.append(FaultEvent(t_s if math.isfinite(t_s) else math.nan, FaultKind.BAD_INPUT,
+        fx, fy, fz = force_ned
+        if not (isfinite(fx + fy + fz + torque_b[0] + torque_b[1] + torque_b[2] + q_ned_b[0] + q_ned_b[1]
+                         + q_ned_b[2] + q_ned_b[3] + t_s + dt_s)
+                or all(isfinite(v) for v in (*force_ned, *torque_b, *q_ned_b, t_s, dt_s))) or dt_s <= 0.0:
+            out.append(FaultEvent(t_s if isfinite(t_s) else math.nan, FaultKind.BAD_INPUT,
                                   "non-finite wrench or dt <= 0: sample ignored"))
             self.counters[EventType.FAULT] += 1
             return out
-        if math.isfinite(self._t_prev) and t_s <= self._t_prev:
+        if isfinite(self._t_prev) and t_s <= self._t_prev:
             log.warning("supervisor: time went back (%.3f -> %.3f): reset", self._t_prev, t_s)
             self.reset()
         self._t_prev = t_s
         p = self.p
-        R = rot_f(q_ned_b)
         if not self._started:
             self._started = True
             self._t0 = t_s
             self._f_det = self._f_base = self._f_slow = force_ned
             self._m_base = self._m_slow = torque_b
             self._base_hist = ((force_ned, torque_b), (force_ned, torque_b))
-        a_det = -math.expm1(-p.k_detect_rad_s * dt_s)
-        a_base = -math.expm1(-p.k_baseline_rad_s * dt_s)
-        a_slow = -math.expm1(-p.k_contact_rad_s * dt_s)
-        self._f_det = _lp(self._f_det, force_ned, a_det)
+        if dt_s != self._dt_alpha:  # the filter coefficients of this sample period (usually the last one's)
+            self._dt_alpha = dt_s
+            self._alphas = (-math.expm1(-p.k_detect_rad_s * dt_s), -math.expm1(-p.k_baseline_rad_s * dt_s),
+                            -math.expm1(-p.k_contact_rad_s * dt_s))
+        a_det, a_base, a_slow = self._alphas
+        fd = self._f_det
+        fd = self._f_det = (fd[0] + a_det * (fx - fd[0]), fd[1] + a_det * (fy - fd[1]), fd[2] + a_det * (fz - fd[2]))
         self._f_slow = _lp(self._f_slow, force_ned, a_slow)
         self._m_slow = _lp(self._m_slow, torque_b, a_slow)
         frozen = self._frozen_since >= 0.0
@@ -249,9 +259,12 @@ class Supervisor:
             self._base_hist = (self._base_hist[1], (self._f_base, self._m_base))
             self._f_base = _lp(self._f_base, force_ned, a_base)
             self._m_base = _lp(self._m_base, torque_b, a_base)
-        s = [self._f_det[i] - self._f_base[i] for i in range(3)]
-        ratio = max(abs(s[i]) / p.f_c_n[i] for i in range(3))
-        sig = math.sqrt(s[0] ** 2 + s[1] ** 2 + s[2] ** 2)
+        fb = self._f_base
+        s0, s1, s2 = fd[0] - fb[0], fd[1] - fb[1], fd[2] - fb[2]
+        s = [s0, s1, s2]
+        fc = p.f_c_n
+        ratio = max(abs(s0) / fc[0], abs(s1) / fc[1], abs(s2) / fc[2])
+        sig = math.sqrt(s0 ** 2 + s1 ** 2 + s2 ** 2)
 
         if self.phase is FlightPhase.UNKNOWN:
             if t_s - self._t0 >= p.warmup_s:
@@ -268,7 +281,7 @@ class Supervisor:
         if self.phase is FlightPhase.LANDED:
             self._step_landed(t_s, pos_ned, out)
         else:
-            self._step_airborne(t_s, dt_s, force_ned, torque_b, q_ned_b, R, pos_ned, vel_ned, s, ratio, sig, out)
+            self._step_airborne(t_s, dt_s, force_ned, torque_b, q_ned_b, pos_ned, vel_ned, s, ratio, sig, out)
         self._prev_raw = (t_s, force_ned, torque_b, q_ned_b)
         for ev in out:
             self.counters[ev.type] += 1
@@ -310,7 +323,7 @@ class Supervisor:
         z_ground = self._z_ground if self._z_ground is not None else self.p.default_ground_z_ned_m
         return pos_ned[2] > z_ground - self.p.ground_gate_m
 
-    def _step_airborne(self, t_s: float, dt_s: float, f_ned: Vec3, m_b: Vec3, q: Quat, R: tuple, pos: Vec3 | None,
+    def _step_airborne(self, t_s: float, dt_s: float, f_ned: Vec3, m_b: Vec3, q: Quat, pos: Vec3 | None,
                        vel: Vec3 | None, s: list[float], ratio: float, sig: float, out: list[Event]) -> None:
         p = self.p
         load = -self._f_det[2]
@@ -327,7 +340,7 @@ class Supervisor:
             still = vel is None or abs(vel[2]) < 0.2
             if t_s - self._touch_t >= p.landing_confirm_s and still and slow_load > p.landing_load_frac * self.mg:
                 fh = math.hypot(self._f_slow[0], self._f_slow[1])
-                tilt = math.degrees(math.acos(max(-1.0, min(1.0, R[8]))))
+                tilt = math.degrees(math.acos(max(-1.0, min(1.0, rot_f(q)[8]))))
                 consistent = fh < p.landing_max_lateral_frac * slow_load and tilt < p.landing_max_tilt_deg
                 out.append(LandingEvent(self._touch_t, t_s, consistent, self._f_slow, tilt, self.settings))
                 if not consistent:
@@ -357,7 +370,7 @@ class Supervisor:
             self._start_impact(t_s, dt_s, f_ned, m_b, q, pos, vel, sig)
         imp = self._impact
         if imp is not None:
-            self._measure_impact(imp, t_s, dt_s, f_ned, m_b, q, R, out)
+            self._measure_impact(imp, t_s, dt_s, f_ned, m_b, q, rot_f(q), out)
         # ---- sustained contact
         self._step_contact(t_s, out)
 

@@ -267,6 +267,11 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
     if cfg is not None and cfg.sets("estimator.thrust_scale"):
         scale = live.estimator_params.thrust_scale
         calib.update(method=f"fixed by {cfg.source}", thrust_scale=_r(scale))
+    elif not is_default:
+        # a described vehicle flies with its own model, as the daemon would: the calibrator's hover windows
+        # during the replay (windows_after) report how well it fits, nothing is applied
+        scale = live.estimator_params.thrust_scale
+        calib.update(method="vehicle file (reported, not applied: see windows_after)", thrust_scale=_r(scale))
     else:
         scale, info = _calibrate(vehicle, base_params, prior, samples, data)
         calib.update(info)

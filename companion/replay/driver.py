@@ -59,8 +59,11 @@ COLLISION_THRESHOLD_WEIGHT_FRAC = 0.11
 CONTACT_THRESHOLD_WEIGHT_FRAC = 0.07
 REPLAY_GATING = GatingParams(max_age_attitude_s=0.15, max_age_input_s=0.15, max_age_position_s=0.3)
 MIN_AIRBORNE_BEFORE_HOVER_S = 2.0
+PRIOR_CONFIRMED_TOL = 0.01  # hover windows within 1 % of the prior: the replay at the prior stands
 RELAXED_CALIBRATION = CalibrationParams(hover_window_s=0.5, max_accel_m_s2=1.0, max_rate_rad_s=0.4,
                                         max_speed_m_s=1.5)
+WIDE_CALIBRATION = replace(RELAXED_CALIBRATION, min_hover_thrust_ratio=0.2, max_hover_thrust_ratio=5.0,
+                           max_landed_thrust_ratio=0.1)
 
 
 @dataclass(frozen=True, slots=True)
@@ -264,56 +267,60 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
         prior_src = "autopilot hover thrust"
     prior = min(10.0, max(0.1, prior))
     calib: dict[str, Any] = {"prior_thrust_scale": _r(prior), "prior_source": prior_src}
+    n_total = len(data.imu)
+
+    def run(scale: float) -> _Run:
+        return _run_pipeline(vehicle, PipelineConfig(est_kind, replace(base_params, thrust_scale=scale), sup),
+                             samples, progress, n_total)
+
     if cfg is not None and cfg.sets("estimator.thrust_scale"):
         scale = live.estimator_params.thrust_scale
         calib.update(method=f"fixed by {cfg.source}", thrust_scale=_r(scale))
+        result = run(scale)
     elif not is_default:
         # a described vehicle flies with its own model, as the daemon would: the calibrator's hover windows
         # during the replay (windows_after) report how well it fits, nothing is applied
         scale = live.estimator_params.thrust_scale
         calib.update(method="vehicle file (reported, not applied: see windows_after)", thrust_scale=_r(scale))
+        result = run(scale)
     else:
-        scale, info = _calibrate(vehicle, base_params, prior, samples, data)
-        calib.update(info)
+        # the replay at the prior is also the first calibration pass: its estimator's calibrator finds the
+        # hover windows; a second replay only if they move the scale by more than PRIOR_CONFIRMED_TOL
+        scale = prior
+        result = run(prior)
+        hover = [c for c in result.calibration if c.kind is CalibrationKind.THRUST_SCALE]
+        landed = [c for c in result.calibration if c.kind is CalibrationKind.ACCEL_OFFSET]
+        calib["landed_windows"] = len(landed)
+        if landed:
+            calib["accel_offset_n"] = _r(landed[-1].accel_offset_n, 4)
+        found: float | None = None
+        if hover:
+            found = _clamp_scale(_weighted_median([c.thrust_scale for c in hover], [c.duration_s for c in hover]))
+            calib.update(method="hover windows", hover_windows=len(hover),
+                         hover_window_scales=[_r(c.thrust_scale, 4) for c in hover][:50],
+                         hover_time_s=_r(sum(c.duration_s for c in hover), 3))
+        elif _max_thrust_ratio(vehicle, motors, prior) < WIDE_CALIBRATION.min_hover_thrust_ratio:
+            calib.update(method="prior only (the motors never came near hover thrust)", hover_windows=0)
+        else:
+            found, info = _calibrate(vehicle, base_params, prior, samples, data)
+            calib.update(info)
+        calib["calibrated_thrust_scale"] = _r(found) if found is not None else None
+        if found is not None and abs(found / prior - 1.0) > PRIOR_CONFIRMED_TOL:
+            scale = found
+            result = run(found)
+        elif found is not None:
+            calib["method"] += f" (within {PRIOR_CONFIRMED_TOL:.0%} of the prior: the prior stands)"
+        calib["thrust_scale"] = _r(scale)
     summary["vehicle"] = {"name": vdesc, "mass_kg": vehicle.mass_kg, "n_rotors": vehicle.n_rotors,
                           "thrust_model_factor": vehicle.thrust_model_factor, "default": is_default}
-
-    # ---- the replay proper
     params = replace(base_params, thrust_scale=scale)
-    pipe = Pipeline(vehicle, PipelineConfig(est_kind, params, sup))
-    events: list[Event] = []
-    rows: list[tuple[float, ...]] = []
-    raw_rows: list[tuple[float, ...]] = []
-    sv = pipe.supervisor
-    n_total = len(data.imu)
-    n_seen = 0
-    live_calib: list[CalibrationEvent] = []
-
-    def step(imu: ImuSample) -> None:
-        nonlocal n_seen
-        out = pipe.step(imu)
-        n_seen += 1
-        if out.events:
-            events.extend(out.events)
-        if out.calibration:
-            live_calib.extend(out.calibration)
-        e = out.estimate
-        if e is not None and e.valid:
-            rows.append((e.t_s, *e.force_ned, *e.torque_ned))
-        r = out.per_sample
-        if r is not None and r.valid and r.dt_s > 0.0:
-            raw_rows.append((r.t_s, _signal(sv), 1.0 if sv.phase is FlightPhase.AIRBORNE else 0.0))
-        if progress is not None and n_seen % 2000 == 0:
-            progress(n_seen / n_total)
-
-    _feed(samples(), pipe.push, step, lambda: _reset_pipeline(pipe))
+    events, rows, stats = result.events, result.rows, result.stats
     if progress is not None:
         progress(1.0)
-    stats = pipe.estimator.stats
-    thrust_final = [c for c in live_calib if c.kind is CalibrationKind.THRUST_SCALE]
+    thrust_final = [c for c in result.calibration if c.kind is CalibrationKind.THRUST_SCALE]
     calib["windows_after"] = [{"t_s": _r(c.t_s, 4), "relative_scale": _r(c.relative_scale, 4),
                                "status": c.status.value} for c in thrust_final]
-    calib["status"] = pipe.estimator.calibration_status.value
+    calib["status"] = result.calibration_status
     summary["calibration"] = calib
 
     rej = {k.value: v for k, v in sorted(stats.rejected_steps.items(), key=lambda kv: kv[0].value) if v}
@@ -336,7 +343,7 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
                            "inputs_resampled_to_imu": stream is None,
                            "motor_filter_hz": data.imu_filter_hz if (
                                stream is None and data.imu_semantics is ImuSemantics.FILTERED) else None}
-    det = np.array(raw_rows).reshape(-1, 3)
+    det = result.detection
     air = det[:, 2] > 0.5
     summary["detection"] = {
         "signal_max_airborne_n": _r(float(det[air, 1].max()), 4) if air.any() else None,
@@ -345,6 +352,62 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
     res = ReplayResult(str(p), True, "", summary, events, np.array(rows), det, data.position)
     summary["ok"] = True
     return res
+
+
+@dataclass(slots=True)
+class _Run:
+    events: list[Event]
+    rows: list[tuple[float, ...]]
+    detection: np.ndarray
+    calibration: list[CalibrationEvent]
+    stats: Any
+    calibration_status: str
+
+
+def _run_pipeline(vehicle: VehicleParams, config: PipelineConfig, samples: Callable[[], Iterable[object]],
+                  progress: Callable[[float], None] | None, n_total: int) -> _Run:
+    pipe = Pipeline(vehicle, config)
+    events: list[Event] = []
+    rows: list[tuple[float, ...]] = []
+    det_rows: list[tuple[float, float, float]] = []
+    cal: list[CalibrationEvent] = []
+    sv = pipe.supervisor
+    n_seen = 0
+
+    def step(imu: ImuSample) -> None:
+        nonlocal n_seen
+        out = pipe.step(imu)
+        n_seen += 1
+        if out.events:
+            events.extend(out.events)
+        if out.calibration:
+            cal.extend(out.calibration)
+        e = out.estimate
+        if e is not None and e.valid:
+            rows.append((e.t_s, *e.force_ned, *e.torque_ned))
+        r = out.per_sample
+        if r is not None and r.valid and r.dt_s > 0.0:
+            det_rows.append((r.t_s, _signal(sv), 1.0 if sv.phase is FlightPhase.AIRBORNE else 0.0))
+        if progress is not None and n_seen % 2000 == 0:
+            progress(min(0.99, n_seen / max(1, n_total)))
+
+    _feed(samples(), pipe.push, step, lambda: _reset_pipeline(pipe))
+    return _Run(events, rows, np.array(det_rows).reshape(-1, 3), cal, pipe.estimator.stats,
+                pipe.estimator.calibration_status.value)
+
+
+def _clamp_scale(s: float) -> float:
+    return min(10.0, max(0.1, s))
+
+
+def _max_thrust_ratio(vehicle: VehicleParams, motors: Stream, scale: float) -> float:
+    """The largest modelled thrust over the log, as a fraction of the weight."""
+    u = np.clip(motors.values[:, : vehicle.n_rotors], 0.0, 1.0)
+    f = vehicle.thrust_model_factor
+    rel = f * u * u + (1.0 - f) * u
+    omega = np.where(u > 0.0, np.maximum(vehicle.omega_min_rad_s, vehicle.omega_max_rad_s * np.sqrt(rel)), 0.0)
+    thrust = scale * vehicle.k_f * np.sum(omega * omega, axis=1)
+    return float(thrust.max() / vehicle.weight_n) if thrust.size else 0.0
 
 
 def _calibration_pass(vehicle: VehicleParams, params: EstimatorParams,
@@ -388,35 +451,26 @@ def _in_air(t0: float, t1: float, landed: Stream | None, position: Stream | None
 
 
 def _calibrate(vehicle: VehicleParams, base: EstimatorParams, prior: float,
-               samples: Callable[[], Iterable[object]], data: LogData) -> tuple[float, dict[str, Any]]:
-    """The thrust scale from hover windows (the calibrator's own, then shorter ones). If the prior is so far off
+               samples: Callable[[], Iterable[object]], data: LogData) -> tuple[float | None, dict[str, Any]]:
+    """When the replay at the prior found no 2 s hover window: 0.5 s windows, then, if the prior is so far off
     that no window passes the calibrator's thrust-ratio gate, a wide gate with the windows checked against
     the autopilot's land detector (or the height), so a vehicle resting on idle motors is not taken for
-    hovering."""
+    hovering. (None, info) when nothing is found."""
     info: dict[str, Any] = {}
-    wide = replace(RELAXED_CALIBRATION, min_hover_thrust_ratio=0.2, max_hover_thrust_ratio=5.0,
-                   max_landed_thrust_ratio=0.1)
-    for label, cp, check in (("hover windows", CalibrationParams(), False),
-                             ("short hover windows", RELAXED_CALIBRATION, False),
-                             ("wide thrust gate, in-air windows", wide, True)):
+    for label, cp, check in (("short hover windows", RELAXED_CALIBRATION, False),
+                             ("wide thrust gate, in-air windows", WIDE_CALIBRATION, True)):
         evs = _calibration_pass(vehicle, replace(base, thrust_scale=prior, calibration=cp), samples)
         hover = [e for e in evs if e.kind is CalibrationKind.THRUST_SCALE]
         if check:
             hover = [e for e in hover if _in_air(e.t_s - e.duration_s, e.t_s, data.landed, data.position)]
-        landed = [e for e in evs if e.kind is CalibrationKind.ACCEL_OFFSET]
-        if "landed_windows" not in info:
-            info["landed_windows"] = len(landed)
-            if landed:
-                info["accel_offset_n"] = _r(landed[-1].accel_offset_n, 4)
         if hover:
-            s = _weighted_median([e.thrust_scale for e in hover], [e.duration_s for e in hover])
-            s = min(10.0, max(0.1, s))
-            info.update(method=label, thrust_scale=_r(s), hover_windows=len(hover),
+            s = _clamp_scale(_weighted_median([e.thrust_scale for e in hover], [e.duration_s for e in hover]))
+            info.update(method=label, hover_windows=len(hover),
                         hover_window_scales=[_r(e.thrust_scale, 4) for e in hover][:50],
                         hover_time_s=_r(sum(e.duration_s for e in hover), 3))
             return s, info
-    info.update(method="prior only (no hover window in the log)", thrust_scale=_r(prior), hover_windows=0)
-    return prior, info
+    info.update(method="prior only (no hover window in the log)", hover_windows=0)
+    return None, info
 
 
 def _event_summary(events: list[Event], data: LogData) -> dict[str, Any]:

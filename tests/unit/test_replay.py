@@ -88,7 +88,8 @@ def test_ground_run_up_is_no_takeoff(replays: dict) -> None:
 
 def test_thrust_scale_calibrated_from_hover(replays: dict) -> None:
     c = replays["sample_px4_events.ulg"].summary["calibration"]
-    assert c["method"] == "hover windows"
+    assert c["method"].startswith("hover windows")
+    assert abs(c["calibrated_thrust_scale"] / c["prior_thrust_scale"] - 1.0) < 0.01  # PX4 SITL: its estimate fits
     assert c["hover_windows"] >= 1
     assert 0.8 < c["thrust_scale"] < 1.3
     assert c["landed_windows"] >= 1

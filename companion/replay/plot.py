@@ -1,5 +1,5 @@
-"""The paper-style replay figure (cf. its Fig. 11/12): position, force, torque, detection signal, with
-the flight shaded and collisions marked. matplotlib with the Agg backend (no display)."""
+"""The paper-style replay figure (cf. its Fig. 11/12): position, force, torque, detection signal (18),
+with the airborne phase and contacts shaded and collisions marked; matplotlib's Agg backend (no display)."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+import numpy as np
 
 from companion.core.supervision.events import CollisionEvent, ContactEvent, EventType
 from companion.replay.driver import ReplayResult
@@ -35,14 +36,14 @@ def plot_replay(res: ReplayResult, path: Path) -> Path:
     ax[3].axhline(min(settings["f_c_n"]), color="r", ls="--", lw=0.8, label="$f_c$")
     ax[3].set_ylabel("detection [N]")
     ax[3].set_xlabel(f"time since log start [s] (vehicle clock {t0:.3f} s)")
-    # shading: airborne (take-off to landing), contacts, collisions
-    to = [e["t_s"] - t0 for e in s.get("takeoffs", [])]
-    la = [e["t_s"] - t0 for e in s.get("landings", [])]
-    t_end = float(s["samples"]["t_last_s"]) - t0
+    # shading: airborne (the supervisor's flight phase), contacts, collisions
     spans = []
-    for a in to:
-        b = next((x for x in la if x > a), t_end)
-        spans.append((a, b))
+    if len(d):
+        air = d[:, 2] > 0.5
+        edges = np.flatnonzero(np.diff(air.astype(np.int8))) + 1
+        starts = ([0] if air[0] else []) + [int(i) for i in edges if air[i]]
+        ends = [int(i) for i in edges if not air[i]] + ([len(air) - 1] if air[-1] else [])
+        spans = [(d[a, 0] - t0, d[b, 0] - t0) for a, b in zip(starts, ends)]
     for a_ in ax:
         for a, b in spans:
             a_.axvspan(a, b, color="tab:blue", alpha=0.07, lw=0)

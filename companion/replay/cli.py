@@ -10,15 +10,19 @@ gave estimates, 1 (with a one-line reason) when nothing usable was left.
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
+from companion.config.vehicle import load_vehicle
 from companion.replay.config import load_replay_config
 from companion.replay.driver import LOG_SUFFIXES, ReplayOptions, replay_log
 from companion.replay.outputs import write_outputs
+
+log = logging.getLogger(__name__)
 
 
 def find_logs(inputs: list[str]) -> list[Path]:
@@ -38,20 +42,27 @@ def find_logs(inputs: list[str]) -> list[Path]:
     return out
 
 
-def _out_dir(root: Path, log: Path, names: dict[str, int]) -> Path:
-    name = log.name
+def _out_dir(root: Path, log_path: Path, names: dict[str, int]) -> Path:
+    name = log_path.name
     k = names.get(name, 0)
     names[name] = k + 1
     return root / (name if k == 0 else f"{name}.{k}")
 
 
-def run_one(log: str, out: str, options: ReplayOptions, plot: bool,
+def run_one(log_path: str, out: str, options: ReplayOptions, plot: bool,
             progress: Callable[[float], None] | None = None) -> dict[str, Any]:
-    """Replay one log and write its outputs; returns the row of the summary table (picklable)."""
-    res = replay_log(log, options, progress)
-    write_outputs(res, Path(out), plot=plot)
+    """Replay one log and write its outputs; returns the row of the summary table (picklable). A failure on one
+    log (a bug met by a strange file) is that log's row, not the end of a fleet's run."""
+    try:
+        res = replay_log(log_path, options, progress)
+        write_outputs(res, Path(out), plot=plot)
+    except Exception as e:  # reported per log, with its type
+        log.exception("replay of %s failed", log_path)
+        return {"log": log_path, "out": out, "ok": False, "reason": f"internal error: {type(e).__name__}: {e}",
+                "format": "?", "imu": 0, "duration_s": 0.0, "scale": None, "scale_method": "", "takeoffs": 0,
+                "landings": 0, "collisions": 0, "contacts": 0}
     s = res.summary
-    return {"log": log, "out": out, "ok": res.ok, "reason": res.reason, "format": s.get("format", "?"),
+    return {"log": log_path, "out": out, "ok": res.ok, "reason": res.reason, "format": s.get("format", "?"),
             "imu": (s.get("samples") or {}).get("imu", 0),
             "duration_s": _dur(s), "scale": (s.get("calibration") or {}).get("thrust_scale"),
             "scale_method": (s.get("calibration") or {}).get("method", ""),
@@ -75,6 +86,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         print("companion replay: no logs found (.ulg, .bin, .tlog)", file=sys.stderr)
         return 1
     cfg = load_replay_config(args.config) if args.config else None
+    if args.vehicle:
+        load_vehicle(args.vehicle)  # a bad vehicle file is one error up front, not one per log
     options = ReplayOptions(vehicle=args.vehicle, config=cfg)
     root = Path(args.out)
     names: dict[str, int] = {}
@@ -85,15 +98,17 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     with Progress(*cols, console=con, transient=False) as prog:
         task = prog.add_task("replay", total=len(jobs))
         if args.workers > 1 and len(jobs) > 1:
-            with ProcessPoolExecutor(max_workers=args.workers) as ex:
-                futs = [ex.submit(run_one, log, out, options, args.plot) for log, out in jobs]
-                for f in futs:  # in submission order: the table is sorted whatever finishes first
-                    rows.append(f.result())
+            with ProcessPoolExecutor(max_workers=min(args.workers, len(jobs))) as ex:
+                futs = {ex.submit(run_one, lp, out, options, args.plot): i for i, (lp, out) in enumerate(jobs)}
+                done: dict[int, dict[str, Any]] = {}
+                for f in as_completed(futs):
+                    done[futs[f]] = f.result()
                     prog.advance(task)
+                rows = [done[i] for i in range(len(jobs))]  # input order, whatever finished first
         else:
-            for log, out in jobs:
-                sub = prog.add_task(f"  {Path(log).name}", total=1.0)
-                rows.append(run_one(log, out, options, args.plot,
+            for lp, out in jobs:
+                sub = prog.add_task(f"  {Path(lp).name}", total=1.0)
+                rows.append(run_one(lp, out, options, args.plot,
                                     lambda f, sub=sub: prog.update(sub, completed=f)))
                 prog.update(sub, completed=1.0)
                 prog.advance(task)

@@ -15,12 +15,12 @@ import sys
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from companion.config.vehicle import load_vehicle
-from companion.replay.config import load_replay_config
-from companion.replay.driver import LOG_SUFFIXES, ReplayOptions, replay_log
-from companion.replay.outputs import write_outputs
+from companion.replay.logdata import LOG_SUFFIXES
+
+if TYPE_CHECKING:
+    from companion.replay.driver import ReplayOptions
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +53,9 @@ def run_one(log_path: str, out: str, options: ReplayOptions, plot: bool,
             progress: Callable[[float], None] | None = None) -> dict[str, Any]:
     """Replay one log and write its outputs; returns the row of the summary table (picklable). A failure on one
     log (a bug met by a strange file) is that log's row, not the end of a fleet's run."""
+    from companion.replay.driver import replay_log
+    from companion.replay.outputs import write_outputs
+
     try:
         res = replay_log(log_path, options, progress)
         write_outputs(res, Path(out), plot=plot)
@@ -80,6 +83,10 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
+
+    from companion.config.vehicle import load_vehicle
+    from companion.replay.config import load_replay_config
+    from companion.replay.driver import ReplayOptions
 
     logs = find_logs(args.logs)
     if not logs:

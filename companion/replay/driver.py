@@ -42,7 +42,16 @@ from companion.core.supervision.events import CollisionEvent, Event, LandingEven
 from companion.core.supervision.supervisor import FlightPhase, Supervisor, SupervisorParams
 from companion.core.vehicle import VehicleParams
 from companion.replay.config import ReplayConfig
-from companion.replay.logdata import REBOOT, ImuSemantics, LogData, LogError, LogFormat, Stream, TlogSamples
+from companion.replay.logdata import (
+    LOG_SUFFIXES,
+    REBOOT,
+    ImuSemantics,
+    LogData,
+    LogError,
+    LogFormat,
+    Stream,
+    TlogSamples,
+)
 from companion.replay.streams import align, iter_samples
 from companion.replay.vehicles import NoVehicle, default_vehicle, resolve_vehicle
 
@@ -50,7 +59,6 @@ log = logging.getLogger(__name__)
 
 ULOG_MAGIC = b"ULog\x01\x12\x35"
 DATAFLASH_MAGIC = b"\xa3\x95"
-LOG_SUFFIXES = (".ulg", ".bin", ".tlog")
 
 # Replay defaults for vehicles nobody described: real IMUs vibrate, and the default vehicle's geometry
 # and mass are guesses, so the thresholds scale with the weight (the paper's 0.6 N is ~11 % of its

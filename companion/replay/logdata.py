@@ -15,6 +15,7 @@ import numpy as np
 import numpy.typing as npt
 
 FloatArray = npt.NDArray[np.float64]
+LOG_SUFFIXES = (".ulg", ".bin", ".tlog")  # what a directory is searched for
 REBOOT = "reboot"  # in a .tlog's sample list: the autopilot restarted, reset the pipeline here
 
 

@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from companion.config.errors import ConfigError
+from companion.replay.cli import add_replay_parser
 
 log = logging.getLogger("companion")
 
@@ -174,6 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seeds", type=int, default=10, help="seeds per cell of the sweeps")
     r.add_argument("--workers", type=int, default=2)
     r.set_defaults(func=_cmd_report)
+    add_replay_parser(sub)
     return p
 
 

@@ -154,11 +154,3 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_replay)
     return r
 
-
-def _main_for_tests() -> int:
-    """``companion replay`` without the rest of the CLI (until companion/cli.py registers it)."""
-    p = argparse.ArgumentParser(prog="companion")
-    sub = p.add_subparsers(dest="command", required=True)
-    add_replay_parser(sub)
-    args = p.parse_args()
-    return int(args.func(args))

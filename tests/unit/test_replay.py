@@ -127,8 +127,7 @@ def test_directory_with_workers_and_exit_status(tmp_path: Path) -> None:
     for name in ("sample_log_small.ulg", "test.BIN"):
         (logs / name).write_bytes((DATA / name).read_bytes())
     out = tmp_path / "out"
-    cmd = [sys.executable, "-c", "import sys; from companion.replay.cli import _main_for_tests as m; sys.exit(m())",
-           "replay", str(logs), "--out", str(out), "--workers", "2"]
+    cmd = [sys.executable, "-m", "companion.cli", "replay", str(logs), "--out", str(out), "--workers", "2"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert (out / "sample_log_small.ulg" / "summary.json").exists()

@@ -95,11 +95,12 @@ def test_thrust_scale_calibrated_from_hover(replays: dict) -> None:
     assert c["landed_windows"] >= 1
 
 
-def test_two_replays_are_byte_identical(tmp_path: Path) -> None:
-    log = DATA / "sample_px4_events.ulg"
+@pytest.mark.parametrize("which", ["ulog", "tlog"])
+def test_two_replays_are_byte_identical(tmp_path: Path, which: str, request: pytest.FixtureRequest) -> None:
+    log = DATA / "sample_px4_events.ulg" if which == "ulog" else request.getfixturevalue("sim_tlog")
     for k in (1, 2):
-        write_outputs(replay_log(log), tmp_path / str(k))
-    for f in ("events.jsonl", "wrench.csv", "summary.json"):
+        write_outputs(replay_log(log), tmp_path / str(k), plot=(which == "ulog"))
+    for f in ("events.jsonl", "wrench.csv", "summary.json") + (("replay.png",) if which == "ulog" else ()):
         assert (tmp_path / "1" / f).read_bytes() == (tmp_path / "2" / f).read_bytes(), f
 
 

@@ -64,6 +64,7 @@ from enum import Enum
 from typing import Any
 
 from companion.core.frames import G_M_S2, Quat
+from companion.core.pipeline import IMPACT_ACCEL_LIMIT_M_S2
 from companion.core.samples import (
     AttitudeSample,
     AutopilotMode,
@@ -129,7 +130,8 @@ class DecoderConfig:
     imu_id: int = 0  # HIGHRES_IMU / RAW_IMU ``id`` of the IMU to use (0: the first); others are superseded
     reboot_tolerance_s: float = 0.5  # vehicle time may step back this much (stream reordering) without a reboot
     quat_norm_tol: float = 0.01  # |q| within 1 +- this (float32 on the wire), then normalised
-    max_accel_m_s2: float = 50.0 * G_M_S2  # beyond any MEMS accelerometer's full scale
+    # the pipeline's own plausibility limit: a rigid impact at 2 m/s averages ~4000 m/s^2 over a 1 ms sample
+    max_accel_m_s2: float = IMPACT_ACCEL_LIMIT_M_S2
     max_gyro_rad_s: float = 70.0  # 4000 deg/s, beyond any gyro's full scale
     max_pos_m: float = 100_000.0
     max_vel_m_s: float = 150.0

@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 
 import companion.link._mav  # noqa: F401  (MAVLink 2 before pymavlink's mavutil is imported)
-from companion.core.pipeline import IMPACT_ACCEL_LIMIT_M_S2
 from companion.core.samples import (
     AttitudeSample,
     AutopilotStateSample,
@@ -40,9 +39,7 @@ def read_tlog(path: str | Path, vehicle: VehicleParams) -> TlogSamples:
         conn = mavutil.mavlink_connection(str(path), dialect="common", robust_parsing=True)
     except Exception as e:
         raise LogError(f"not a readable .tlog ({type(e).__name__}: {e})") from None
-    # the decoder's default accelerometer limit (50 g, a MEMS full scale) would drop the impact samples of a
-    # simulator log (its IMU does not saturate); the pipeline's own plausibility limit applies instead
-    dec = MavlinkDecoder(DecoderConfig(vehicle=vehicle, max_accel_m_s2=IMPACT_ACCEL_LIMIT_M_S2))
+    dec = MavlinkDecoder(DecoderConfig(vehicle=vehicle))
     samples: list[object] = []
     n = bad = 0
     while True:

@@ -175,6 +175,7 @@ class Daemon:
         self.last_estimate: tuple[float, tuple[float, float, float], tuple[float, float, float]] | None = None
         self.events: list[dict[str, Any]] = []  # this run's, for the summary (bounded by what a flight produces)
         self._stop: asyncio.Event | None = None
+        self._done = asyncio.Event()  # set when the shutdown's hand-back is over: the link may close
         self._loop: asyncio.AbstractEventLoop | None = None
         self._acks: dict[int, asyncio.Future[int]] = {}
         self._params: dict[str, asyncio.Future[tuple[float, int]]] = {}
@@ -604,7 +605,7 @@ class Daemon:
         self._keeper = keeper
         run = asyncio.ensure_future(keeper.run())
         try:
-            await self._stop.wait()  # type: ignore[union-attr]
+            await self._done.wait()  # after the shutdown's hand-back, which needs the link
         finally:
             run.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -754,6 +755,7 @@ class Daemon:
         loop = asyncio.get_running_loop()
         self._loop = loop
         self._stop = asyncio.Event()
+        self._done = asyncio.Event()
         signals: list[signal.Signals] = []
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
@@ -772,7 +774,10 @@ class Daemon:
                 tg.create_task(self._loop_lag_task(), name="loop-lag")
                 tg.create_task(self._status_task(), name="status")
                 await self._stop.wait()
-                await self._shutdown()
+                try:
+                    await self._shutdown()
+                finally:
+                    self._done.set()
         finally:
             for sig in signals:
                 loop.remove_signal_handler(sig)

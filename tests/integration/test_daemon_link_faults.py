@@ -231,18 +231,43 @@ def test_tcp_link_reconnects_after_the_autopilot_restarts(tmp_path: Path) -> Non
                 await w.wait(is_("link", what="link_lost"), 5.0)
                 # AND comes back on the same port
                 sim_b = SimProcess(tmp_path / "sim_b.log", mavlink=f"tcpin:127.0.0.1:{port}", scenario="hover",
-                                   extra=["--duration", "3"])
+                                   extra=["--duration", "30"])
                 async with sim_b:
                     # THEN the daemon reconnects by itself and follows the autopilot again
                     await w.wait(lambda e: len(w.of("link", what="link_up")) >= 2, 15.0)
+                    await w.wait(is_("fault", fault="autopilot_reboot"), 30.0)
                     imu0 = d.stats.imu_samples
-                    await w.wait(is_("fault", fault="autopilot_reboot"), 15.0)
-                    await sim_b.wait(30.0)  # it flies its 3 s and closes the link
-                    assert d.stats.imu_samples - imu0 >= 300
+                    await asyncio.sleep(2.0)  # data keeps flowing on the new connection
+                    assert d.stats.imu_samples - imu0 >= 250
                     assert d.stats.link_opens >= 2 and d.stats.link_losses >= 1
                     assert w.stale_sends == 0
             finally:
                 rc = await stop_daemon(d, task)
             assert rc == 0
+
+    asyncio.run(body())
+
+
+def test_shutdown_during_a_reflex_hands_control_back_within_2_s(tmp_path: Path) -> None:
+    async def body() -> None:
+        d, w, task, port = await start_daemon(tmp_path, "control.after_reflex=\"hold\"",
+                                              "control.settle_time_s=30.0")  # the reflex never ends by itself
+        sim = SimProcess(tmp_path / "sim.log", mavlink=f"udpout:127.0.0.1:{port}", scenario="wall",
+                         extra=["--duration", "12"])
+        async with sim:
+            await w.wait(is_("reflex"), 60.0)
+            await w.wait(lambda e: e.get("type") == "mode_change" and e.get("new_mode") == "offboard", 5.0)
+            # WHEN the daemon is asked to stop while it flies the reflex
+            t0 = time.monotonic()
+            d.request_stop()
+            async with asyncio.timeout(5.0):
+                rc = await task
+            stop_s = time.monotonic() - t0
+            # THEN it exits 0 within 2 s, having handed control back to the autopilot's hold
+            assert rc == 0 and stop_s < 2.0, stop_s
+            assert d.authority.value == "autopilot"
+            assert await sim.stop() == 0
+        log = (tmp_path / "sim.log").read_text()
+        assert "mode offboard -> hold" in log
 
     asyncio.run(body())

@@ -377,7 +377,7 @@ def test_fields_the_decoder_does_not_use_may_be_nan() -> None:
 
 
 @pytest.mark.parametrize(("name", "build", "reason"), [
-    ("HIGHRES_IMU", lambda tx: tx.highres_imu_encode(T_US, 0, 0, 1e4, 0, 0, 0, 0, 0, 0, 0, 0, 0, 25, 0x3F),
+    ("HIGHRES_IMU", lambda tx: tx.highres_imu_encode(T_US, 0, 0, 1e5, 0, 0, 0, 0, 0, 0, 0, 0, 0, 25, 0x3F),
      RejectReason.OUT_OF_RANGE),
     ("HIGHRES_IMU", lambda tx: tx.highres_imu_encode(T_US, 0, 0, -9.8, 0, 0, 100.0, 0, 0, 0, 0, 0, 0, 25, 0x3F),
      RejectReason.OUT_OF_RANGE),

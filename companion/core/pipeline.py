@@ -109,8 +109,10 @@ class Pipeline:
             gating=replace(ep.gating, max_accel_m_s2=max(ep.gating.max_accel_m_s2, IMPACT_ACCEL_LIMIT_M_S2)),
         )
         self.raw = make_estimator(EstimatorKind.HYBRID, vehicle, raw_params)
-        # both estimators check and convert inputs alike (the usual case): each sample is converted once
+        # both estimators check and convert inputs alike (the usual case): each sample is converted once, and
+        # with the same front end too (the usual case again) aligned and integrated once (step_pair)
         self._twin: StreamingEstimator | None = self.raw if self.estimator.shares_inputs_with(self.raw) else None
+        self.estimator.share_front_end(self.raw)
         self.supervisor = Supervisor(vehicle, self.config.supervisor)
         self._pos: LocalPosition | None = None
         self.autopilot: AutopilotStateSample | None = None  # latest armed state and mode (None: not heard yet)
@@ -121,6 +123,7 @@ class Pipeline:
         """Forget everything (an autopilot reboot: its clock starts again); the configuration stays."""
         self.estimator.reset()
         self.raw.reset()
+        self.estimator.share_front_end(self.raw)
         self.supervisor.reset()
         self._pos = None
         self.autopilot = None
@@ -170,8 +173,7 @@ class Pipeline:
                 self._pos = sample
 
     def step(self, imu: ImuSample) -> PipelineOutput:
-        est = self.estimator.step(imu)
-        raw = self.raw.step(imu)
+        est, raw = self.estimator.step_pair(imu, self.raw)
         events: list[Event] = []
         sup = self.supervisor
         pos = self._pos

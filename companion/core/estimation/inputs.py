@@ -102,14 +102,22 @@ class MotorMap:
             return None
         vals = [outputs[j] for j in self._order] if self._order else outputs[: self._n]
         f = self._fac
-        g = 1.0 - f
         om_max = self._om_max
         om_min = self._om_min
         sqrt = math.sqrt
         out = []
+        if f == 0.0:  # thrust linear in the output: f s^2 + (1 - f) s == s exactly
+            for s in vals:
+                if not s > 0.0:
+                    out.append(0.0)  # stopped (a disarmed autopilot reports 0)
+                    continue
+                om = om_max * sqrt(s if s < 1.0 else 1.0)
+                out.append(om if om > om_min else om_min)
+            return tuple(out)
+        g = 1.0 - f
         for s in vals:
             if not s > 0.0:
-                out.append(0.0)  # stopped (a disarmed autopilot reports 0)
+                out.append(0.0)
                 continue
             s = min(1.0, max(0.0, s))
             om = om_max * sqrt(f * s * s + g * s)
@@ -196,6 +204,20 @@ class InputChannel:
             my += col[4] * u
             mz += col[5] * u
         return (fx, fy, fz, mx, my, mz)
+
+    def copy(self) -> InputChannel:
+        """An independent channel in the same state (queue, held command, rotor speeds, counters)."""
+        c = object.__new__(InputChannel)
+        for name in InputChannel.__slots__:
+            setattr(c, name, getattr(self, name))
+        c.pending = deque(self.pending)
+        c.omega = list(self.omega)
+        return c
+
+    @property
+    def config(self) -> tuple[float, float, bool, int]:
+        """(tau_up_s, tau_down_s, lag, max_pending)."""
+        return (self._tau_up, self._tau_down, self.lag, self.max_pending)
 
     @property
     def cols(self) -> tuple[Wrench6, ...]:
@@ -358,6 +380,13 @@ class HeldStream(Generic[T]):
             self.seq += 1
             self.dropped += 1
         pend.append((t_s, payload))
+
+    def copy(self) -> HeldStream[T]:
+        """An independent stream in the same state."""
+        c: HeldStream[T] = HeldStream(self.max_pending, self._empty)
+        c.pending = deque(self.pending)
+        c.held_t, c.held, c.seq, c.dropped = self.held_t, self.held, self.seq, self.dropped
+        return c
 
     def advance_to(self, t_s: float) -> None:
         pend = self.pending

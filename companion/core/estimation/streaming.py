@@ -53,6 +53,10 @@ log = logging.getLogger(__name__)
 _INF = math.inf
 _CALIB_PERIOD_S = 0.01  # the thrust-scale phase detector runs at <= 100 Hz
 InputSample = AttitudeSample | MotorOutputs | LocalPosition | ThrustSetpoint
+# what the front end hands the kind-specific part: t, dt, first sample of a run, after a gap, q, R_ned_b,
+# specific force at the centre of mass, gyro, velocity (None: stale), its time, position sequence number,
+# control wrench (the command's at a start, else the mean over the interval)
+_Front = tuple[float, float, bool, bool, Quat, Mat3, Vec3, Vec3, "Vec3 | None", float, int, Wrench6]
 
 
 def _mat3(a: npt.ArrayLike) -> Mat3:
@@ -148,6 +152,8 @@ class StreamingEstimator:
         self._cov: FloatArray | None = None
         self._drag_used = False
         self._calib_dt = 0.0
+        self._leader: StreamingEstimator | None = None  # whose input streams this one uses (None: its own)
+        self._follower: StreamingEstimator | None = None  # who uses this one's input streams
         self._core_reset()
 
     # ------------------------------------------------------------ subclass API
@@ -229,8 +235,10 @@ class StreamingEstimator:
             if twin is not None:
                 twin._renorm += 1
         payload = (q, rot_f(q))
+        if twin is None and (self._follower is not None or self._leader is not None):
+            self._unshare()
         self._att.push(t, payload)
-        if twin is not None:
+        if twin is not None and twin._att is not self._att:
             twin._att.push(t, payload)
         return None
 
@@ -247,8 +255,10 @@ class StreamingEstimator:
         cmd = self._motor_map.commands(s.outputs)
         if cmd is None:
             return self._reject_input(RejectReason.WRONG_SIZE, twin)
+        if twin is None and (self._follower is not None or self._leader is not None):
+            self._unshare()
         entry = ch.push(t, cmd)
-        if twin is not None and twin._motors is not None:
+        if twin is not None and twin._motors is not None and twin._motors is not ch:
             twin._motors.push_entry(entry)
         return None
 
@@ -261,8 +271,10 @@ class StreamingEstimator:
             return self._reject_input(RejectReason.NON_FINITE, twin)
         if not -1e-6 <= thrust <= self._max_thrust:
             return self._reject_input(RejectReason.OUT_OF_RANGE, twin)
+        if twin is None and (self._follower is not None or self._leader is not None):
+            self._unshare()
         entry = ch.push(t, setpoint_command(self.vehicle, thrust))
-        if twin is not None and twin._setpoint is not None:
+        if twin is not None and twin._setpoint is not None and twin._setpoint is not ch:
             twin._setpoint.push_entry(entry)
         return None
 
@@ -277,8 +289,10 @@ class StreamingEstimator:
             return self._reject_input(RejectReason.NON_FINITE, twin)
         if not vx * vx + vy * vy + vz * vz <= self._max_v2:
             return self._reject_input(RejectReason.OUT_OF_RANGE, twin)
+        if twin is None and (self._follower is not None or self._leader is not None):
+            self._unshare()
         self._pos.push(t, s.vel_ned)
-        if twin is not None:
+        if twin is not None and twin._pos is not self._pos:
             twin._pos.push(t, s.vel_ned)
         return None
 
@@ -286,6 +300,10 @@ class StreamingEstimator:
     def _reject(self, reason: RejectReason) -> WrenchEstimate | None:
         self._rej_steps[reason] += 1
         self.last_reject = reason
+        return None
+
+    def _reject_front(self, reason: RejectReason) -> _Front | None:
+        self._reject(reason)
         return None
 
     def _reset_run(self) -> None:
@@ -300,6 +318,10 @@ class StreamingEstimator:
 
     def reset(self) -> None:
         """Forget the estimator state and every held input sample (counters are kept). Idempotent."""
+        self._unshare()
+        self._reset_all()
+
+    def _reset_all(self) -> None:
         self._reset_run()
         self._att.clear()
         self._pos.clear()
@@ -308,6 +330,72 @@ class StreamingEstimator:
         if self._setpoint is not None:
             self._setpoint.clear()
 
+    # ------------------------------------------------- a follower's input streams
+    # A *follower* (the pipeline's per-sample estimator) may share the input front end of a *leader* (the
+    # user's estimator): same streams, so every sample is queued, aligned and integrated once
+    # (:meth:`step_pair`). Any other call on either of them first gives the follower its own copy of the
+    # streams (:meth:`_unshare`), after which the two run independently, as if never shared.
+    def front_end_matches(self, other: StreamingEstimator) -> bool:
+        """True when ``other``'s front end (input checks, alignment, freshness, input integration,
+        lever arm) is configured as this one's; only the IMU range gates may differ."""
+        def same(a: InputChannel | None, b: InputChannel | None) -> bool:
+            if a is None or b is None:
+                return a is b
+            return a.cols == b.cols and a.config == b.config
+
+        return (
+            self.shares_inputs_with(other)
+            and same(self._motors, other._motors)
+            and same(self._setpoint, other._setpoint)
+            and (self._age_att, self._age_in, self._age_pos, self._max_gap, self._back_tol)
+            == (other._age_att, other._age_in, other._age_pos, other._max_gap, other._back_tol)
+            and self.lever_arm == other.lever_arm
+            and self._r_imu == other._r_imu
+            and self.needs_velocity == other.needs_velocity
+            and self._att.max_pending == other._att.max_pending
+            and self._pos.max_pending == other._pos.max_pending
+        )
+
+    def share_front_end(self, follower: StreamingEstimator) -> bool:
+        """Let ``follower`` use this estimator's input streams (both freshly reset or in the same state).
+
+        Only between two estimators that are new or reset (no run, no held sample) and
+        :meth:`front_end_matches`; returns whether the streams are now shared.
+        """
+        if (follower is self or self._follower is not None or self._leader is not None
+                or follower._leader is not None or follower._follower is not None
+                or self._running or follower._running or not self._streams_empty() or not follower._streams_empty()
+                or not self.front_end_matches(follower)):
+            return False
+        follower._att, follower._pos = self._att, self._pos
+        follower._motors, follower._setpoint = self._motors, self._setpoint
+        follower._leader = self
+        self._follower = follower
+        return True
+
+    def _streams_empty(self) -> bool:
+        chans = [c for c in (self._motors, self._setpoint) if c is not None]
+        return (not self._att.pending and self._att.held_t == -_INF and not self._pos.pending
+                and self._pos.held_t == -_INF and all(not c.pending and c.held_t == -_INF for c in chans))
+
+    @property
+    def sharing(self) -> bool:
+        """Input streams shared with a leader or a follower."""
+        return self._follower is not None or self._leader is not None
+
+    def _unshare(self) -> None:
+        lead = self._leader if self._leader is not None else self
+        f = lead._follower
+        if f is None:
+            return
+        f._att = lead._att.copy()
+        f._pos = lead._pos.copy()
+        f._motors = lead._motors.copy() if lead._motors is not None else None
+        f._setpoint = lead._setpoint.copy() if lead._setpoint is not None else None
+        f._leader = None
+        lead._follower = None
+
+    # ------------------------------------------------------------------- step
     def step(
         self,
         imu: ImuSample,
@@ -320,6 +408,8 @@ class StreamingEstimator:
 
         Returns None when the step is rejected (``last_reject`` says why).
         """
+        if self._follower is not None or self._leader is not None:
+            self._unshare()
         if attitude is not None:
             self.push_attitude(attitude)
         if motors is not None:
@@ -329,26 +419,76 @@ class StreamingEstimator:
         if setpoint is not None:
             self.push_setpoint(setpoint)
         self._steps += 1
+        reason = self._gate(imu)
+        if reason is not None:
+            return self._reject(reason)
+        fr = self._front(imu)
+        if fr is None:
+            return None
+        return self._back(fr)
+
+    def step_pair(self, imu: ImuSample, follower: StreamingEstimator
+                  ) -> tuple[WrenchEstimate | None, WrenchEstimate | None]:
+        """``(self.step(imu), follower.step(imu))``, the shared front end run once when the two share it."""
+        f = follower
+        if self._follower is not f:
+            return self.step(imu), f.step(imu)
+        self._steps += 1
+        f._steps += 1
+        rl = self._gate(imu)
+        rf = f._gate(imu)
+        if rl is not rf:  # the range gates differ (an impact): from here on, each its own streams
+            self._unshare()
+            el = self._reject(rl) if rl is not None else self._step_gated(imu)
+            ef = f._reject(rf) if rf is not None else f._step_gated(imu)
+            return el, ef
+        if rl is not None:
+            return self._reject(rl), f._reject(rl)
+        fr = self._front(imu)
+        if fr is None:  # rejected by the front end: the follower's would have done the same
+            r = self.last_reject
+            assert r is not None
+            if r is RejectReason.TIME_BACKWARDS or r is RejectReason.GAP:
+                f._reset_run()  # as its own front end would have (the shared streams are already cleared)
+            return None, f._reject(r)
+        if fr[3]:  # a gap: the front end restarted the run
+            f._reset_run()
+        el = self._back(fr)
+        ef = f._back(fr)
+        if self._running is not f._running or self._t_prev != f._t_prev:
+            self._unshare()  # one of them reset (a non-finite result): their front ends part from here
+        return el, ef
+
+    def _step_gated(self, imu: ImuSample) -> WrenchEstimate | None:
+        fr = self._front(imu)
+        if fr is None:
+            return None
+        return self._back(fr)
+
+    def _gate(self, imu: ImuSample) -> RejectReason | None:
+        """IMU values finite and in range (NaN fails every comparison, so one chained test covers both)."""
+        ax, ay, az = imu.accel_b
+        gx, gy, gz = imu.gyro_b
+        if not (ax * ax + ay * ay + az * az <= self._max_a2 and gx * gx + gy * gy + gz * gz <= self._max_g2):
+            finite = all(math.isfinite(v) for v in (ax, ay, az, gx, gy, gz))
+            return RejectReason.OUT_OF_RANGE if finite else RejectReason.NON_FINITE
+        if not -_INF < imu.t_s < _INF:
+            return RejectReason.NON_FINITE
+        return None
+
+    def _front(self, imu: ImuSample) -> _Front | None:
+        """Time, alignment, freshness, input integration and lever arm of a gated sample (None: rejected)."""
         t = imu.t_s
         a = imu.accel_b
         g = imu.gyro_b
-        ax, ay, az = a
-        gx, gy, gz = g
-        # NaN fails every comparison, so one chained test covers finite and in range.
-        if not (ax * ax + ay * ay + az * az <= self._max_a2 and gx * gx + gy * gy + gz * gz <= self._max_g2):
-            finite = all(math.isfinite(v) for v in (ax, ay, az, gx, gy, gz))
-            return self._reject(RejectReason.OUT_OF_RANGE if finite else RejectReason.NON_FINITE)
-        if not -_INF < t < _INF:
-            return self._reject(RejectReason.NON_FINITE)
-
         gap = False
         if self._running:
             dt = t - self._t_prev
             if dt <= 0.0:
                 if dt < -self._back_tol:  # autopilot reboot: old held samples are on the old clock
-                    self.reset()
-                    return self._reject(RejectReason.TIME_BACKWARDS)
-                return self._reject(RejectReason.NON_POSITIVE_DT)
+                    self._reset_all()
+                    return self._reject_front(RejectReason.TIME_BACKWARDS)
+                return self._reject_front(RejectReason.NON_POSITIVE_DT)
             if dt > self._max_gap:
                 self._reset_run()
                 gap = True
@@ -361,17 +501,17 @@ class StreamingEstimator:
             att.held_t, att.held = pend.popleft()
             att.seq += 1
         if not 0.0 <= t - att.held_t <= self._age_att:
-            return self._reject(RejectReason.GAP if gap else RejectReason.STALE_ATTITUDE)
+            return self._reject_front(RejectReason.GAP if gap else RejectReason.STALE_ATTITUDE)
         q, R = att.held
         ch_m = self._motors
         if ch_m is not None:
             cp = ch_m.pending
             ts = ch_m.held_t if not cp or cp[0][0] > t else ch_m.time_at(t)
             if not 0.0 <= t - ts <= self._age_in:
-                return self._reject(RejectReason.GAP if gap else RejectReason.STALE_INPUT)
+                return self._reject_front(RejectReason.GAP if gap else RejectReason.STALE_INPUT)
         ch_s = self._setpoint
         if ch_s is not None and not 0.0 <= t - ch_s.time_at(t) <= self._age_in:
-            return self._reject(RejectReason.GAP if gap else RejectReason.STALE_INPUT)
+            return self._reject_front(RejectReason.GAP if gap else RejectReason.STALE_INPUT)
         pos = self._pos
         ppend = pos.pending
         while ppend and ppend[0][0] <= t:
@@ -380,8 +520,39 @@ class StreamingEstimator:
         vel_t = pos.held_t
         vel: Vec3 | None = pos.held if 0.0 <= t - vel_t <= self._age_pos else None
         if vel is None and self.needs_velocity:
-            return self._reject(RejectReason.GAP if gap else RejectReason.STALE_VELOCITY)
+            return self._reject_front(RejectReason.GAP if gap else RejectReason.STALE_VELOCITY)
 
+        if not self._running or gap:
+            w = ZERO6  # the wrench of the command in effect now
+            if ch_m is not None:
+                w = ch_m.start(t)
+            if ch_s is not None:
+                ns = ch_s.start(t)
+                w = (w[0] + ns[0], w[1] + ns[1], w[2] + ns[2], w[3], w[4], w[5])
+            a_cm = self._lever(a, g, 0.0, 0.0, 0.0) if self.lever_arm else a
+            return (t, dt, True, gap, q, R, a_cm, g, vel, vel_t, pos.seq, w)
+
+        t_prev = self._t_prev
+        if ch_m is not None:  # the mean over the interval
+            w = ch_m.advance(t_prev, t)
+            if ch_s is not None:
+                avs = ch_s.advance(t_prev, t)
+                w = (w[0] + avs[0], w[1] + avs[1], w[2] + avs[2], w[3], w[4], w[5])
+        elif ch_s is not None:
+            w = ch_s.advance(t_prev, t)
+        else:  # pragma: no cover - every input model has a channel
+            w = ZERO6
+        if self.lever_arm:
+            g_prev = self._g_prev
+            inv = 1.0 / dt
+            a_cm = self._lever(a, g, (g[0] - g_prev[0]) * inv, (g[1] - g_prev[1]) * inv, (g[2] - g_prev[2]) * inv)
+        else:
+            a_cm = a
+        return (t, dt, False, gap, q, R, a_cm, g, vel, vel_t, pos.seq, w)
+
+    def _back(self, fr: _Front) -> WrenchEstimate | None:
+        """The kind-specific update on a front end's result, calibration and the estimate."""
+        t, dt, first, gap, q, R, a_cm, g, vel, vel_t, seq, w = fr
         drag_b: Vec3 | None = None
         if vel is not None and self.drag:
             vx, vy, vz = vel
@@ -392,18 +563,10 @@ class StreamingEstimator:
                 -dy * (R[1] * vx + R[4] * vy + R[7] * vz),
                 -dz * (R[2] * vx + R[5] * vy + R[8] * vz),
             )
-
         self._drag_used = drag_b is not None
-        if not self._running or gap:
-            now = ZERO6
-            if ch_m is not None:
-                now = ch_m.start(t)
-            if ch_s is not None:
-                ns = ch_s.start(t)
-                now = (now[0] + ns[0], now[1] + ns[1], now[2] + ns[2], now[3], now[4], now[5])
-            a_cm = self._lever(a, g, 0.0, 0.0, 0.0) if self.lever_arm else a
-            self._core_start(t, R, a_cm, g, now, drag_b, vel, vel_t)
-            self._pos_seq = pos.seq
+        if first:
+            self._core_start(t, R, a_cm, g, w, drag_b, vel, vel_t)
+            self._pos_seq = seq
             self._running = True
             self._t_start = self._t_prev = t
             self._g_prev = g
@@ -412,25 +575,8 @@ class StreamingEstimator:
                 return self._reject(RejectReason.GAP)
             return self._emit(t, 0.0, q, R)
 
-        if ch_m is not None:
-            avg = ch_m.advance(self._t_prev, t)
-            if ch_s is not None:
-                avs = ch_s.advance(self._t_prev, t)
-                avg = (avg[0] + avs[0], avg[1] + avs[1], avg[2] + avs[2], avg[3], avg[4], avg[5])
-        elif ch_s is not None:
-            avg = ch_s.advance(self._t_prev, t)
-        else:  # pragma: no cover - every input model has a channel
-            avg = ZERO6
-
-        g_prev = self._g_prev
-        if self.lever_arm:
-            inv = 1.0 / dt
-            a_cm = self._lever(a, g, (gx - g_prev[0]) * inv, (gy - g_prev[1]) * inv, (gz - g_prev[2]) * inv)
-        else:
-            a_cm = a
-        seq = pos.seq
         vel_new = seq != self._pos_seq and vel is not None
-        self._core_update(dt, R, self._R_prev, a_cm, g, g_prev, avg, drag_b, vel, vel_t, vel_new)
+        self._core_update(dt, R, self._R_prev, a_cm, g, self._g_prev, w, drag_b, vel, vel_t, vel_new)
         if vel_new:
             self._pos_seq = seq
         self._t_prev = t
@@ -443,7 +589,7 @@ class StreamingEstimator:
             self._calib_dt += dt
             if self._calib_dt >= _CALIB_PERIOD_S:
                 speed2 = None if vel is None else vel[0] * vel[0] + vel[1] * vel[1] + vel[2] * vel[2]
-                calib.update(t, self._calib_dt, a_cm, g, R, -avg[2], speed2)
+                calib.update(t, self._calib_dt, a_cm, g, R, -w[2], speed2)
                 self._calib_dt = 0.0
         return self._emit(t, dt, q, R)
 
@@ -516,7 +662,7 @@ class StreamingEstimator:
 
     def drain_events(self) -> list[CalibrationEvent]:
         """Calibration events since the last call, oldest first."""
-        if self._calib is None:
+        if self._calib is None or not self._calib.events:
             return []
         ev = list(self._calib.events)
         self._calib.events.clear()

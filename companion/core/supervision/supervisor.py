@@ -248,17 +248,21 @@ class Supervisor:
         a_det, a_base, a_slow = self._alphas
         fd = self._f_det
         fd = self._f_det = (fd[0] + a_det * (fx - fd[0]), fd[1] + a_det * (fy - fd[1]), fd[2] + a_det * (fz - fd[2]))
-        self._f_slow = _lp(self._f_slow, force_ned, a_slow)
-        self._m_slow = _lp(self._m_slow, torque_b, a_slow)
+        mx, my, mz = torque_b
+        x = self._f_slow  # _lp, inlined (the per-sample path)
+        self._f_slow = (x[0] + a_slow * (fx - x[0]), x[1] + a_slow * (fy - x[1]), x[2] + a_slow * (fz - x[2]))
+        x = self._m_slow
+        self._m_slow = (x[0] + a_slow * (mx - x[0]), x[1] + a_slow * (my - x[1]), x[2] + a_slow * (mz - x[2]))
         frozen = self._frozen_since >= 0.0
         if frozen and t_s - self._frozen_since > p.freeze_max_s:
             self._frozen_since = -1.0
             frozen = False
         if not frozen:
             # keep the two previous baselines: an impact's onset sample must not leak into the baseline
-            self._base_hist = (self._base_hist[1], (self._f_base, self._m_base))
-            self._f_base = _lp(self._f_base, force_ned, a_base)
-            self._m_base = _lp(self._m_base, torque_b, a_base)
+            fb, mb = self._f_base, self._m_base
+            self._base_hist = (self._base_hist[1], (fb, mb))
+            self._f_base = (fb[0] + a_base * (fx - fb[0]), fb[1] + a_base * (fy - fb[1]), fb[2] + a_base * (fz - fb[2]))
+            self._m_base = (mb[0] + a_base * (mx - mb[0]), mb[1] + a_base * (my - mb[1]), mb[2] + a_base * (mz - mb[2]))
         fb = self._f_base
         s0, s1, s2 = fd[0] - fb[0], fd[1] - fb[1], fd[2] - fb[2]
         s = [s0, s1, s2]

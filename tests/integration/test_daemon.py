@@ -79,7 +79,7 @@ def check_wall_collision(res: DemoResult, reaction: str) -> None:
     assert modes[-1][0] == "hold"
 
 
-@pytest.mark.parametrize("reaction", ["stop", "bounce"])
+@pytest.mark.parametrize("reaction", ["stop", "bounce", "admittance", "impedance"])
 def test_px4_wall_reflex_over_mavlink_matches_the_in_process_run(tmp_path: Path, reaction: str) -> None:
     # GIVEN the paper's wall flown by the PX4 personality, the daemon monitoring with a reflex
     res = run(tmp_path, DemoSpec(scenario="wall", reaction=reaction, autopilot="px4"))
@@ -88,7 +88,13 @@ def test_px4_wall_reflex_over_mavlink_matches_the_in_process_run(tmp_path: Path,
     # AND the vehicle comes to rest where the driver flying the simulator in one process brings it
     rest = final_position(res)
     ref = in_process_rest("wall", reaction)
-    assert np.linalg.norm(rest - ref) < REST_TOL_M, (rest, ref)
+    tol = REST_TOL_M
+    if reaction == "impedance":
+        # the impedance reflex glides ~3 m on the force it integrates (K_r f_hat / d_v, d_v = 0.25 N s/m): its
+        # rest point moves ~1.2 % per IMU period (4 ms) of later reflex start, which the link may add
+        travel = float(np.linalg.norm(ref - np.array(truth_contacts(res)[0]["point_ned"]) + [0.27, 0.0, 0.0]))
+        tol = max(tol, 0.025 * travel)
+    assert np.linalg.norm(rest - ref) < tol, (rest, ref, tol)
     assert res.last_status is not None and res.last_status["stats"]["unsafe_setpoints"] == 0
 
 

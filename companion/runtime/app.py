@@ -50,6 +50,7 @@ from companion.core.pipeline import Pipeline, PipelineOutput
 from companion.core.samples import AutopilotMode, AutopilotStateSample, ImuSample
 from companion.core.supervision.events import (
     Event,
+    EventType,
     FaultEvent,
     FaultKind,
     LinkEvent,
@@ -189,7 +190,8 @@ class Daemon:
         self._mode_task: asyncio.Task[None] | None = None
         self._config_task: asyncio.Task[None] | None = None
         self._next_request_wall = 0.0
-        self._return_custom_mode: int | None = None
+        self._return_custom_mode: int | None = None  # the autopilot's mode before the companion took over
+        self._return_mode: AutopilotMode | None = None
         self._requested: list[StreamRequest] = []
         self._rate_counts: dict[int, int] = {}
         self._rate_window: tuple[float, dict[int, int]] | None = None
@@ -414,8 +416,6 @@ class Daemon:
         if tr.new is ControlState.REFLEX:
             self._emit(ReflexEvent(tr.t_s, reaction, tr.new.value, tr.reason.value, p))
         elif tr.old is ControlState.REFLEX:
-            from companion.core.supervision.events import EventType
-
             self._emit(ReflexEvent(tr.t_s, reaction, tr.new.value, tr.reason.value, p, EventType.REFLEX_END))
 
     def _takeover_mode(self) -> int:
@@ -452,7 +452,7 @@ class Daemon:
         target = self._hold_mode()
         prev = self._return_custom_mode
         if (self.aps.return_mode is ReturnMode.PREVIOUS and prev is not None
-                and getattr(self, "_return_mode", None) not in (None, AutopilotMode.OFFBOARD, AutopilotMode.OTHER)):
+                and self._return_mode not in (None, AutopilotMode.OFFBOARD, AutopilotMode.OTHER)):
             target = prev
         log.info("t=%.3f handing control back (%s)", self._t(), reason)
         self.authority = Authority.RELEASING

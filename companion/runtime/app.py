@@ -47,7 +47,7 @@ from companion.core.control.command import SetpointCommand
 from companion.core.control.controller import ControlState, Transition
 from companion.core.driver import PRESTREAM_S, Driver, DriverParams, DriverTick
 from companion.core.pipeline import Pipeline, PipelineOutput
-from companion.core.samples import AutopilotMode, AutopilotStateSample, ImuSample
+from companion.core.samples import AutopilotMode, AutopilotStateSample, ImuSample, LandedState
 from companion.core.supervision.events import (
     Event,
     EventType,
@@ -405,9 +405,19 @@ class Daemon:
         if flying_us and self.cl.mode is ControlMode.MONITOR and state in (ControlState.HOLD, ControlState.MONITOR):
             self._release("reflex_end")
         elif tick.want_control and self.authority is Authority.AUTOPILOT and not self._inhibited:
-            if self.cl.mode is not ControlMode.MONITOR and self._override:
-                return  # the operator took interaction control away: not grabbed back unasked
+            if self.cl.mode is not ControlMode.MONITOR:
+                if self._override:
+                    return  # the operator took interaction control away: not grabbed back unasked
+                if not self._airborne():
+                    return  # interaction starts in the air: a vehicle on the ground is the autopilot's to lift
             self._request_control()
+
+    def _airborne(self) -> bool:
+        """In the air by the autopilot's land detector and by the supervisor's own phase."""
+        ls = self.pipeline.landed_state
+        if ls in (LandedState.ON_GROUND, LandedState.TAKEOFF, LandedState.LANDING):
+            return False
+        return not self.pipeline.supervisor.landed
 
     def _on_transition(self, tr: Transition) -> None:
         pos = self.driver.state(tr.t_s)

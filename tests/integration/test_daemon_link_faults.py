@@ -271,3 +271,35 @@ def test_shutdown_during_a_reflex_hands_control_back_within_2_s(tmp_path: Path) 
         assert "mode offboard -> hold" in log
 
     asyncio.run(body())
+
+
+@pytest.mark.parametrize("same_key", [True, False])
+def test_signed_link(tmp_path: Path, same_key: bool) -> None:
+    async def body() -> None:
+        (tmp_path / "sim.key").write_text("correct horse battery staple\n")
+        (tmp_path / "daemon.key").write_text("correct horse battery staple\n" if same_key else "another key\n")
+        ts = tmp_path / "signing.ts"
+        d, w, task, port = await start_daemon(tmp_path, f"link.signing_key_file=\"{tmp_path / 'daemon.key'}\"",
+                                              f"link.signing_timestamp_file=\"{ts}\"")
+        sim = SimProcess(tmp_path / "sim.log", mavlink=f"udpout:127.0.0.1:{port}", scenario="hover",
+                         extra=["--duration", "30", "--signing-key", str(tmp_path / "sim.key")])
+        try:
+            async with sim:
+                if same_key:
+                    # THEN signed both ways: the autopilot is found and acknowledges the signed stream requests
+                    await w.wait(is_("link", what="autopilot_found"), 60.0)
+                    await asyncio.sleep(1.0)
+                    assert d.encoder is not None and d.stats.command_failures == 0
+                    assert d.measured_hz.get("HIGHRES_IMU", 0.0) > 200.0 or d.stats.imu_samples > 200
+                else:
+                    # THEN nothing of the autopilot's is accepted: no autopilot, every frame counted as badly signed
+                    await asyncio.sleep(3.0)
+                    assert d.target is None and d.stats.imu_samples == 0
+                    assert d.counters.rx_bad_signature > 100
+        finally:
+            rc = await stop_daemon(d, task)
+        assert rc == 0
+        if same_key:
+            assert ts.exists() and int(ts.read_text().split()[0]) > 0
+
+    asyncio.run(body())

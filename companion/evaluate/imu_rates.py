@@ -412,7 +412,9 @@ def markdown(st: Study, *, command: str, workers: int, findings: str = "") -> st
         "truth contact and 5 periods + 10 ms after it ends. Delay: event time − truth contact start. Normal",
         "error: angle between the event's plane normal and the true one; d = nᵀ(r_p − o) as in Fig. 7; contact",
         "point: |r̂_c − r_c| in body axes; impulse ratio: |event impulse| / truth impulse (1 is right); class",
-        "right: rigid for the polycarbonate, compliant for the foam. Velocity Δp ratio: m nᵀ(v_after −",
+        "right: rigid for the polycarbonate, compliant for the foam. The event's impulse is summed over the",
+        "isolation window, max(1 ms, one sample): for the ~9 ms foam contact at 1000 and 250 Hz that is only",
+        "part of it (ratio < 1 by design), at 100 and 50 Hz the whole contact. Velocity Δp ratio: m nᵀ(v_after −",
         "v_before) / truth impulse from the autopilot's 50 Hz velocity estimate around the contact (not used",
         "by the companion: what the linear momentum, a state the autopilot integrates from every sensor",
         "sample, still carries).",
@@ -431,7 +433,7 @@ def markdown(st: Study, *, command: str, workers: int, findings: str = "") -> st
     return "\n".join(L)
 
 
-def build(out_dir: Path, seeds: int = 3, workers: int = 2) -> Path:
+def build(out_dir: Path, seeds: int = 8, workers: int = 2) -> Path:
     st = study(seeds=seeds, workers=workers)
     out_dir.mkdir(parents=True, exist_ok=True)
     cmd = f"python -m companion.evaluate.imu_rates --out {out_dir} --seeds {seeds} --workers {workers}"
@@ -504,7 +506,8 @@ def findings(st: Study) -> str:
         "K_I^f = 3 rad/s the hover error is set by biases and the attitude estimate, not by accelerometer white "
         "noise. The largest effect is the z step's time constant at "
         f"{min(rates):g} Hz on point-like streams ({100 * tau_z_pt:+.1f} %; the mean stream "
-        f"{100 * abs(tau_z_mean):.1f} % off): the motors' response to the step is sampled, not averaged.",
+        f"{100 * abs(tau_z_mean):.1f} % off): the control force changes within an interval after the step, and "
+        "the estimator takes its exact mean from the 1 kHz motor outputs but only one point of the specific force.",
         f"- **Interval-mean streams detect every rigid impact at every rate** ({m_det}/{m_runs}), normal error ≤ "
         f"{m_ang:.2f}°, impulse ratio {m_j[0]:.2f}–{m_j[1]:.2f}, contact point within {m_cp:.2f} cm. A lower rate "
         f"costs delay (at most one period plus the pulse: {delays}) and, at {min(rates):g} Hz, classification: "
@@ -570,7 +573,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m companion.evaluate.imu_rates",
                                  description="IMU stream rate and kind: accuracy tables (docs/IMU_RATES.md)")
     ap.add_argument("--out", type=Path, default=Path("docs"))
-    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args(argv)
     print(build(a.out, seeds=a.seeds, workers=a.workers))

@@ -1,13 +1,15 @@
 """The companion's accuracy when the autopilot streams its IMU below the sensor's rate.
 
 The IMU is sampled at 1 kHz (the simulator's IMU at the physics rate); the autopilot streams
-HIGHRES_IMU at ``R`` Hz in one of two forms:
+HIGHRES_IMU at ``R`` Hz in one of three forms:
 
 - ``mean``: each message is the mean of the 1 kHz samples since the previous message (delta
-  velocity and delta angle over the message interval; the simulator's PX4 personality, as
-  ``sensor_combined`` integrates);
+  velocity and delta angle over the message interval; the simulator's PX4 personality, and PX4's
+  ``sensor_combined`` streamed at or above its integration rate);
 - ``decimated``: each message is one 1 kHz sample, the latest (every k-th; the simulator's
-  ArduPilot personality). The samples in between never reach the companion.
+  ArduPilot personality). The samples in between never reach the companion;
+- ``window``: each message is the mean of the latest 5 samples (PX4's ``sensor_combined`` at its
+  default IMU_INTEG_RATE of 200 Hz, streamed below that rate): part of each interval is seen.
 
 The estimator treats every ImuSample as the mean over its interval, which the ``mean`` stream is
 exactly. :class:`RateHarness` is :class:`~companion.evaluate.harness.Harness` with the scenario's IMU

@@ -39,6 +39,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import json
 import logging
 import os
@@ -299,7 +300,17 @@ async def run_daemon_latency(hz: float, window_s: float, tmp: Path, seed: int) -
         if ms not in sent_at:
             sent_at[ms] = t_pc
 
+    gc_ms: dict[int, list[float]] = {0: [], 1: [], 2: []}  # garbage-collector pauses in this process, per generation
+    gc_t0 = [0.0]
+
+    def on_gc(phase: str, info: dict[str, Any]) -> None:
+        if phase == "start":
+            gc_t0[0] = time.perf_counter()
+        else:
+            gc_ms[info["generation"]].append((time.perf_counter() - gc_t0[0]) * 1e3)
+
     daemon = Daemon(cfg, on_setpoint=on_setpoint)
+    gc.callbacks.append(on_gc)
     task = asyncio.get_running_loop().create_task(daemon.run(), name="daemon")
     await asyncio.sleep(0.3)  # the link opens
     out = tmp / f"daemon_{hz:g}.json"
@@ -311,6 +322,7 @@ async def run_daemon_latency(hz: float, window_s: float, tmp: Path, seed: int) -
     await child.wait()
     daemon.request_stop()
     await task
+    gc.callbacks.remove(on_gc)
     rec = json.loads(await asyncio.to_thread(out.read_text))
     window = (rec["t0_pc"] + SETTLE_S, rec["t0_pc"] + SETTLE_S + window_s)
     lat, n_imu = latencies_ms(rec, window)
@@ -322,6 +334,8 @@ async def run_daemon_latency(hz: float, window_s: float, tmp: Path, seed: int) -
         "imu_to_setpoint_received_ms": pcts(lat),
         "imu_to_setpoint_sent_ms": pcts(in_daemon),  # IMU sendto -> the daemon's sendto (on_setpoint)
         "daemon_cpu_fraction": (cpu1 - cpu0) / (w1 - w0),
+        "gc_pauses_ms": {f"gen{g}": pcts(v) for g, v in gc_ms.items()},
+        "setpoints_over_2ms": int(np.sum(lat > 2.0)),
         "child_cpu_fraction": rec["cpu_fraction"], "child_late_ticks": rec["late_ticks"], "acks": rec["acks"],
         "daemon_stats": {"imu_samples": st.imu_samples, "setpoints_sent": st.setpoints_sent,
                          "setpoints_resent": st.setpoints_resent, "loop_lag_max_ms": st.loop_lag_max_ms},
@@ -616,6 +630,8 @@ def main(argv: list[str] | None = None) -> int:
                       f"sent (on_setpoint) p50 {s['p50']:.3f} p99 {s['p99']:.3f} max {s['max']:.3f}")
                 print(f"         echo baseline ({d['echo']['replies']} replies): p50 {e['p50']:.3f} p99 {e['p99']:.3f} "
                       f"max {e['max']:.3f}; ratio {d['ratio_to_echo']}")
+                gcs = {g: (x["n"], round(x.get("max", 0.0), 2)) for g, x in d["gc_pauses_ms"].items()}
+                print(f"         {d['setpoints_over_2ms']} setpoints over 2 ms; gc pauses (n, max ms) {gcs}")
                 print(f"         daemon CPU {d['daemon_cpu_fraction']:.1%}, "
                       f"autopilot child {d['child_cpu_fraction']:.1%}, stats {d['daemon_stats']}")
         if "reflex" in parts:

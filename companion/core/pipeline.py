@@ -113,6 +113,8 @@ class Pipeline:
         # with the same front end too (the usual case again) aligned and integrated once (step_pair)
         self._twin: StreamingEstimator | None = self.raw if self.estimator.shares_inputs_with(self.raw) else None
         self.estimator.share_front_end(self.raw)
+        self._push_attitude = self.estimator.push_attitude
+        self._push_motors = self.estimator.push_motors
         self.supervisor = Supervisor(vehicle, self.config.supervisor)
         self._pos: LocalPosition | None = None
         self.autopilot: AutopilotStateSample | None = None  # latest armed state and mode (None: not heard yet)
@@ -147,10 +149,10 @@ class Pipeline:
         if twin is not None:
             # the per-sample path: one conversion feeds both estimators
             if tp is AttitudeSample:
-                self.estimator.push_attitude(sample, twin)  # type: ignore[arg-type]
+                self._push_attitude(sample, twin)  # type: ignore[arg-type]
                 return
             if tp is MotorOutputs:
-                self.estimator.push_motors(sample, twin)  # type: ignore[arg-type]
+                self._push_motors(sample, twin)  # type: ignore[arg-type]
                 return
         if isinstance(sample, AutopilotStateSample):
             self.autopilot = sample

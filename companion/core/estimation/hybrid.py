@@ -50,6 +50,8 @@ class HybridEstimator(StreamingEstimator):
         self._tb = (0.0, 0.0, 0.0)
         self._p_prev: Vec3 = (0.0, 0.0, 0.0)  # I w at the previous step
         self._c_prev: Vec3 = (0.0, 0.0, 0.0)  # w x I w at the previous step
+        self._al_dt = math.nan  # the sample period self._al_fm was computed for
+        self._al_fm = (0.0, 0.0)
 
     def _momentum_start(self, g: Vec3) -> None:
         I = self._I
@@ -116,7 +118,10 @@ class HybridEstimator(StreamingEstimator):
         rx = R[0] * bx + R[1] * by + R[2] * bz
         ry = R[3] * bx + R[4] * by + R[5] * bz
         rz = R[6] * bx + R[7] * by + R[8] * bz
-        al = -math.expm1(-self._kf * dt)
+        if dt != self._al_dt:  # 1 - e^{-K dt} of force and torque for this sample period (usually the last one's)
+            self._al_dt = dt
+            self._al_fm = (-math.expm1(-self._kf * dt), -math.expm1(-self._km * dt))
+        al, al_m = self._al_fm
         fx, fy, fz = self._f
         self._f = (fx + al * (rx - fx), fy + al * (ry - fy), fz + al * (rz - fz))
         # (12): _momentum_update inlined (the hot path); test_estimation_* checks they agree.
@@ -134,8 +139,7 @@ class HybridEstimator(StreamingEstimator):
         ex = (px - ppx) * inv - avg[3] + 0.5 * (cx + cpx)
         ey = (py - ppy) * inv - avg[4] + 0.5 * (cy + cpy)
         ez = (pz - ppz) * inv - avg[5] + 0.5 * (cz + cpz)
-        al = -math.expm1(-self._km * dt)
         tx, ty, tz = self._tb
-        self._tb = (tx + al * (ex - tx), ty + al * (ey - ty), tz + al * (ez - tz))
+        self._tb = (tx + al_m * (ex - tx), ty + al_m * (ey - ty), tz + al_m * (ez - tz))
         self._p_prev = (px, py, pz)
         self._c_prev = (cx, cy, cz)

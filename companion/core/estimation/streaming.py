@@ -223,7 +223,9 @@ class StreamingEstimator:
         t = s.t_s
         w, x, y, z = s.q_ned_b
         n2 = w * w + x * x + y * y + z * z
-        if not (math.isfinite(t) and math.isfinite(w) and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        # a finite sum means finite terms; else look closer (huge finite values overflow)
+        if not math.isfinite(t + n2) and not (math.isfinite(t) and math.isfinite(w) and math.isfinite(x)
+                                              and math.isfinite(y) and math.isfinite(z)):
             return self._reject_input(RejectReason.NON_FINITE, twin)
         n = math.sqrt(n2)
         if not abs(n - 1.0) <= self._quat_tol:
@@ -249,9 +251,10 @@ class StreamingEstimator:
         t = s.t_s
         if not math.isfinite(t):
             return self._reject_input(RejectReason.NON_FINITE, twin)
-        for v in s.outputs:
-            if not math.isfinite(v):
-                return self._reject_input(RejectReason.NON_FINITE, twin)
+        if not math.isfinite(t + sum(s.outputs)):  # a finite sum means finite terms; else look closer
+            for v in s.outputs:
+                if not math.isfinite(v):
+                    return self._reject_input(RejectReason.NON_FINITE, twin)
         cmd = self._motor_map.commands(s.outputs)
         if cmd is None:
             return self._reject_input(RejectReason.WRONG_SIZE, twin)

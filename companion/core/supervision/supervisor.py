@@ -330,10 +330,14 @@ class Supervisor:
     def _step_airborne(self, t_s: float, dt_s: float, f_ned: Vec3, m_b: Vec3, q: Quat, pos: Vec3 | None,
                        vel: Vec3 | None, s: list[float], ratio: float, sig: float, out: list[Event]) -> None:
         p = self.p
-        load = -self._f_det[2]
-        near = self._near_ground(pos)
-        # ---- touchdown / landing
         fd = self._f_det
+        load = -fd[2]
+        if pos is None:  # _near_ground, inlined (the per-sample path)
+            near = True
+        else:
+            near = pos[2] > (self._z_ground if self._z_ground is not None else p.default_ground_z_ned_m) \
+                - p.ground_gate_m
+        # ---- touchdown / landing
         if near and load > p.landing_load_frac * self.mg and math.hypot(fd[0], fd[1]) < 0.5 * load:
             if self._touch_t < 0.0 or t_s - self._touch_last_loaded > p.landing_retouch_s:
                 self._touch_t = t_s if self._impact is None else min(t_s, self._impact.t_onset)

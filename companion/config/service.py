@@ -370,6 +370,49 @@ class JournalSection(_Strict):
         return v
 
 
+class ZenohMode(Enum):
+    PEER = "peer"  # the default: no router needed on the vehicle
+    CLIENT = "client"  # through one router (a ground station or a bridge)
+    ROUTER = "router"
+
+
+class WrenchEncoding(Enum):
+    JSON = "json"  # {"v": 1, "t_s", "force_ned", "torque_ned"}
+    COMPACT = "compact"  # 33 bytes: version byte, t_s float64, force and torque 6 float32 (docs/ZENOH.md)
+
+
+# "<protocol>/<address>", e.g. tcp/127.0.0.1:7447; Zenoh parses the rest, this catches a missing protocol
+_ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
+
+
+def _endpoints(v: list[str]) -> list[str]:
+    for e in v:
+        if not _ENDPOINT_RE.match(e):
+            raise ValueError(f"{e!r} is not a Zenoh endpoint (PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447)")
+    return v
+
+
+class ZenohSection(_Strict):
+    enabled: bool = False  # --zenoh-listen / --zenoh-connect turn it on
+    mode: ZenohMode = ZenohMode.PEER
+    listen: list[str] = Field(default_factory=list)  # endpoints to listen on
+    connect: list[str] = Field(default_factory=list)  # endpoints to connect to (retried while absent)
+    wrench_hz: float = Field(50.0, ge=0, le=1000)  # the estimate's publication rate; 0: not published
+    wrench_encoding: WrenchEncoding = WrenchEncoding.JSON
+    commands: bool = False  # companion/<vehicle>/cmd/* answered; off: not even declared
+    config_file: Path | None = None  # a Zenoh JSON5 file for the rest (access control, TLS, auth)
+    event_queue: int = Field(1024, ge=16, le=1_000_000)  # events held in memory; beyond, re-read from the journal
+
+    _eps = field_validator("listen", "connect")(_endpoints)
+    _path = field_validator("config_file", mode="before")(_non_empty_path)
+
+    @model_validator(mode="after")
+    def _somewhere(self) -> ZenohSection:
+        if self.enabled and self.mode is ZenohMode.CLIENT and not self.connect:
+            raise ValueError("connect: a client needs at least one endpoint (multicast scouting is always off)")
+        return self
+
+
 class LoggingSection(_Strict):
     level: LogLevel = LogLevel.WARNING
 
@@ -430,6 +473,19 @@ class JournalSettings:
     rotate_bytes: int  # 0: never
 
 
+@dataclass(frozen=True, slots=True)
+class ZenohSettings:
+    enabled: bool
+    mode: ZenohMode
+    listen: tuple[str, ...]
+    connect: tuple[str, ...]
+    wrench_hz: float  # 0: not published
+    wrench_encoding: WrenchEncoding
+    commands: bool
+    config_file: Path | None
+    event_queue: int
+
+
 def _fields(model: BaseModel, cls: type) -> dict[str, Any]:
     return {f.name: getattr(model, f.name) for f in fields(cls)}
 
@@ -443,6 +499,7 @@ class ServiceConfig(_Strict):
     control: ControlSection = Field(default_factory=ControlSection)
     autopilot: AutopilotSection = Field(default_factory=AutopilotSection)
     journal: JournalSection = Field(default_factory=JournalSection)
+    zenoh: ZenohSection = Field(default_factory=ZenohSection)
     logging: LoggingSection = Field(default_factory=LoggingSection)
 
     # -- conversion into core objects (the one definition of the mapping; `companion evaluate` uses it too)
@@ -477,6 +534,12 @@ class ServiceConfig(_Strict):
     def journal_settings(self) -> JournalSettings:
         return JournalSettings(**_fields(self.journal, JournalSettings))
 
+    def zenoh_settings(self) -> ZenohSettings:
+        z = self.zenoh
+        return ZenohSettings(enabled=z.enabled, mode=z.mode, listen=tuple(z.listen), connect=tuple(z.connect),
+                             wrench_hz=z.wrench_hz, wrench_encoding=z.wrench_encoding, commands=z.commands,
+                             config_file=z.config_file, event_queue=z.event_queue)
+
     @property
     def log_level(self) -> int:
         return self.logging.level.level
@@ -486,7 +549,7 @@ class ServiceConfig(_Strict):
 
 # keys holding paths: relative values in a file are relative to that file
 _PATH_KEYS = (("vehicle", "file"), ("link", "signing_key_file"), ("link", "signing_timestamp_file"),
-              ("journal", "path"))
+              ("journal", "path"), ("zenoh", "config_file"))
 _LEAD_KEY_RE = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*): (.*)$", re.S)
 
 
@@ -613,4 +676,7 @@ def load_service_config(path: Path | None, overrides: Sequence[str] = ()) -> Ser
     key_file = cfg.link.signing_key_file
     if key_file is not None and not key_file.is_file():
         raise ConfigError(f"{source}: link.signing_key_file: no such file: {key_file}")
+    zenoh_file = cfg.zenoh.config_file
+    if zenoh_file is not None and not zenoh_file.is_file():
+        raise ConfigError(f"{source}: zenoh.config_file: no such file: {zenoh_file}")
     return cfg

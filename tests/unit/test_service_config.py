@@ -494,3 +494,56 @@ def test_the_documented_example_loads(tmp_path: Path) -> None:
     cfg = load_service_config(_write(tmp_path, toml))
     assert cfg.vehicle_settings().vehicle_id == "hexa1"
     assert cfg.to_controller_params().reaction is ReactionKind.BOUNCE
+
+
+# ----------------------------------------------------------------------------- [zenoh]
+
+
+def test_zenoh_is_off_by_default_and_its_settings_are_plain() -> None:
+    cfg = parse_service_config({})
+    zs = cfg.zenoh_settings()
+    assert zs.enabled is False and zs.mode.value == "peer" and zs.listen == () and zs.connect == ()
+    assert zs.wrench_hz == 50.0 and zs.wrench_encoding.value == "json" and zs.commands is False
+    cfg = parse_service_config({"zenoh": {"enabled": True, "listen": ["tcp/127.0.0.1:7447"],
+                                          "connect": ["tcp/127.0.0.1:7448"], "wrench_hz": 250,
+                                          "wrench_encoding": "compact"}})
+    zs = cfg.zenoh_settings()
+    assert zs.listen == ("tcp/127.0.0.1:7447",) and zs.connect == ("tcp/127.0.0.1:7448",)
+    assert zs.wrench_hz == 250.0 and zs.wrench_encoding.value == "compact"
+
+
+@pytest.mark.parametrize(("table", "key"), [
+    ({"listen": ["127.0.0.1:7447"]}, "zenoh.listen"),  # the protocol is missing
+    ({"connect": ["tcp/"]}, "zenoh.connect"),
+    ({"wrench_hz": -1}, "zenoh.wrench_hz"),
+    ({"wrench_hz": 5000}, "zenoh.wrench_hz"),
+    ({"wrench_encoding": "cbor"}, "zenoh.wrench_encoding"),
+    ({"mode": "satellite"}, "zenoh.mode"),
+    ({"event_queue": 1}, "zenoh.event_queue"),
+    ({"multicast": True}, "zenoh.multicast"),  # unknown: scouting is not configurable here
+    ({"enabled": True, "mode": "client"}, "zenoh.connect"),  # a client without a router to connect to
+    ({"config_file": ""}, "zenoh.config_file"),
+])
+def test_bad_zenoh_values_name_the_key(table: dict[str, object], key: str) -> None:
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        parse_service_config({"zenoh": table})
+
+
+def test_zenoh_config_file_must_exist_and_is_relative_to_the_file(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="zenoh.config_file: no such file"):
+        load_service_config(_write(tmp_path, '[zenoh]\nconfig_file = "acl.json5"\n'))
+    (tmp_path / "acl.json5").write_text("{}")
+    cfg = load_service_config(_write(tmp_path, '[zenoh]\nconfig_file = "acl.json5"\n'))
+    assert cfg.zenoh.config_file == tmp_path / "acl.json5"
+
+
+def test_zenoh_flags_turn_it_on_and_replace_the_endpoints() -> None:
+    from companion.cli import _run_overrides
+
+    args = build_parser().parse_args(["run", "--zenoh-listen", "tcp/127.0.0.1:7447", "--zenoh-connect",
+                                      "tcp/127.0.0.1:7448", "--zenoh-connect", "tcp/127.0.0.1:7449"])
+    cfg = load_service_config(None, _run_overrides(args))
+    assert cfg.zenoh.enabled and cfg.zenoh.listen == ["tcp/127.0.0.1:7447"]
+    assert cfg.zenoh.connect == ["tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449"]
+    args = build_parser().parse_args(["run"])
+    assert not load_service_config(None, _run_overrides(args)).zenoh.enabled

@@ -30,7 +30,7 @@ Parts (``--parts``, default all):
   pymavlink decoding one HIGHRES_IMU frame. ``--old-tree DIR`` also times the pipeline of another
   checkout of the package (e.g. ``git archive <commit> companion | tar -x -C DIR``) in the same run.
 
-    .venv/bin/python bench/bench_daemon.py --json /tmp/bench_daemon.json       # everything (~3 min)
+    .venv/bin/python bench/bench_daemon.py --json /tmp/bench_daemon.json       # everything (~4 min)
     .venv/bin/python bench/bench_daemon.py --parts latency --rates 250 --window 10
 """
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from companion.config.errors import ConfigError
 from companion.replay.cli import add_replay_parser
+from companion.runtime.events_cli import add_events_parser
 
 log = logging.getLogger("companion")
 
@@ -52,6 +53,12 @@ def _run_overrides(args: argparse.Namespace) -> list[str]:
         out.append(f"journal.path={json.dumps(args.journal)}")
     if args.vehicle:
         out.append(f"vehicle.name={json.dumps(args.vehicle)}")
+    if args.zenoh_listen or args.zenoh_connect:  # an endpoint given: Zenoh on, the file's endpoints replaced
+        out.append("zenoh.enabled=true")
+        if args.zenoh_listen:
+            out.append(f"zenoh.listen={json.dumps(args.zenoh_listen)}")
+        if args.zenoh_connect:
+            out.append(f"zenoh.connect={json.dumps(args.zenoh_connect)}")
     return out + list(args.set or [])
 
 
@@ -156,6 +163,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--vehicle", metavar="NAME", help="vehicle file name (configs/vehicles)")
     d.add_argument("--status-json", action="store_true",
                    help="write status (10 Hz) and events as JSON lines on stdout")
+    d.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT",
+                   help="Zenoh: listen on ENDPOINT, e.g. tcp/127.0.0.1:7447 (repeatable; turns Zenoh on)")
+    d.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh: connect to ENDPOINT, retried while absent (repeatable; turns Zenoh on)")
     d.set_defaults(func=_cmd_run)
 
     m = sub.add_parser("demo", help="the simulator and the daemon in two processes over UDP loopback, live")
@@ -176,6 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--workers", type=int, default=2)
     r.set_defaults(func=_cmd_report)
     add_replay_parser(sub)
+    add_events_parser(sub)
     return p
 
 

@@ -74,6 +74,7 @@ from companion.link.modes import GUID_OPTIONS_THRUST_AS_THRUST, AutopilotKind, C
 from companion.link.signing import SigningTimestampStore, load_signing_key
 from companion.link.transport import Backoff, Link, LinkKeeper, Peer
 from companion.link.urls import parse_url
+from companion.runtime.services import make_bus, service_tasks
 
 log = logging.getLogger(__name__)
 
@@ -198,6 +199,7 @@ class Daemon:
         self.measured_hz: dict[str, float] = {}
         self._low_streams: set[str] = set()
         self._tasks: set[asyncio.Task[Any]] = set()
+        self.bus = make_bus(self)  # Zenoh ([zenoh] enabled): fed after the journal, never blocks the loop
 
     # ================================================================ events
     def _emit(self, ev: Event | dict[str, Any]) -> None:
@@ -207,6 +209,8 @@ class Daemon:
             d["seq"] = self.journal.append(d)
         self.stats.events += 1
         self.events.append(d)
+        if self.bus is not None:
+            self.bus.offer_event(d)
         if self.status_stream is not None:
             self._write_status({"kind": "event", **d})
         if self._on_event is not None:
@@ -381,6 +385,8 @@ class Daemon:
         e = out.estimate
         if e is not None and e.valid:
             self.last_estimate = (e.t_s, e.force_ned, e.torque_ned)
+            if self.bus is not None:
+                self.bus.offer_wrench(e.t_s, e.force_ned, e.torque_ned)
         for ev in out.events:
             self._emit(ev)
         for c in out.calibration:
@@ -783,6 +789,8 @@ class Daemon:
                 tg.create_task(self._watchdog_task(), name="watchdog")
                 tg.create_task(self._loop_lag_task(), name="loop-lag")
                 tg.create_task(self._status_task(), name="status")
+                for coro, name in service_tasks(self, self._done):  # bus, systemd notify
+                    tg.create_task(coro, name=name)
                 await self._stop.wait()
                 try:
                     await self._shutdown()

@@ -1,0 +1,300 @@
+"""The daemon on Zenoh, with real sessions over loopback tcp (free ports, multicast scouting off):
+a subscriber in this process hears every event of a wall flight with every documented field,
+exactly what the journal holds; status and contacts answer queries; the liveliness token comes
+and goes; an outage (nobody there at start, the subscriber dying mid-flight) loses no event and
+delivers none twice; commands are off unless enabled, and Zenoh's access control can refuse them."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from companion.config.service import load_service_config
+from companion.io.journal import read_journal
+from companion.runtime.app import Daemon
+from tests.integration.sim_mavlink_support import SimProcess
+from tests.integration.zenoh_support import (
+    LivelinessWatch,
+    Recorder,
+    Watcher,
+    endpoint,
+    free_port,
+    is_,
+    open_session,
+    query,
+)
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
+
+REPO = Path(__file__).resolve().parents[2]
+CONFIG = REPO / "configs" / "companion" / "sim.toml"
+VEHICLE = "paper-quad"
+ROOT = f"companion/{VEHICLE}"
+
+
+def documented_fields() -> dict[str, set[str]]:
+    """Field names per event type from docs/EVENTS.md: the collision table and the daemon's own table."""
+    text = (REPO / "docs" / "EVENTS.md").read_text()
+    out: dict[str, set[str]] = {}
+    coll = text.split("## `collision`", 1)[1].split("\n## ", 1)[0]
+    out["collision"] = {m.group(1) for m in re.finditer(r"^\| `([a-z_0-9]+)` \|", coll, re.M)}
+    own = text.split("## The daemon's own events", 1)[1].split("\n## ", 1)[0]
+    for line in own.splitlines():
+        m = re.match(r"^\| `([a-z_]+)` \| (.*?) \| .* \|$", line)
+        if m and m.group(1) != "calibration":
+            col = re.sub(r"\([^)]*\)", "", m.group(2))
+            out[m.group(1)] = set(re.findall(r"`([a-z_]+)`", col))
+    return out
+
+
+def daemon_config(tmp_path: Path, *extra: str) -> Any:
+    return load_service_config(CONFIG, ['link.url="udpin:127.0.0.1:0"', f'journal.path="{tmp_path / "j.jsonl"}"',
+                                        'control.reaction="bounce"', "zenoh.enabled=true", *extra])
+
+
+async def start(cfg: Any) -> tuple[Daemon, Watcher, asyncio.Task[int], int]:
+    w = Watcher()
+    d = Daemon(cfg, on_event=w.on_event)
+    task = asyncio.create_task(d.run(), name="daemon-under-test")
+    up = await w.wait(is_("link", what="link_up"), 10.0)
+    return d, w, task, int(str(up["detail"]).rsplit(":", 1)[1])
+
+
+async def stop(d: Daemon, task: asyncio.Task[int]) -> int:
+    d.request_stop()
+    async with asyncio.timeout(8.0):
+        return await task
+
+
+async def in_thread(fn: Any, *a: Any, **kw: Any) -> Any:
+    return await asyncio.to_thread(fn, *a, **kw)
+
+
+def test_wall_flight_on_zenoh(tmp_path: Path) -> None:
+    port = free_port()
+    peer = open_session(listen=[endpoint(port)])
+    events = Recorder(peer, f"{ROOT}/event/**")
+    wrench = Recorder(peer, f"{ROOT}/wrench")
+    alive = LivelinessWatch(peer, "companion/*/alive")
+
+    async def body() -> None:
+        d, w, task, mav_port = await start(daemon_config(tmp_path, f'zenoh.connect=["{endpoint(port)}"]',
+                                                         "zenoh.wrench_hz=50"))
+        try:
+            # GIVEN the daemon connected to this process's peer: its liveliness token appears
+            await in_thread(alive.wait_for, (f"{ROOT}/alive", "put"), 10.0)
+            sim = SimProcess(tmp_path / "sim.log", mavlink=f"udpout:127.0.0.1:{mav_port}", scenario="wall",
+                             speed=2.0, extra=["--duration", "7"])
+            async with sim:
+                # WHEN the wall flight hits the wall
+                await w.wait(is_("reflex_end"), 40.0)
+                await in_thread(events.wait, lambda it: any(p.get("type") == "collision" for _, p, _ in it), 5.0)
+                # THEN status and contacts answer while it flies
+                (ok, st), = await in_thread(query, peer, f"{ROOT}/status")
+                assert ok and st["v"] == 1 and st["vehicle_id"] == VEHICLE
+                for k in ("authority", "mode", "streams_hz", "link", "link_health", "stats", "versions", "zenoh",
+                          "calibration", "journal"):
+                    assert k in st, k
+                assert st["link_health"]["link_up"] and st["link_health"]["autopilot_present"]
+                assert st["streams_hz"]["HIGHRES_IMU"] > 100.0
+                assert st["versions"]["zenoh"].startswith("1.")
+                (ok, cm), = await in_thread(query, peer, f"{ROOT}/contacts")
+                assert ok and cm["v"] == 1 and len(cm["surfaces"]) >= 1
+                # the wall's normal points back at the vehicle (-x)
+                assert cm["surfaces"][0]["normal_ned"][0] < -0.9
+                # commands are not declared unless enabled
+                assert await in_thread(query, peer, f"{ROOT}/cmd/mode", payload={"mode": "off"}, timeout_s=1.0) == []
+                await sim.wait(30.0)
+        finally:
+            rc = await stop(d, task)
+        assert rc == 0
+        # the token goes with the daemon
+        await in_thread(alive.wait_for, (f"{ROOT}/alive", "delete"), 5.0)
+
+    try:
+        asyncio.run(body())
+        journal = read_journal(tmp_path / "j.jsonl")
+        # THEN the journal equals what was published: same records, same order, each once
+        got = events.payloads
+        assert [r["seq"] for r in got] == [r["seq"] for r in journal] == list(range(1, len(journal) + 1))
+        assert got == journal
+        # the key is the event's type
+        assert all(k == f"{ROOT}/event/{p['type']}" for k, p, _ in events.items)
+        docs = documented_fields()
+        seen = {p["type"] for p in got}
+        assert {"collision", "reflex", "reflex_end", "mode_change", "link"} <= seen
+        for p in got:
+            assert p["v"] == 1 and isinstance(p["t_s"], float | int)
+            missing = docs.get(p["type"], set()) - set(p)
+            assert not missing, f"{p['type']} lacks {missing}"
+        coll = next(p for p in got if p["type"] == "collision")
+        assert set(coll["settings"]) >= {"f_c_n", "k_detect_rad_s", "k_baseline_rad_s", "f_contact_n",
+                                         "isolation_window_s"}
+        # the wrench stream at its configured rate (50 Hz, JSON)
+        ws = wrench.payloads
+        assert len(ws) > 100
+        assert all(set(x) == {"v", "t_s", "force_ned", "torque_ned"} for x in ws)
+    finally:
+        peer.close()
+
+
+def test_outage_loses_nothing_and_repeats_nothing(tmp_path: Path) -> None:
+    port = free_port()
+
+    async def body() -> tuple[list[Any], list[Any], Daemon]:
+        # GIVEN no Zenoh peer at the daemon's connect endpoint
+        d, w, task, mav_port = await start(daemon_config(tmp_path, f'zenoh.connect=["{endpoint(port)}"]',
+                                                         "zenoh.wrench_hz=0"))
+        first: list[Any] = []
+        second: list[Any] = []
+        try:
+            sim = SimProcess(tmp_path / "sim.log", mavlink=f"udpout:127.0.0.1:{mav_port}", scenario="wall",
+                             speed=2.0, extra=["--duration", "7"])
+            async with sim:
+                # WHEN it flies into the wall with nobody listening
+                await w.wait(is_("reflex"), 40.0)
+                imu0 = d.stats.imu_samples
+                assert d.bus is not None and not d.bus.health()["subscribed"]
+                assert d.bus.outbox.cursor == 0 and d.bus.outbox.pending == len(w.events)
+                # THEN a peer appearing gets everything so far, in seq order, then the rest live
+                peer = await in_thread(open_session, listen=[endpoint(port)])
+                rec = Recorder(peer, f"{ROOT}/event/**")
+                await in_thread(rec.wait, lambda it: any(p.get("type") == "reflex_end" for _, p, _ in it), 30.0)
+                # and the daemon kept flying meanwhile
+                assert d.stats.imu_samples > imu0 + 100
+                # WHEN that peer dies mid-flight
+                first = rec.payloads
+                await in_thread(peer.close)
+                n_before = len(w.events)
+                await sim.wait(30.0)
+                await w.wait(lambda e: len(w.events) > n_before and e.get("what") == "autopilot_lost", 10.0)
+                # THEN a new peer at the same endpoint gets what the first missed
+                peer2 = await in_thread(open_session, listen=[endpoint(port)])
+                rec2 = Recorder(peer2, f"{ROOT}/event/**")
+                n = len(read_journal(tmp_path / "j.jsonl"))
+                await in_thread(rec2.wait, lambda it: bool(it) and it[-1][1]["seq"] >= n, 15.0)
+                second = rec2.payloads
+                # a late joiner can also ask the journal directly
+                (ok, hist), = await in_thread(query, peer2, f"{ROOT}/events", parameters="after=3")
+                assert ok and [r["seq"] for r in hist["events"]] == list(range(4, n + 1))
+                await in_thread(peer2.close)
+        finally:
+            rc = await stop(d, task)
+        assert rc == 0
+        return first, second, d
+
+    first, second, d = asyncio.run(body())
+    journal = read_journal(tmp_path / "j.jsonl")
+    seqs = [r["seq"] for r in first + second]
+    # none twice, none lost (up to the last event before the second peer's catch-up was checked)
+    assert len(seqs) == len(set(seqs))
+    assert seqs == list(range(1, len(seqs) + 1))
+    assert len(first) >= 5 and len(second) >= 1
+    assert first + second == journal[:len(seqs)]
+    # the loop stayed responsive: no Zenoh call blocked it (p99 of the loop's wake-up lag; the max is
+    # left to the machine's load, which also stalls the simulator)
+    assert d.stats.as_dict()["loop_lag_p99_ms"] < 20.0
+
+
+def test_commands_when_enabled_and_refused_by_access_control(tmp_path: Path) -> None:
+    port = free_port()
+    acl = tmp_path / "zenoh-acl.json5"
+    # deny every query on cmd/** arriving over loopback; status stays open
+    acl.write_text(json.dumps({"access_control": {
+        "enabled": True, "default_permission": "allow",
+        "rules": [{"id": "no-commands", "permission": "deny", "flows": ["ingress"], "messages": ["query"],
+                   "key_exprs": ["companion/*/cmd/**"]}],
+        "subjects": [{"id": "loopback", "interfaces": ["lo"]}],
+        "policies": [{"rules": ["no-commands"], "subjects": ["loopback"]}]}}))
+
+    async def one(extra: list[str]) -> tuple[list[Any], list[Any], list[Any]]:
+        peer = await in_thread(open_session, listen=[endpoint(port)])
+        d, w, task, _ = await start(daemon_config(tmp_path, f'zenoh.connect=["{endpoint(port)}"]',
+                                                  "zenoh.commands=true", *extra))
+        try:
+            alive = LivelinessWatch(peer, f"{ROOT}/alive")
+            await in_thread(alive.wait_for, (f"{ROOT}/alive", "put"), 10.0)
+            mode = await in_thread(query, peer, f"{ROOT}/cmd/mode", payload={"mode": "admittance"}, timeout_s=2.0)
+            ref = await in_thread(query, peer, f"{ROOT}/cmd/reference", payload={}, timeout_s=2.0)
+            st = await in_thread(query, peer, f"{ROOT}/status", timeout_s=2.0)
+        finally:
+            await stop(d, task)
+            await in_thread(peer.close)
+        return mode, ref, st
+
+    async def body() -> None:
+        # GIVEN commands enabled, no access control: answered with a result (no autopilot yet: refused, and why)
+        mode, ref, st = await one([])
+        assert len(mode) == 1 and mode[0][0]
+        assert mode[0][1]["command"] == "mode" and mode[0][1]["ok"] is False and "autopilot" in mode[0][1]["error"]
+        assert ref[0][1]["ok"] is False and "not supported" in ref[0][1]["error"]
+        # WHEN the session's access control denies queries on cmd/**
+        mode, ref, st = await one([f'zenoh.config_file="{acl}"'])
+        # THEN commands get no answer at all, status still does
+        assert mode == [] and ref == []
+        assert len(st) == 1 and st[0][0]
+
+    asyncio.run(body())
+
+
+def test_zenoh_absent_costs_the_control_path_nothing(tmp_path: Path) -> None:
+    # GIVEN the daemon publishing the wrench at 250 Hz to a connect endpoint nobody serves
+    port = free_port()
+
+    async def body() -> Daemon:
+        d, w, task, mav_port = await start(daemon_config(tmp_path, f'zenoh.connect=["{endpoint(port)}"]',
+                                                         "zenoh.wrench_hz=250"))
+        try:
+            sim = SimProcess(tmp_path / "sim.log", mavlink=f"udpout:127.0.0.1:{mav_port}", scenario="wall",
+                             speed=1.0, extra=["--duration", "4"])
+            async with sim:
+                await w.wait(is_("link", what="autopilot_found"), 40.0)
+                t0 = time.monotonic()
+                await sim.wait(30.0)
+                assert time.monotonic() - t0 > 2.0
+        finally:
+            await stop(d, task)
+        return d
+
+    d = asyncio.run(body())
+    # THEN the IMU stream was handled at its rate, the loop never waited on Zenoh, the wrench went out
+    assert d.stats.imu_samples > 0.9 * 250 * 4
+    assert d.stats.as_dict()["loop_lag_p99_ms"] < 20.0
+    assert d.bus is not None and d.bus.stats.put_errors == 0 and d.bus.stats.wrench_published > 500
+
+
+def test_through_a_router_as_ros2_bridges_run(tmp_path: Path) -> None:
+    # GIVEN a router-mode session (what zenoh-bridge-ros2dds and rmw_zenohd are) and a client behind it
+    port = free_port()
+    router = open_session(listen=[endpoint(port)], extra={"mode": "router"})
+    client = open_session(connect=[endpoint(port)], extra={"mode": "client"})
+    events = Recorder(client, "companion/*/event/**")
+    alive = LivelinessWatch(client, "companion/*/alive")
+
+    async def body() -> None:
+        # WHEN the daemon connects to the router (no autopilot: its link event is the first record)
+        d, w, task, _ = await start(daemon_config(tmp_path, f'zenoh.connect=["{endpoint(port)}"]',
+                                                  "zenoh.wrench_encoding=\"compact\""))
+        try:
+            await in_thread(alive.wait_for, (f"{ROOT}/alive", "put"), 10.0)
+            await in_thread(events.wait, lambda it: len(it) >= 1, 10.0)
+            (ok, st), = await in_thread(query, client, f"{ROOT}/status")
+            assert ok and st["zenoh"]["subscribed"] and st["zenoh"]["cursor_seq"] >= 1
+        finally:
+            await stop(d, task)
+
+    try:
+        asyncio.run(body())
+        # THEN the client got the link_up record through the router, as journaled
+        first = events.payloads[0]
+        assert first["type"] == "link" and first["what"] == "link_up" and first["seq"] == 1
+        assert first == read_journal(tmp_path / "j.jsonl")[0]
+    finally:
+        client.close()
+        router.close()

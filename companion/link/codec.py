@@ -129,15 +129,24 @@ class MavCodec:
         """Valid messages in ``data``; everything else is counted and dropped.
 
         ``datagram``: a UDP datagram holds whole frames, so a partial frame left at its end
-        is truncated (counted, discarded) instead of swallowing the next datagram's bytes.
+        is truncated (counted, discarded) instead of swallowing the next datagram's bytes; the
+        bytes after its start marker are searched for frames first (the start was false).
         """
         c = self.counters
         c.rx_bytes += len(data)
         c.rx_datagrams += 1
         if self.signing_key is not None:
             parser.signing.timestamp = max(parser.signing.timestamp, signing_timestamp_now())
+        truncated = 0
         try:
-            msgs = parser.parse_buffer(data) or []
+            msgs = _parse(parser, data)
+            while datagram and parser.buf_len() > 0:
+                # a frame start with too few bytes left in the datagram: false (or cut); look behind it
+                truncated += 1
+                parser.buf = parser.buf[parser.buf_index + 1:]
+                parser.buf_index = 0
+                parser.expected_length = mav.HEADER_LEN_V1 + 2
+                msgs += _parse(parser, b"")
         except Exception:  # robust mode should never raise; if it does, drop this input, keep serving
             log.exception("parser failed on %d bytes", len(data))
             c.rx_malformed += 1
@@ -153,6 +162,8 @@ class MavCodec:
             else:
                 c.rx_frames += 1
                 out.append(m)
+        if truncated:
+            c.rx_truncated += 1
         if datagram and parser.buf_len() > 0:
             c.rx_truncated += 1
             parser.buf = bytearray()
@@ -177,6 +188,37 @@ class MavCodec:
         else:
             c.rx_malformed += 1
         log.debug("rx dropped: %s", reason)
+
+
+_BACKTRACK_REASONS = ("invalid MAVLink CRC", "invalid MAVLink message length", "invalid incompat_flags",
+                      "Unable to unpack MAVLink header", "Unable to unpack MAVLink CRC")
+
+
+def _parse(parser: MAVLink, data: bytes) -> list[Message]:
+    """``parser.parse_buffer(data)``, resynchronising after a false frame start.
+
+    pymavlink consumes a whole frame's worth of bytes (the length its first bytes declare) before it
+    finds the frame invalid, and goes on after them: the valid frames inside that span were lost
+    (up to ~280 bytes each time; in noise, one false start leads into the next). Here, a span whose
+    frame failed its CRC or framing checks, or whose id is unknown (its CRC cannot be checked), is
+    parsed again from the byte after its start marker. A span that passed its CRC (a real frame, e.g.
+    with a bad signature) is never searched for frames inside it.
+    """
+    out: list[Message] = []
+    m = parser.parse_char(data)
+    while m is not None:
+        out.append(m)
+        mid = m.get_msgId()
+        if mid in (mav.MAVLINK_MSG_ID_BAD_DATA, mav.MAVLINK_MSG_ID_UNKNOWN):
+            span = getattr(m, "data", None)
+            reason = str(getattr(m, "reason", "")) if mid == mav.MAVLINK_MSG_ID_BAD_DATA else "unknown"
+            if (span is not None and len(span) > 1
+                    and (reason == "unknown" or reason.startswith(_BACKTRACK_REASONS))):
+                parser.buf = bytearray(span[1:]) + parser.buf[parser.buf_index:]
+                parser.buf_index = 0
+                parser.expected_length = mav.HEADER_LEN_V1 + 2
+        m = parser.parse_char(b"")
+    return out
 
 
 def _reject_unsigned(_mav: MAVLink, _msg_id: int) -> bool:

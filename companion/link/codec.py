@@ -4,7 +4,9 @@ with pymavlink's parser in robust mode, counting everything that is dropped and 
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import types
 from dataclasses import dataclass, fields
 from typing import ClassVar
 
@@ -85,6 +87,10 @@ class MavCodec:
             s.timestamp = signing_timestamps.start() if signing_timestamps is not None else signing_timestamp_now()
         self._frames: list[bytes] = []
         self._stamps: list[int] = []
+        # the last signing timestamp accepted per (link id, system, component), shared by every peer's
+        # parser: a signed frame replayed from another address (a new UDP peer, a new TCP connection) is
+        # as old as it was on the first
+        self._rx_streams: dict[tuple[int, int, int], int] = {}
 
     # --------------------------------------------------------------------- tx
     @property
@@ -123,6 +129,8 @@ class MavCodec:
             s.sign_outgoing = False
             s.timestamp = signing_timestamp_now()
             s.allow_unsigned_callback = _reject_unsigned
+            s.stream_timestamps = self._rx_streams
+            p.check_signature = types.MethodType(_check_signature, p)  # type: ignore[method-assign]
         return p
 
     def decode(self, parser: MAVLink, data: bytes, datagram: bool) -> list[Message]:
@@ -219,6 +227,30 @@ def _parse(parser: MAVLink, data: bytes) -> list[Message]:
                 parser.expected_length = mav.HEADER_LEN_V1 + 2
         m = parser.parse_char(b"")
     return out
+
+
+def _check_signature(self: MAVLink, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+    """pymavlink's check, with the signature verified *before* the stream's timestamp is advanced:
+    pymavlink records the timestamp of any frame with the signed flag, so one forged frame (no key
+    needed) with a timestamp in the future made every genuine frame of that stream "old" afterwards."""
+    s = self.signing
+    h = hashlib.new("sha256")
+    h.update(s.secret_key)
+    h.update(msgbuf[:-6])
+    if h.digest()[:6] != msgbuf[-6:]:
+        return False
+    tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+    timestamp = tlow + (thigh << 32)
+    key = (msgbuf[-13], src_system, src_component)
+    last = s.stream_timestamps.get(key)
+    if last is not None:
+        if timestamp <= last:
+            return False  # a replay, or older than what this stream already sent
+    elif timestamp + 6000 * 1000 < s.timestamp:
+        return False  # a new stream more than a minute behind our clock
+    s.stream_timestamps[key] = timestamp
+    s.timestamp = max(s.timestamp, timestamp)
+    return True
 
 
 def _reject_unsigned(_mav: MAVLink, _msg_id: int) -> bool:

@@ -1,8 +1,10 @@
 """The bus's costs on loopback (docs/ZENOH.md, "Measured"): event created → received by a
 subscriber in another process, p50/p99; the wrench stream at 250 Hz, CPU of the publishing
-process and payload bytes per second, per encoding.
+process and payload bytes per second, per encoding; with ``--latency``, the daemon's IMU →
+setpoint latency (bench/bench_daemon.py's harness) without Zenoh, with Zenoh absent (nobody at
+the connect endpoint) and with a subscriber taking the 250 Hz wrench stream.
 
-    .venv/bin/python bench/bench_zenoh.py [--events 500] [--seconds 10]
+    .venv/bin/python bench/bench_zenoh.py [--events 500] [--seconds 10] [--latency --window 10]
 
 Everything on 127.0.0.1, multicast scouting off, a free port.
 """
@@ -25,8 +27,10 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from companion.config.service import WrenchEncoding, ZenohMode, ZenohSettings  # noqa: E402
-from companion.io.bus import Bus, encode_wrench  # noqa: E402
+from companion.config.service import WrenchEncoding, ZenohMode, ZenohSettings
+from companion.io.bus import Bus, encode_wrench
+
+BENCH_DIR = str(Path(__file__).resolve().parent)
 
 SUBSCRIBER = textwrap.dedent("""
     import json, sys, time, zenoh
@@ -82,6 +86,15 @@ def finish(p: subprocess.Popen[str]) -> dict[str, Any]:
     return out
 
 
+def wait_until(pred: Any, timeout_s: float = 10.0) -> None:
+    """The bus's state lives in its threads: polled from a worker thread, not the loop."""
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise TimeoutError("the bus did not come up")
+        time.sleep(0.02)
+
+
 def pct(xs: list[float], q: float) -> float:
     s = sorted(xs)
     return s[min(len(s) - 1, int(q * len(s)))] if s else math.nan
@@ -94,8 +107,7 @@ async def bench_events(n: int) -> dict[str, float]:
               status_fn=dict, contacts_fn=dict)
     done = asyncio.Event()
     task = asyncio.create_task(bus.run(done))
-    while not bus.health()["subscribed"]:
-        await asyncio.sleep(0.05)
+    await asyncio.to_thread(wait_until, lambda: bus.health()["subscribed"])
     for i in range(n):  # 100 events/s, far above a flight's rate: the latency of one event, not of a burst
         bus.offer_event({"v": 1, "type": "fault", "t_s": i * 0.01, "fault": "bench", "detail": "x" * 80,
                          "bench_t_wall": time.time()})
@@ -140,8 +152,7 @@ async def bench_wrench(seconds: float, hz: float) -> list[dict[str, Any]]:
                   contacts_fn=dict)
         done = asyncio.Event()
         task = asyncio.create_task(bus.run(done))
-        while bus.session is None:
-            await asyncio.sleep(0.05)
+        await asyncio.to_thread(wait_until, lambda b=bus: b.session is not None)
         await asyncio.sleep(0.5)  # the route to the subscriber is up
         n, cpu = await wrench_loop(bus, seconds, hz)
         done.set()
@@ -150,9 +161,47 @@ async def bench_wrench(seconds: float, hz: float) -> list[dict[str, Any]]:
         size = len(encode_wrench(1.234, (0.1, 0.2, -0.3), (0.01, 0.02, 0.003), enc))
         rows.append({"encoding": enc.value, "payload_bytes": size, "sent": bus.stats.wrench_published,
                      "received": got["n"], "payload_bytes_per_s": got["bytes"] / seconds,
-                     "cpu_percent": 100.0 * cpu / seconds, "cpu_percent_over_no_bus": 100.0 * (cpu - base_cpu) / seconds,
+                     "cpu_percent": 100.0 * cpu / seconds,
+                     "cpu_percent_over_no_bus": 100.0 * (cpu - base_cpu) / seconds,
                      "offered": n})
     return rows
+
+
+async def bench_latency(window_s: float, tmp: Path) -> dict[str, Any]:
+    """bench_daemon's IMU → setpoint run, with ``[zenoh]`` overrides added to its configuration."""
+    import companion.config.service as service
+
+    sys.path.insert(0, BENCH_DIR)
+    import bench_daemon
+
+    real = service.load_service_config
+    out: dict[str, Any] = {}
+    port = free_port()
+    cases: list[tuple[str, list[str]]] = [
+        ("no zenoh", []),
+        ("zenoh absent", ["zenoh.enabled=true", f'zenoh.connect=["tcp/127.0.0.1:{free_port()}"]',
+                          "zenoh.wrench_hz=250"]),
+        ("zenoh subscribed, wrench 250 Hz", ["zenoh.enabled=true", f'zenoh.connect=["tcp/127.0.0.1:{port}"]',
+                                            "zenoh.wrench_hz=250"]),
+    ]
+    for name, extra in cases:
+        sub = start_subscriber(port, "companion/**", window_s + 8.0) if "subscribed" in name else None
+
+        def patched(path: Any, overrides: Any = (), _extra: list[str] = extra) -> Any:
+            return real(path, [*overrides, *_extra])
+
+        service.load_service_config = patched
+        try:
+            r = await bench_daemon.run_daemon_latency(250.0, window_s, tmp, 1)
+        finally:
+            service.load_service_config = real
+        if sub is not None:
+            got = finish(sub)
+            r["subscriber_samples"] = got["n"]
+        out[name] = {k: r[k] for k in ("imu_to_setpoint_sent_ms", "imu_to_setpoint_received_ms",
+                                       "daemon_cpu_fraction", "setpoints_from_window")}
+        out[name]["subscriber_samples"] = r.get("subscriber_samples")
+    return out
 
 
 async def main() -> None:
@@ -160,10 +209,18 @@ async def main() -> None:
     ap.add_argument("--events", type=int, default=500)
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--hz", type=float, default=250.0)
+    ap.add_argument("--latency", action="store_true", help="also the daemon's IMU -> setpoint latency")
+    ap.add_argument("--window", type=float, default=10.0)
     a = ap.parse_args()
     print("events:", json.dumps(await bench_events(a.events)))
     for row in await bench_wrench(a.seconds, a.hz):
         print("wrench:", json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}))
+    if a.latency:
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            for name, r in (await bench_latency(a.window, Path(tmp))).items():
+                print(f"latency {name}:", json.dumps(r, default=lambda x: round(x, 3)))
     print(f"({os.cpu_count()} CPUs, Python {sys.version.split()[0]})")
 
 

@@ -148,6 +148,11 @@ def decode_wrench(payload: bytes) -> dict[str, Any]:
     return {"v": v, "t_s": t, "force_ned": [fx, fy, fz], "torque_ned": [mx, my, mz]}
 
 
+def _matching(st: Any) -> bool:
+    # Publisher.matching_status and the listener give a MatchingStatus; its stub says bool
+    return bool(getattr(st, "matching", st))
+
+
 def versions() -> dict[str, str]:
     out = {}
     for name, dist in (("companion", "companion-touch"), ("zenoh", "eclipse-zenoh")):
@@ -174,7 +179,7 @@ class BusStats:
     open_failures: int = 0
 
     def as_dict(self) -> dict[str, int]:
-        return {k: getattr(self, k) for k in self.__slots__}  # type: ignore[attr-defined]
+        return {k: getattr(self, k) for k in self.__slots__}
 
 
 class Outbox:
@@ -366,9 +371,9 @@ class Bus:
                                       congestion_control=zenoh.CongestionControl.BLOCK)
             # the listener keeps a set of matched types; the publisher thread reads it without calling
             # into Zenoh while it holds the outbox lock (a listener callback takes that lock to wake it)
-            self._decl.append(pub.declare_matching_listener(lambda st, et=etype: self._on_match(et, st.matching)))
+            self._decl.append(pub.declare_matching_listener(lambda st, et=etype: self._on_match(et, _matching(st))))
             self._event_pubs[etype] = pub
-            self._on_match(etype, pub.matching_status.matching)
+            self._on_match(etype, _matching(pub.matching_status))
         return pub
 
     def _on_match(self, etype: str, matching: bool) -> None:

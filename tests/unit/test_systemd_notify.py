@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import os
 import socket
+import time
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -84,9 +85,7 @@ def test_ready_status_and_watchdog_only_while_healthy(notify_socket: Any) -> Non
         d.link = object()
         await asyncio.sleep(0.12)
         drain(sock)
-        import time
-
-        time.sleep(0.6)  # a blocking call in the loop (what the watchdog is there to catch)
+        time.sleep(0.6)  # noqa: ASYNC251 - the blocking call in the loop that the watchdog is there to catch
         await asyncio.sleep(0.01)
         phases.append(drain(sock))
         done.set()

@@ -96,10 +96,18 @@ class Envelope:
             ang = math.acos(cosang)
             lim = math.radians(self.p.tilt_rate_max_deg_s) * dt
             if ang > lim:
-                w = lim / ang
-                mixed = tuple(self._last_axis[i] + w * (axis[i] - self._last_axis[i]) for i in range(3))
-                mn = math.sqrt(sum(c * c for c in mixed))
-                axis = (mixed[0] / mn, mixed[1] / mn, mixed[2] / mn)
+                # turn by exactly ``lim`` towards the new axis, on the great circle through both (a chord
+                # interpolation would turn by more than its fraction of ``ang`` past half-way)
+                a = self._last_axis
+                perp = (axis[0] - a[0] * cosang, axis[1] - a[1] * cosang, axis[2] - a[2] * cosang)
+                pn = math.sqrt(perp[0] * perp[0] + perp[1] * perp[1] + perp[2] * perp[2])
+                if pn > 1e-12:
+                    cl, sl = math.cos(lim), math.sin(lim) / pn
+                    turned = (a[0] * cl + perp[0] * sl, a[1] * cl + perp[1] * sl, a[2] * cl + perp[2] * sl)
+                    tn = math.sqrt(turned[0] * turned[0] + turned[1] * turned[1] + turned[2] * turned[2])
+                    axis = (turned[0] / tn, turned[1] / tn, turned[2] / tn)
+                else:  # the opposite axis (cannot happen within the tilt limit): keep the last one
+                    axis = a
                 clips.append(EnvelopeClip.TILT_RATE)
         f_axis = (-axis[0] * n, -axis[1] * n, -axis[2] * n)
         try:
@@ -137,15 +145,38 @@ class Envelope:
             w = self.vehicle.mass_kg * G_M_S2
             sp = AttitudeThrustSetpoint(t_s, q, w, self.vehicle.thrust_norm_from_n(w), (EnvelopeClip.NON_FINITE,))
         self._last = sp
+        # the next setpoint's tilt rate is limited from this one's axis (a first fallback is level)
+        self._last_axis = _body_z(sp.q_ned_b)
         return sp
 
-    def contains(self, sp: AttitudeThrustSetpoint) -> bool:
-        """Is a setpoint inside the envelope (used by tests and by the daemon before sending)?"""
+    def contains(self, sp: AttitudeThrustSetpoint, prev: AttitudeThrustSetpoint | None = None) -> bool:
+        """Is a setpoint inside the envelope (used by tests and by the daemon before sending)?
+
+        With ``prev`` (the setpoint before it from the same envelope) the rate limits are checked too:
+        the thrust axis turned by at most ``tilt_rate_max_deg_s`` and the thrust changed by at most
+        ``thrust_rate_max_frac_s`` weights per second over the time between them."""
         w, x, y, z = sp.q_ned_b
-        if not all(math.isfinite(v) for v in (w, x, y, z, sp.thrust_n, sp.thrust_norm)):
+        if not all(math.isfinite(v) for v in (w, x, y, z, sp.thrust_n, sp.thrust_norm, sp.t_s)):
             return False
         if abs(math.sqrt(w * w + x * x + y * y + z * z) - 1.0) > 1e-6:
             return False
         tilt = math.degrees(math.acos(max(-1.0, min(1.0, 1 - 2 * (x * x + y * y)))))
-        return (tilt <= self.p.tilt_max_deg + 1e-6 and self.tmin - 1e-9 <= sp.thrust_n <= self.tmax + 1e-9
-                and 0.0 <= sp.thrust_norm <= 1.0)
+        if not (tilt <= self.p.tilt_max_deg + 1e-6 and self.tmin - 1e-9 <= sp.thrust_n <= self.tmax + 1e-9
+                and 0.0 <= sp.thrust_norm <= 1.0):
+            return False
+        if prev is None:
+            return True
+        dt = sp.t_s - prev.t_s
+        if not dt > 0.0:
+            return True  # the limits are per second: nothing to check between setpoints of the same time
+        a, b = _body_z(prev.q_ned_b), _body_z(sp.q_ned_b)
+        ang = math.degrees(math.acos(max(-1.0, min(1.0, a[0] * b[0] + a[1] * b[1] + a[2] * b[2]))))
+        return (ang <= self.p.tilt_rate_max_deg_s * dt * (1 + 1e-9) + 1e-6
+                and abs(sp.thrust_n - prev.thrust_n)
+                <= self.p.thrust_rate_max_frac_s * self.vehicle.weight_n * dt * (1 + 1e-9) + 1e-9)
+
+
+def _body_z(q: Quat) -> Vec3:
+    """Body z (the thrust axis, downwards) in NED of a unit quaternion: the third column of R."""
+    w, x, y, z = q
+    return (2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))

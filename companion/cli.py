@@ -129,6 +129,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, default=None, help="seconds to simulate (default: the scenario's)")
     s.add_argument("--mavlink", metavar="URL", help="serve MAVLink, e.g. udpout:127.0.0.1:14540")
     s.add_argument("--speed", type=float, default=1.0, help="MAVLink mode: simulated seconds per wall second")
+    s.add_argument("--sysid", type=int, default=1, help="MAVLink mode: the vehicle's system id (1..255)")
+    t = s.add_mutually_exclusive_group()
+    t.add_argument("--realistic", dest="realistic", action="store_true", default=False,
+                   help="MAVLink mode: the real autopilot's timing (ArduPilot: pre-arm warm-up, shaped take-off)")
+    t.add_argument("--fast", dest="realistic", action="store_false",
+                   help="MAVLink mode: arm at once, simple take-off (the default)")
+    s.add_argument("--arm-warmup", type=float, default=None, metavar="S",
+                   help="MAVLink mode: simulated seconds after boot before arming is accepted")
     s.add_argument("--tlog", metavar="FILE", help="MAVLink mode: record everything sent and received")
     s.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4", help="MAVLink personality")
     s.add_argument("--signing-key", metavar="FILE", help="MAVLink mode: require MAVLink 2 signing with this key")

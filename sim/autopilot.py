@@ -63,6 +63,32 @@ class OffboardSetpoint:
     climb_rate_m_s: float | None = None
 
 
+@dataclass(frozen=True, slots=True)
+class TakeoffProfile:
+    """A take-off shaped like ArduPilot's (its "realistic" timing): the motors spool up for
+    ``spool_s``, then the altitude reference climbs with the position controller's kinematic
+    limits: a sqrt controller on the remaining height (gain ``pos_gain_1_s``, as PSC_POSZ_P),
+    speed at most ``speed_up_m_s`` (WPNAV_SPEED_UP), acceleration at most ``accel_m_s2``
+    (WPNAV_ACCEL_Z). Without a profile the reference climbs at ``takeoff_speed_m_s`` at once."""
+
+    speed_up_m_s: float  # m/s
+    accel_m_s2: float  # m/s^2
+    pos_gain_1_s: float  # 1/s
+    spool_s: float  # s, motors at idle before the climb starts
+
+    def climb_speed(self, remaining_m: float) -> float:
+        """Speed (m/s, up) the reference should have with ``remaining_m`` still to climb (sqrt controller)."""
+        k, a = self.pos_gain_1_s, self.accel_m_s2
+        if remaining_m <= 0.0:
+            return 0.0
+        linear_m = a / (k * k)  # below this the controller is linear (P), above it sqrt-shaped
+        if remaining_m <= linear_m:
+            v = k * remaining_m
+        else:
+            v = math.sqrt(2.0 * a * (remaining_m - 0.5 * linear_m))
+        return min(v, self.speed_up_m_s)
+
+
 class CommandResult(Enum):
     ACCEPTED = 0
     TEMPORARILY_REJECTED = 1
@@ -102,6 +128,9 @@ class Autopilot:
         self.a_d = np.zeros(3)
         self.yaw_d = 0.0
         self._takeoff_target_z = -1.0
+        self.takeoff_profile: TakeoffProfile | None = None  # None: climb at gains.takeoff_speed_m_s
+        self._takeoff_t0 = 0.0
+        self._takeoff_v_m_s = 0.0  # the shaped reference's climb speed (up positive)
         self._next_pos_t = 0.0
         self._q_d = np.array([1.0, 0.0, 0.0, 0.0])
         self._thrust_n = 0.0
@@ -147,6 +176,8 @@ class Autopilot:
         alt = altitude_m if altitude_m is not None else self.gains.takeoff_altitude_m
         self._hold_here(est)
         self._takeoff_target_z = self.ground_z_ned - alt
+        self._takeoff_t0 = t_s
+        self._takeoff_v_m_s = 0.0
         self._set_mode(FlightMode.TAKEOFF, t_s)
         return CommandResult.ACCEPTED
 
@@ -259,6 +290,10 @@ class Autopilot:
             if self.landed and thrust_n > 0.6 * self.vehicle.weight_n:
                 self.landed = False
             return
+        if (self.mode is FlightMode.TAKEOFF and self.takeoff_profile is not None and self.landed
+                and t - self._takeoff_t0 < self.takeoff_profile.spool_s):
+            C[K.C_MODE] = K.MODE_IDLE  # spooling up: the climb starts when the motors are at speed
+            return
         if t + 1e-12 >= self._next_pos_t:
             # keep the loop's rate exact when its period is not a whole number of physics steps
             self._next_pos_t += self.pos_period_s
@@ -273,7 +308,10 @@ class Autopilot:
     def _update_reference(self, est: EstimatedState) -> None:
         t = est.t_s
         dt = self.pos_period_s
-        if self.mode is FlightMode.TAKEOFF:
+        if self.mode is FlightMode.TAKEOFF and self.takeoff_profile is not None:
+            self.landed = False
+            self._shaped_takeoff_reference(est, dt)
+        elif self.mode is FlightMode.TAKEOFF:
             self.landed = False
             step = self.gains.takeoff_speed_m_s * dt
             if self.r_d[2] - step > self._takeoff_target_z:
@@ -307,6 +345,24 @@ class Autopilot:
                 self.r_d = est.pos_ned.copy()
             if sp.yaw_rad is not None:
                 self.yaw_d = sp.yaw_rad
+
+    def _shaped_takeoff_reference(self, est: EstimatedState, dt: float) -> None:
+        prof = self.takeoff_profile
+        assert prof is not None
+        remaining = self.r_d[2] - self._takeoff_target_z  # metres still to climb (NED: target above)
+        v_want = prof.climb_speed(remaining)
+        dv = prof.accel_m_s2 * dt
+        v = min(max(v_want, self._takeoff_v_m_s - dv), self._takeoff_v_m_s + dv)
+        a_up = (v - self._takeoff_v_m_s) / dt if dt > 0 else 0.0
+        self._takeoff_v_m_s = v
+        self.r_d[2] = max(self.r_d[2] - v * dt, self._takeoff_target_z)
+        self.v_d = np.array([0.0, 0.0, -v])
+        self.a_d = np.array([0.0, 0.0, -a_up])
+        if abs(est.pos_ned[2] - self._takeoff_target_z) < 0.1:
+            self.r_d[2] = self._takeoff_target_z
+            self.v_d = np.zeros(3)
+            self.a_d = np.zeros(3)
+            self._set_mode(FlightMode.HOLD, est.t_s)
 
     def _position_control(self, est: EstimatedState) -> None:
         """Paper (5) and the attitude/thrust extraction (compiled: ``sim.kernel.position_control``)."""

@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.signal import cont2discrete, tf2ss
 
 from sim.scenario import GustModel, Wind
 
@@ -38,6 +37,9 @@ class WindModel:
         k = s * math.sqrt(L / (math.pi * V))
         num_v = [k * math.sqrt(3) * tau, k]
         den_v = [tau * tau, 2 * tau, 1.0]
+        # scipy.signal costs ~1 s to import: only when there are gusts (the simulator starts faster)
+        from scipy.signal import cont2discrete, tf2ss
+
         self._sys = []
         for num, den in ((num_u, den_u), (num_v, den_v), (num_v, den_v)):
             A, B, C, D = tf2ss(num, den)

@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import math
 import time
 from pathlib import Path
 
 from companion.link.modes import AutopilotKind
 from companion.link.signing import load_signing_key
 from companion.link.urls import parse_url
+from sim.mavlink.personalities import FAST, Timing
 from sim.mavlink.server import MavlinkSimServer, ServerConfig, StopReason
 from sim.runner import write_truth
 from sim.scenario import Scenario
@@ -19,9 +21,17 @@ from sim.simulator import Simulator
 log = logging.getLogger(__name__)
 
 
-def _print_ready(url: str, kind: AutopilotKind, speed: float) -> None:
+def _print_ready(url: str, kind: AutopilotKind, speed: float, sysid: int = 1, timing: Timing = FAST) -> None:
     # one machine-readable line on stdout: tests and scripts read the bound port from it
-    print(f"mavlink-sim ready {url} autopilot={kind.value} speed={speed:g}", flush=True)
+    mode = "realistic" if timing.realistic else "fast"
+    print(f"mavlink-sim ready {url} autopilot={kind.value} speed={speed:g} sysid={sysid} timing={mode}", flush=True)
+
+
+def timing_from_args(args: argparse.Namespace) -> Timing:
+    warmup = getattr(args, "arm_warmup", None)
+    if warmup is not None and not (math.isfinite(warmup) and warmup >= 0):
+        raise ValueError(f"--arm-warmup must be a non-negative number of seconds, got {warmup}")
+    return Timing(realistic=bool(getattr(args, "realistic", False)), arm_warmup_s=warmup)
 
 
 def warm_up(scenario: Scenario) -> None:
@@ -58,13 +68,15 @@ def run_mavlink_sim(scenario: Scenario, args: argparse.Namespace) -> int:
     duration = args.duration if getattr(args, "duration", None) is not None else scenario.duration_s
     if not duration > 0:
         raise ValueError(f"--duration must be positive, got {duration}")
+    sysid = int(getattr(args, "sysid", 1) or 1)
+    timing = timing_from_args(args)
     truth_dir = Path(args.truth) if getattr(args, "truth", None) else None
     tlog = Path(args.tlog) if getattr(args, "tlog", None) else None
     warm_up(scenario)
     sim = Simulator(scenario, seed=getattr(args, "seed", None), record_truth=truth_dir is not None)
     cfg = ServerConfig(url=url, autopilot=kind, speed=speed, end_t_s=sim.t_s + duration, signing_key=key,
-                       tlog_path=tlog)
-    server = MavlinkSimServer(sim, cfg, on_ready=lambda u: _print_ready(u, kind, speed))
+                       tlog_path=tlog, sysid=sysid, timing=timing)
+    server = MavlinkSimServer(sim, cfg, on_ready=lambda u: _print_ready(u, kind, speed, sysid, timing))
     try:
         stats = asyncio.run(server.run())
     except OSError as e:

@@ -187,7 +187,7 @@ class Dispatcher:
     def _request_message(self, p: tuple[float, ...]) -> tuple[int, Callable[[], None] | None]:
         mid = _finite_int(p[0])
         if mid is None or mid not in REQUESTABLE:
-            return mav.MAV_RESULT_DENIED, None
+            return self.p.unknown_request_result, None  # PX4 DENIED, ArduPilot FAILED
         if mid == MsgId.STATUSTEXT:
             return mav.MAV_RESULT_ACCEPTED, self.out.send_status_report
         msg = self.f.build(mid)

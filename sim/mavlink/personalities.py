@@ -37,7 +37,7 @@ from companion.link.modes import (
     px4_custom_mode,
 )
 from companion.link.msgids import MsgId
-from sim.autopilot import CommandResult, FlightMode, OffboardSetpoint, SetpointKind
+from sim.autopilot import CommandResult, FlightMode, OffboardSetpoint, SetpointKind, TakeoffProfile
 from sim.mavlink.params import ParamDef, ParamEncoding, ParamStore, ParamType
 from sim.mavlink.setpoints import AttitudeTarget, PositionTarget, SetpointRejected
 from sim.simulator import Simulator
@@ -74,6 +74,27 @@ class GeoOrigin:
         return lat, lon, self.alt_amsl_m - float(pos_ned[2])
 
 
+@dataclass(frozen=True, slots=True)
+class Timing:
+    """How closely the autopilot's timing follows the real one (docs/MAVLINK_SIM.md, "Fidelity").
+
+    ``realistic``: the personality's pre-arm warm-up and take-off kinematics (ArduPilot: arming
+    refused for ~33 s after boot, position streams and home withheld until then, take-off at
+    WPNAV_SPEED_UP / WPNAV_ACCEL_Z after MOT_SPOOL_TIME); otherwise arming is accepted at once
+    and the take-off climbs at the scenario's ``takeoff_speed_m_s``."""
+
+    realistic: bool = False
+    arm_warmup_s: float | None = None  # simulated s after boot before arming is accepted; None: the personality's
+
+    def warmup_s(self, realistic_default_s: float) -> float:
+        if self.arm_warmup_s is not None:
+            return self.arm_warmup_s
+        return realistic_default_s if self.realistic else 0.0
+
+
+FAST = Timing()
+
+
 def _version(major: int, minor: int, patch: int) -> int:
     return (major << 24) | (minor << 16) | (patch << 8) | mav.FIRMWARE_VERSION_TYPE_OFFICIAL
 
@@ -94,8 +115,13 @@ class Personality(ABC):
     # HIGHRES_IMU: the mean over the stream interval (PX4's sensor_combined integrates delta velocity and
     # delta angle), or one IMU sample (ArduPilot sends its latest, filtered, sample)
     imu_interval_mean: bool = False
+    unknown_request_result: int = mav.MAV_RESULT_DENIED  # REQUEST_MESSAGE of an id it cannot send
+    REALISTIC_ARM_WARMUP_S: ClassVar[float] = 0.0  # simulated s from boot until arming is accepted
+    PREARM_TEXT: ClassVar[str] = "Arming denied: not ready"
 
-    def __init__(self, sim: Simulator, notify: Notify) -> None:
+    def __init__(self, sim: Simulator, notify: Notify, timing: Timing = FAST) -> None:
+        self.timing = timing
+        self.arm_ready_t_s = sim.t_s + timing.warmup_s(self.REALISTIC_ARM_WARMUP_S)
         self.sim = sim
         self.ap = sim.autopilot
         self.notify = notify
@@ -134,10 +160,21 @@ class Personality(ABC):
     def takeoff(self, altitude: float, relative_frame: bool | None) -> int:
         """NAV_TAKEOFF; ``relative_frame``: COMMAND_INT frame says relative (True) / AMSL (False)."""
 
+    def prearm_ok(self) -> bool:
+        """The pre-arm warm-up is over (always, with fast timing)."""
+        return self.sim.t_s + 1e-9 >= self.arm_ready_t_s
+
+    def position_ok(self) -> bool:
+        """Position, home and odometry may be sent (ArduPilot: once its EKF has a position fix)."""
+        return True
+
     def arm(self, force: bool) -> int:
         ap = self.ap
         if ap.armed:
             return mav.MAV_RESULT_ACCEPTED
+        if not force and not self.prearm_ok():
+            self.notify(mav.MAV_SEVERITY_CRITICAL, self.PREARM_TEXT)
+            return self.rejected_result
         r = ap.arm(self.sim.t_s, self.sim.est)
         if r is CommandResult.ACCEPTED:
             self.home_ned = self.sim.est.pos_ned.copy()  # home is where we armed, as both autopilots do
@@ -223,9 +260,9 @@ class Px4Personality(Personality):
     # COM_OBL_RC_ACT -> the autopilot's offboard-loss mode (no RC in the sim; others fall back to Hold)
     OBL_ACTIONS: ClassVar[dict[int, FlightMode]] = {0: FlightMode.POSITION, 4: FlightMode.LAND, 5: FlightMode.HOLD}
 
-    def __init__(self, sim: Simulator, notify: Notify) -> None:
+    def __init__(self, sim: Simulator, notify: Notify, timing: Timing = FAST) -> None:
         self._losses = sim.autopilot.offboard_losses
-        super().__init__(sim, notify)
+        super().__init__(sim, notify, timing)
 
     def param_defs(self) -> list[ParamDef]:
         v = self.sim.vehicle
@@ -369,6 +406,10 @@ class ArduPilotPersonality(Personality):
     mav_autopilot = mav.MAV_AUTOPILOT_ARDUPILOTMEGA
     param_encoding = ParamEncoding.C_CAST
     rejected_result = mav.MAV_RESULT_FAILED
+    unknown_request_result = mav.MAV_RESULT_FAILED  # seen on a real SITL (PX4 says DENIED)
+    # a real ArduCopter SITL accepts arming ~33-38 s after boot (EKF and GPS warm-up)
+    REALISTIC_ARM_WARMUP_S: ClassVar[float] = 33.0
+    PREARM_TEXT: ClassVar[str] = "PreArm: EKF still initialising"
     origin = GeoOrigin(-35.363261, 149.165230, 584.0)  # ArduPilot SITL's default home (CMAC)
     flight_sw_version = _version(4, 6, 0)
     capabilities = (mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -380,14 +421,14 @@ class ArduPilotPersonality(Personality):
     ARMABLE = (CopterMode.STABILIZE, CopterMode.ACRO, CopterMode.ALT_HOLD, CopterMode.LOITER, CopterMode.POSHOLD,
                CopterMode.GUIDED, CopterMode.GUIDED_NOGPS)
 
-    def __init__(self, sim: Simulator, notify: Notify) -> None:
+    def __init__(self, sim: Simulator, notify: Notify, timing: Timing = FAST) -> None:
         self.mode = {FlightMode.MANUAL: CopterMode.STABILIZE, FlightMode.HOLD: CopterMode.LOITER,
                      FlightMode.POSITION: CopterMode.POSHOLD, FlightMode.MISSION: CopterMode.AUTO,
                      FlightMode.TAKEOFF: CopterMode.GUIDED, FlightMode.LAND: CopterMode.LAND,
                      FlightMode.OFFBOARD: CopterMode.GUIDED}[sim.autopilot.mode]
         self._last_ext_sp_t = -math.inf  # last setpoint from outside (GUID_TIMEOUT)
         self._timed_out = False
-        super().__init__(sim, notify)
+        super().__init__(sim, notify, timing)
         # ArduPilot has no PX4-style offboard-loss failsafe in GUIDED; GUID_TIMEOUT levels and holds instead
         self.ap.offboard_loss_timeout_s = math.inf
 
@@ -404,6 +445,15 @@ class ArduPilotPersonality(Personality):
             ParamDef("MOT_THST_EXPO", R, v.thrust_model_factor, 0.0, 1.0, "", "thrust curve expo", readonly=True),
             ParamDef("WPNAV_SPEED_UP", R, 250.0, 10.0, 1000.0, "cm/s", "climb rate at thrust 1 (climb-rate mode)"),
             ParamDef("WPNAV_SPEED_DN", R, 150.0, 10.0, 500.0, "cm/s", "descent rate at thrust 0"),
+            ParamDef("WPNAV_ACCEL_Z", R, 100.0, 50.0, 500.0, "cm/s/s", "vertical acceleration (realistic take-off)"),
+            ParamDef("PSC_POSZ_P", R, 1.0, 0.5, 2.0, "1/s", "altitude P gain (realistic take-off shaping)"),
+            ParamDef("PILOT_TKOFF_ALT", R, 0.0, 0.0, 1000.0, "cm", "pilot take-off altitude (no RC: unused)"),
+            ParamDef("PILOT_SPEED_UP", I16, 250, 50, 500, "cm/s", "pilot climb rate (no RC: unused)"),
+            ParamDef("MOT_SPIN_ARM", R, 0.10, 0.0, 0.2, "", "motor output when armed (information)", readonly=True),
+            ParamDef("MOT_SPIN_MIN", R, 0.15, 0.0, 0.3, "", "lowest motor output in flight (information)",
+                     readonly=True),
+            ParamDef("MOT_SPOOL_TIME", R, 0.5, 0.05, 2.0, "s", "spool-up time before a realistic take-off climbs"),
+            ParamDef("TKOFF_SLEW_TIME", R, 2.0, 0.25, 5.0, "s", "take-off throttle ramp 0..1 (lift-off at hover)"),
             ParamDef("ANGLE_MAX", I16, round(g.tilt_max_deg * 100.0), 1000, 8000, "cdeg", "maximum lean angle"),
             ParamDef("LAND_SPEED", I16, round(g.land_speed_m_s * 100.0), 30, 200, "cm/s", "landing speed",
                      readonly=True),
@@ -421,17 +471,32 @@ class ArduPilotPersonality(Personality):
             return None
         return interval_ms * 1000.0
 
+    # the simulator's modes in which its position controller runs (ArduPilot: pos_control xy active)
+    _TAKEOFF_PARAMS = ("WPNAV_SPEED_UP", "WPNAV_ACCEL_Z", "PSC_POSZ_P", "MOT_SPOOL_TIME", "TKOFF_SLEW_TIME")
+    _POSITION_CONTROLLED = (FlightMode.TAKEOFF, FlightMode.HOLD, FlightMode.POSITION, FlightMode.MISSION,
+                            FlightMode.LAND)
+
     def heartbeat_modes(self) -> tuple[int, int]:
-        base = FLAG_CUSTOM | FLAG_STABILIZE
-        if self.mode in (CopterMode.STABILIZE, CopterMode.ACRO, CopterMode.ALT_HOLD, CopterMode.POSHOLD):
-            base |= FLAG_MANUAL
-        if self.mode in GUIDED_MODES:
+        # as ArduCopter's GCS_MAVLINK_Copter::base_mode(): stabilize, manual input and custom mode always,
+        # GUIDED while the horizontal position controller runs, never AUTO
+        base = FLAG_CUSTOM | FLAG_STABILIZE | FLAG_MANUAL
+        ap = self.ap
+        if ap.armed and not ap.landed and self._position_controlled():  # on the ground it idles, uncontrolled
             base |= FLAG_GUIDED
-        if self.mode is CopterMode.AUTO:
-            base |= FLAG_AUTO
-        if self.ap.armed:
+        if ap.armed:
             base |= FLAG_ARMED
         return base, int(self.mode)
+
+    def _position_controlled(self) -> bool:
+        ap = self.ap
+        if self.mode in (CopterMode.STABILIZE, CopterMode.ACRO, CopterMode.ALT_HOLD):
+            return False
+        if ap.mode is FlightMode.OFFBOARD:
+            return ap.offboard.kind is SetpointKind.POSITION
+        return ap.mode in self._POSITION_CONTROLLED
+
+    def position_ok(self) -> bool:
+        return self.prearm_ok()  # a real SITL sends LOCAL_POSITION_NED only once its EKF has a position fix
 
     # ---------------------------------------------------------------- commands
     def do_set_mode(self, base_mode: float, p2: float, p3: float) -> int:
@@ -561,6 +626,14 @@ class ArduPilotPersonality(Personality):
     def _on_param(self, name: str, value: float) -> None:
         if name == "ANGLE_MAX":
             self.ap.tilt_max_rad = math.radians(value / 100.0)
+        elif self.timing.realistic and name in self._TAKEOFF_PARAMS:
+            p = self.params
+            # ArduPilot: motors spool up, then the take-off throttle ramps over TKOFF_SLEW_TIME and the
+            # vehicle leaves the ground when it reaches hover throttle; then the z controller's kinematics
+            spool = p.get("MOT_SPOOL_TIME") + p.get("TKOFF_SLEW_TIME") * p.get("MOT_THST_HOVER")
+            self.ap.takeoff_profile = TakeoffProfile(
+                speed_up_m_s=p.get("WPNAV_SPEED_UP") / 100.0, accel_m_s2=p.get("WPNAV_ACCEL_Z") / 100.0,
+                pos_gain_1_s=p.get("PSC_POSZ_P"), spool_s=spool)
 
     def _on_autopilot_mode(self, mode: FlightMode, armed: bool) -> None:
         if mode is FlightMode.LAND:
@@ -573,7 +646,7 @@ class ArduPilotPersonality(Personality):
             self.mode = CopterMode.LOITER
 
 
-def make_personality(kind: AutopilotKind, sim: Simulator, notify: Notify) -> Personality:
+def make_personality(kind: AutopilotKind, sim: Simulator, notify: Notify, timing: Timing = FAST) -> Personality:
     if kind is AutopilotKind.PX4:
-        return Px4Personality(sim, notify)
-    return ArduPilotPersonality(sim, notify)
+        return Px4Personality(sim, notify, timing)
+    return ArduPilotPersonality(sim, notify, timing)

@@ -35,7 +35,7 @@ from companion.link.tlog import TlogWriter
 from companion.link.transport import Link, Peer, open_link
 from companion.link.urls import LinkUrl
 from sim.mavlink.handlers import Dispatcher
-from sim.mavlink.personalities import Personality, make_personality
+from sim.mavlink.personalities import FAST, Personality, Timing, make_personality
 from sim.mavlink.streams import MessageFactory, StreamScheduler, statustext_messages
 from sim.simulator import SimImuSample, Simulator
 
@@ -67,11 +67,14 @@ class ServerConfig:
     tlog_path: Path | None = None
     sysid: int = 1
     compid: int = 1
+    timing: Timing = FAST  # fast (arm at once) or the real autopilot's timing (docs/MAVLINK_SIM.md)
     status_period_s: float = 5.0  # wall seconds between status log lines / STATUSTEXT reports
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed) and self.speed > 0):
             raise ValueError(f"speed must be a positive number, got {self.speed}")
+        if not 1 <= self.sysid <= 255:
+            raise ValueError(f"sysid must be 1..255, got {self.sysid}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,9 +99,13 @@ class MavlinkSimServer:
         self._on_ready = on_ready
         self.counters = LinkCounters()
         self.codec = MavCodec(cfg.sysid, cfg.compid, self.counters, cfg.signing_key)
-        self.personality: Personality = make_personality(cfg.autopilot, sim, self.notify)
-        if "SIM_SPEEDUP" in self.personality.params:
-            self.personality.params.force("SIM_SPEEDUP", cfg.speed)
+        self.personality: Personality = make_personality(cfg.autopilot, sim, self.notify, cfg.timing)
+        params = self.personality.params
+        if "SIM_SPEEDUP" in params:
+            params.force("SIM_SPEEDUP", cfg.speed)
+        for name in ("MAV_SYS_ID", "SYSID_THISMAV"):
+            if name in params:
+                params.force(name, cfg.sysid)
         self.boot_unix_us = int(time.time() * 1e6)
         self.factory = MessageFactory(sim, self.personality, self.codec.mav, self.boot_unix_us, self._load,
                                       self._error_summary)

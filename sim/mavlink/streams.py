@@ -41,6 +41,11 @@ _CONTROL = (mav.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | mav.MAV_SYS_STATUS_
             | mav.MAV_SYS_STATUS_SENSOR_YAW_POSITION | mav.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
             | mav.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
 
+# withheld while the personality has no position fix (Personality.position_ok)
+POSITION_MESSAGES = frozenset({MsgId.LOCAL_POSITION_NED, MsgId.GLOBAL_POSITION_INT, MsgId.HOME_POSITION,
+                               MsgId.ODOMETRY})
+_NOT_READY = mav.MAV_SYS_STATUS_PREARM_CHECK | mav.MAV_SYS_STATUS_SENSOR_GPS  # health bits during the warm-up
+
 # streams that can be set with MAV_CMD_SET_MESSAGE_INTERVAL (HEARTBEAT is fixed at 1 Hz)
 STREAMABLE = frozenset({
     MsgId.SYS_STATUS, MsgId.SYSTEM_TIME, MsgId.ATTITUDE, MsgId.ATTITUDE_QUATERNION, MsgId.LOCAL_POSITION_NED,
@@ -92,6 +97,8 @@ class MessageFactory:
         }
 
     def build(self, msg_id: int) -> Message | None:
+        if msg_id in POSITION_MESSAGES and not self.p.position_ok():
+            return None  # no position fix yet (ArduPilot's realistic warm-up)
         b = self._builders.get(msg_id)
         return b() if b is not None else None
 
@@ -116,8 +123,9 @@ class MessageFactory:
         enabled = _SENSORS | (_CONTROL if armed else 0)
         rx, drops, crc, framing, unknown, rejected = self._errors()
         drop_rate_cpct = min(10000, round(10000.0 * drops / max(1, rx + drops)))
+        health = present if self.p.prearm_ok() else present & ~_NOT_READY
         return self.m.sys_status_encode(
-            present, enabled, present, min(1000, round(self._load() * 1000.0)), 16200, -1, -1,
+            present, enabled, health, min(1000, round(self._load() * 1000.0)), 16200, -1, -1,
             drop_rate_cpct, min(drops, 65535), min(crc, 65535), min(framing, 65535), min(unknown, 65535),
             min(rejected, 65535))
 

@@ -1,132 +1,54 @@
 """Support for the MAVLink simulator's integration tests.
 
-``SimProcess`` runs ``python -m companion.cli sim --mavlink ...`` as a child process
-(killed by its PID on the way out); ``MavClient`` talks to it with pymavlink's parser
-on an asyncio datagram endpoint and lets a test wait on messages with timeouts.
+``SimProcess`` is the pytest plugin's (``sim.harness``: ``python -m companion.cli sim --mavlink
+...`` as a child process, stopped and reaped by its PID); ``MavClient`` talks to it with
+pymavlink's parser on an asyncio datagram endpoint and lets a test wait on messages with timeouts.
 """
 
 from __future__ import annotations
 
 import asyncio
-import atexit
-import contextlib
 import math
 import os
-import re
 import signal
-import socket
-import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
-from typing import Any, cast
+from typing import cast
 
 os.environ["MAVLINK20"] = "1"
 
 from pymavlink.dialects.v20 import common as mav
 
-REPO = Path(__file__).resolve().parents[2]
-# the first start after a change to sim/kernel.py recompiles the physics kernel (numba): be patient
-READY_TIMEOUT_S = 120.0
+from sim import harness
+from sim.harness import READY_TIMEOUT_S, REPO, free_udp_port, url_port
+
+__all__ = ["REPO", "MavClient", "SimProcess", "free_udp_port", "mav", "px4_mode", "roll_pitch_deg", "url_port"]
 STOP_TIMEOUT_S = 30.0
-_READY = re.compile(r"mavlink-sim ready (\S+)")
 
 Message = mav.MAVLink_message
 Pred = Callable[[Message], bool]
 
 
-def free_udp_port() -> int:
-    """A currently free loopback UDP port (for peers that must listen first, e.g. MAVSDK udpin)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+class SimProcess(harness.SimProcess):
+    """The plugin's ``sim.harness.SimProcess`` with the async names these tests use
+    (``await sim.start()``, ``await sim.stop()``, ``await sim.wait()``, ``async with sim``)."""
 
+    async def start(self, timeout_s: float = READY_TIMEOUT_S) -> str:  # type: ignore[override]
+        return await self.astart(timeout_s)
 
-def url_port(url: str) -> int:
-    return int(url.rsplit(":", 1)[1])
+    async def stop(self, sig: int = signal.SIGINT, timeout_s: float = STOP_TIMEOUT_S) -> int | None:  # type: ignore[override]
+        return await self.astop(sig, timeout_s)
 
-
-class SimProcess:
-    """``companion sim --mavlink`` in a subprocess; stderr (the log) goes to ``log_path``."""
-
-    def __init__(self, log_path: Path, *, mavlink: str, scenario: str = "ground", speed: float = 1.0,
-                 autopilot: str = "px4", extra: list[str] | None = None) -> None:
-        self.log_path = log_path
-        self.args = [sys.executable, "-m", "companion.cli", "-v", "sim", "--scenario", scenario,
-                     "--mavlink", mavlink, "--speed", str(speed), "--autopilot", autopilot, *(extra or [])]
-        self.proc: asyncio.subprocess.Process | None = None
-        self.url: str | None = None
-        self.t_ready_wall: float | None = None
-        self._log: Any = None
-
-    async def start(self) -> str:
-        self._log = self.log_path.open("wb")
-        env = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
-        self.proc = await asyncio.create_subprocess_exec(*self.args, cwd=REPO, env=env,
-                                                         stdout=asyncio.subprocess.PIPE, stderr=self._log)
-        atexit.register(self.kill)  # even if a test is torn down mid-await (pytest-timeout)
-        assert self.proc.stdout is not None
-        async with asyncio.timeout(READY_TIMEOUT_S):
-            while True:
-                line = (await self.proc.stdout.readline()).decode()
-                if not line:
-                    raise RuntimeError(f"simulator exited before it was ready:\n{self.log_tail()}")
-                m = _READY.search(line)
-                if m:
-                    self.url = m.group(1)
-                    self.t_ready_wall = time.monotonic()
-                    return self.url
-
-    async def wait(self, timeout_s: float = STOP_TIMEOUT_S) -> int:
-        assert self.proc is not None
-        async with asyncio.timeout(timeout_s):
-            return await self.proc.wait()
-
-    async def stop(self, sig: int = signal.SIGINT, timeout_s: float = STOP_TIMEOUT_S) -> int:
-        assert self.proc is not None
-        if self.proc.returncode is None:
-            self.proc.send_signal(sig)
-        return await self.wait(timeout_s)
-
-    def kill(self) -> None:
-        """Last resort, by our child's PID only."""
-        if self.proc is not None and self.proc.returncode is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(self.proc.pid, signal.SIGKILL)
-
-    def log_tail(self, n: int = 40) -> str:
-        if self._log is not None:
-            self._log.flush()
-        try:
-            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
-        except OSError:
-            return ""
-
-    async def __aenter__(self) -> SimProcess:
-        try:
-            await self.start()
-        except BaseException:
-            await self.__aexit__()  # __aexit__ is not called when __aenter__ fails: no orphan child
-            raise
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        try:
-            if self.proc is not None and self.proc.returncode is None:
-                try:
-                    await self.stop(timeout_s=10.0)
-                except TimeoutError:
-                    self.kill()
-                    await self.proc.wait()
-        finally:
-            if self._log is not None:
-                self._log.close()
+    async def wait(self, timeout_s: float = STOP_TIMEOUT_S) -> int:  # type: ignore[override]
+        return await self.await_exit(timeout_s)
 
 
 class MavClient(asyncio.DatagramProtocol):
     """A GCS-like pymavlink peer on an asyncio UDP socket; keeps every message it receives."""
 
-    def __init__(self, sysid: int = 255, compid: int = 190, signing_key: bytes | None = None) -> None:
+    def __init__(self, sysid: int = 255, compid: int = 190, signing_key: bytes | None = None,
+                 target_system: int = 1) -> None:
+        self.target_system = target_system  # the vehicle's system id (companion sim --sysid)
         self.transport: asyncio.DatagramTransport | None = None
         self.mav = mav.MAVLink(self, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
@@ -200,7 +122,7 @@ class MavClient(asyncio.DatagramProtocol):
     async def command(self, command: int, *params: float, timeout_s: float = 3.0) -> int:
         p = list(params) + [0.0] * (7 - len(params))
         mark = self.mark()
-        self.mav.command_long_send(1, 1, command, 0, *p)
+        self.mav.command_long_send(self.target_system, 1, command, 0, *p)
         ack = await self.wait_type("COMMAND_ACK", timeout_s, lambda m: m.command == command, since=mark)
         return int(ack.result)
 
@@ -215,7 +137,7 @@ class MavClient(asyncio.DatagramProtocol):
     async def param_set(self, name: str, value: float, ptype: int = mav.MAV_PARAM_TYPE_REAL32,
                         timeout_s: float = 3.0) -> float:
         mark = self.mark()
-        self.mav.param_set_send(1, 1, name.encode(), value, ptype)
+        self.mav.param_set_send(self.target_system, 1, name.encode(), value, ptype)
         pv = await self.wait_type("PARAM_VALUE", timeout_s, lambda m: m.param_id == name, since=mark)
         return float(pv.param_value)
 

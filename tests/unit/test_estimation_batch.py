@@ -15,18 +15,17 @@ from companion.core.estimation import EstimatorKind, EstimatorParams, InputModel
 from companion.core.estimation.batch import BatchInputs, estimate_batch, split_at_reboots
 from companion.core.estimation.discrete import linear_recurrence, lowpass_alpha, lowpass_batch
 from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs, ThrustSetpoint
-from tests.unit.test_estimation_synth import Scenario, simulate, step_fn
+from tests.unit.test_estimation_synth import Scenario, SynthData, simulate, step_fn
 
 Samples = tuple[list[ImuSample], list[AttitudeSample], list[MotorOutputs], list[LocalPosition], list[ThrustSetpoint]]
 
 
 @functools.cache
-def _samples(vehicle_name: str) -> Samples:
-    """A manoeuvring flight with every kind of fault the streaming form rejects."""
-    veh = load_vehicle(vehicle_name)
-    d = simulate(
+def _flight(vehicle_name: str) -> SynthData:
+    """A manoeuvring flight: an external force and torque step at 0.2 s."""
+    return simulate(
         Scenario(
-            veh,
+            load_vehicle(vehicle_name),
             dt_s=1e-3,
             t_end_s=0.9,
             f_ext_ned=step_fn(0.2, (1.0, -0.5, 0.3)),
@@ -35,6 +34,12 @@ def _samples(vehicle_name: str) -> Samples:
             torque_cmd_b=lambda t: np.array([0.01 * math.sin(20 * t), 0.0, 0.002 * np.sign(math.sin(7 * t))]),
         )
     )
+
+
+@functools.cache
+def _samples(vehicle_name: str) -> Samples:
+    """The flight's samples with every kind of fault the streaming form rejects."""
+    d = _flight(vehicle_name)
     n = len(d.t)
     imu: list[ImuSample | None] = [d.imu(k) for k in range(n)]
     att: list[AttitudeSample] = [d.attitude(k) for k in range(n) if not 600 <= k < 720]  # stale attitude
@@ -123,6 +128,38 @@ def test_streaming_equals_batch(
         assert {RejectReason.GAP, RejectReason.STALE_ATTITUDE} <= seen
         assert (RejectReason.STALE_VELOCITY in seen) == (kind is EstimatorKind.MOMENTUM)
         assert acc.sum() > 600
+
+
+@pytest.mark.parametrize("veh_name", ["paper-quad", "hummingbird"])
+def test_kalman_batch_tracks_the_true_wrench(veh_name: str) -> None:
+    """The Kalman kind's batch form is its streaming filter, so test_streaming_equals_batch only checks the
+    merge order there; this checks the filter itself: against the simulated truth, and against the hybrid
+    observer's vectorised batch form (an independent implementation, checked against its own streaming form)."""
+    veh = load_vehicle(veh_name)
+    d = _flight(veh_name)
+    p = EstimatorParams(input_model=InputModel.MOTOR_OUTPUTS, motor_lag=True)
+    inp = BatchInputs.from_samples(*_samples(veh_name))
+    k = estimate_batch(EstimatorKind.KALMAN, veh, p, inp)
+    h = estimate_batch(EstimatorKind.HYBRID, veh, p, inp)
+    idx = np.clip(np.searchsorted(d.t, k.t_s), 0, len(d.t) - 1)
+    f_true, m_true = d.f_ext_ned[idx], d.m_ext_b[idx]
+    both = k.accepted & h.accepted
+    before = both & (k.t_s > 0.1) & (k.t_s < 0.19)  # no external wrench yet
+    settled = both & (k.t_s > 0.85)  # 0.65 s after the step (and 0.3 s after the IMU gap's restart)
+    assert before.sum() > 50 and settled.sum() > 30
+    # GIVEN no external wrench THEN none is estimated
+    np.testing.assert_allclose(k.force_ned[before], 0.0, atol=1e-4)
+    np.testing.assert_allclose(k.torque_b[before], 0.0, atol=1e-4)
+    # GIVEN the step THEN the filter settles on it, where the hybrid observer does
+    np.testing.assert_allclose(k.force_ned[settled], f_true[settled], atol=0.1)
+    np.testing.assert_allclose(k.torque_b[settled], m_true[settled], atol=2e-3)
+    np.testing.assert_allclose(k.force_ned[settled], h.force_ned[settled], atol=0.1)
+    # ... and its covariance is a covariance that the measurements shrink
+    assert k.covariance is not None
+    cov = k.covariance[k.accepted]
+    np.testing.assert_allclose(cov, np.transpose(cov, (0, 2, 1)), atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(cov[-1]) > 0.0)
+    assert np.all(np.diagonal(cov[-1]) < np.diagonal(cov[5]))
 
 
 def test_batch_reports_reasons_per_sample() -> None:

@@ -106,16 +106,62 @@ def test_bad_supervisor_params_name_the_field() -> None:
         SupervisorParams(k_detect_rad_s=10.0, k_baseline_rad_s=20.0)
 
 
-def test_non_finite_input_is_a_counted_fault_and_changes_nothing() -> None:
-    sup = Supervisor(PAPER)
+def _hover(sup: Supervisor, n: int, t0: float = 0.0) -> list:
     q = (1.0, 0.0, 0.0, 0.0)
-    for k in range(100):
-        sup.step(0.004 * (k + 1), 0.004, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), q, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0))
-    evs = sup.step(0.404, 0.004, (math.nan, 0.0, 0.0), (0.0, 0.0, 0.0), q)
+    evs: list = []
+    for k in range(n):
+        evs += sup.step(t0 + 0.004 * (k + 1), 0.004, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), q, (0.0, 0.0, -1.0),
+                        (0.0, 0.0, 0.0))
+    return evs
+
+
+def _impact(sup: Supervisor, t0: float) -> tuple[list, list]:
+    """Two samples of 5 N into the front tip (body x = 0.27 m) pushing back and sideways, then quiet."""
+    q = (1.0, 0.0, 0.0, 0.0)
+    f = (-5.0, 2.0, 0.0)
+    r = (0.27, 0.0, 0.0)
+    m = (r[1] * f[2] - r[2] * f[1], r[2] * f[0] - r[0] * f[2], r[0] * f[1] - r[1] * f[0])
+    evs: list = []
+    dets: list = []
+    for k in range(150):
+        on = k < 2
+        evs += sup.step(t0 + 0.004 * (k + 1), 0.004, f if on else (0.0, 0.0, 0.0), m if on else (0.0, 0.0, 0.0), q,
+                        (0.0, 0.0, -1.0), (0.0, 0.0, 0.0))
+        dets += sup.drain_detections()
+    return evs, dets
+
+
+@pytest.mark.parametrize("poison", ["force", "torque", "quaternion", "dt_zero", "dt_nan", "time_inf"])
+def test_non_finite_input_is_a_counted_fault_and_changes_nothing(poison: str) -> None:
+    # GIVEN two supervisors in the same hover, one of them given a bad sample
+    clean, hit = Supervisor(PAPER), Supervisor(PAPER)
+    _hover(clean, 100)
+    _hover(hit, 100)
+    nan = math.nan
+    args = {"force": (0.404, 0.004, (nan, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
+            "torque": (0.404, 0.004, (0.0, 0.0, 0.0), (0.0, math.inf, 0.0), (1.0, 0.0, 0.0, 0.0)),
+            "quaternion": (0.404, 0.004, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (nan, 0.0, 0.0, 0.0)),
+            "dt_zero": (0.404, 0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
+            "dt_nan": (0.404, nan, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
+            "time_inf": (math.inf, 0.004, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))}[poison]
+    evs = hit.step(*args)
+    # THEN it is one counted fault event, serialisable (a non-finite time becomes null) ...
     assert [e.type for e in evs] == [EventType.FAULT]
-    assert sup.counters[EventType.FAULT] == 1
-    evs = sup.step(0.408, 0.004, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), q)
-    assert evs == []
+    assert hit.counters[EventType.FAULT] == 1
+    json.dumps(event_to_dict(evs[0]), allow_nan=False)
+    # ... and nothing else changed: a quiet sample is quiet, and a real impact afterwards is detected by both,
+    # identically (a supervisor the bad sample had poisoned would detect nothing, and also return no events)
+    assert hit.step(0.408, 0.004, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)) == []
+    assert clean.step(0.408, 0.004, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)) == []
+    evs_c, dets_c = _impact(clean, 0.408)
+    evs_h, dets_h = _impact(hit, 0.408)
+    assert len(dets_h) == 1 and dets_h == dets_c
+    n = dets_h[0].plane_normal_ned
+    assert np.dot(n, np.array([-5.0, 2.0, 0.0]) / math.hypot(5.0, 2.0)) > 0.95
+    assert dets_h[0].contact_point_b == pytest.approx((0.27, 0.0, 0.0), abs=0.02)
+    collisions = [e for e in evs_h if e.type is EventType.COLLISION]
+    assert len(collisions) == 1
+    assert [event_to_dict(e) for e in evs_h] == [event_to_dict(e) for e in evs_c]
 
 
 def test_event_serialisation_is_versioned_and_json_safe() -> None:
@@ -123,6 +169,37 @@ def test_event_serialisation_is_versioned_and_json_safe() -> None:
     d = event_to_dict(ev)
     assert d["v"] == 1 and d["type"] == "takeoff" and d["t_s"] == 1.25
     json.dumps(d, allow_nan=False)
+
+
+def test_non_finite_event_fields_become_null_and_finite_ones_stay() -> None:
+    # GIVEN a collision event with what a real one carries when something was not measured: nan stiffness,
+    # restitution and speed without a velocity, an infinite signal, a plane point unknown (nan)
+    nan, inf = math.nan, math.inf
+    st = Supervisor(PAPER).settings
+    ev = CollisionEvent(t_s=2.5, t_onset_s=2.496, force_ned=(-5.0, nan, 0.25), torque_ned=(0.0, 0.0, inf),
+                        impulse_ned=(-0.02, 0.0, -inf), contact_point_b=(0.27, 0.0, 0.0),
+                        plane_point_ned=(nan, nan, nan), plane_normal_ned=(-1.0, 0.0, 0.0), confidence=0.9,
+                        surface_class=SurfaceClass.RIGID, surface_stiffness_n_m15=nan, restitution=nan,
+                        approach_speed_m_s=nan, pulse_duration_s=0.012, hull_miss_m=0.0,
+                        detection_signal_n=1.0 / 3.0, settings=st)
+    d = event_to_dict(ev)
+    # THEN the JSON is strict (no NaN / Infinity tokens), every non-finite number is null, nested ones too
+    text = json.dumps(d, allow_nan=False)
+    assert "NaN" not in text and "Infinity" not in text
+    assert d["force_ned"] == [-5.0, None, 0.25] and d["torque_ned"] == [0.0, 0.0, None]
+    assert d["impulse_ned"] == [-0.02, 0.0, None] and d["plane_point_ned"] == [None, None, None]
+    assert d["surface_stiffness_n_m15"] is None and d["restitution"] is None and d["approach_speed_m_s"] is None
+    # ... finite ones keep their value (9 significant digits), enums their value, settings are a dict
+    assert d["t_s"] == 2.5 and d["detection_signal_n"] == pytest.approx(1.0 / 3.0, rel=1e-9)
+    assert d["surface_class"] == "rigid" and d["type"] == "collision" and d["v"] == 1
+    assert d["settings"]["f_c_n"] == list(st.f_c_n) and d["settings"]["k_detect_rad_s"] == st.k_detect_rad_s
+    assert json.loads(text) == d
+    # a landing with a nan tilt and a contact event with no contact point
+    ld = event_to_dict(LandingEvent(3.0, 3.1, True, (0.0, 0.0, -5.0), nan, st))
+    assert ld["tilt_deg"] is None and ld["consistent"] is True
+    cd = event_to_dict(ContactEvent(4.0, (inf, 0.0, 0.0), (0.0, 0.0, 0.0), None, 0.0, st))
+    assert cd["contact_point_b"] is None and cd["force_ned"] == [None, 0.0, 0.0]
+    json.dumps([ld, cd], allow_nan=False)
 
 
 # ------------------------------------------------------- closed-loop scenarios

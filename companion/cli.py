@@ -140,6 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--tlog", metavar="FILE", help="MAVLink mode: record everything sent and received")
     s.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4", help="MAVLink personality")
     s.add_argument("--signing-key", metavar="FILE", help="MAVLink mode: require MAVLink 2 signing with this key")
+    s.add_argument("--fault", action="append", metavar="KIND@T[:DUR]",
+                   help="MAVLink mode: a fault on the autopilot's streams (sim/mavlink/faults.py), e.g. "
+                        "imu_dropout@3:0.5, imu_stuck@3, quat_nonunit@2:1; repeatable")
     s.set_defaults(func=_cmd_sim)
 
     e = sub.add_parser("evaluate",

@@ -89,6 +89,20 @@ STATUS_LOG_PERIOD_S = 5.0
 RELEASE_ON_EXIT_TIMEOUT_S = 1.0  # hand-back at shutdown: exit within 2 s whatever the autopilot says
 TILT_ENCODER_MARGIN_DEG = 0.5  # the envelope clips to its limit exactly; the encoder's check must not trip on it
 MODE_REQUEST_RETRY_S = 0.2
+IMU_GAP_PERIODS = 3  # an IMU sample this many periods late inhibits reflexes (and hands control back)
+# while the stream is silent, the wall-clock watchdog waits streams.stale_timeout_s (links and busy boards deliver
+# in bursts; meanwhile no new setpoint is computed and the last one is only re-sent); a gap on the vehicle's clock
+# (samples missing between two that arrived) is caught exactly, at IMU_GAP_PERIODS, when the stream resumes
+STUCK_SAMPLES = 100  # equal consecutive IMU samples: a frozen sensor (PX4's DataValidator uses the same count)
+BAD_SAMPLES = 3  # consecutive IMU samples the estimator rejects (stale attitude, implausible values, ...)
+RECOVER_SAMPLES = 25  # good consecutive samples before reflexes are enabled again
+STUCK_MOTION = 1e-3  # quaternion components / metres: the autopilot's own estimate moved while the IMU froze
+
+
+# streams whose refused samples inhibit reflexes at once (BAD_SAMPLES in a row), by quantity
+_CHECKED = {mav.MAVLINK_MSG_ID_HIGHRES_IMU: "IMU", mav.MAVLINK_MSG_ID_SCALED_IMU: "IMU",
+            mav.MAVLINK_MSG_ID_RAW_IMU: "IMU", mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: "attitude",
+            mav.MAVLINK_MSG_ID_ATTITUDE: "attitude"}
 
 
 class Authority(Enum):
@@ -185,6 +199,18 @@ class Daemon:
         self._last_hb_wall = -math.inf
         self._autopilot_present = False
         self._inhibited = False
+        self._imu_timer: asyncio.TimerHandle | None = None
+        self._imu_wall_period_s = 1.0 / max(self.ss.imu_hz, 1.0)
+        self._prev_imu: tuple[Any, Any] = (None, None)
+        self._stuck_n = 0
+        self._stuck_ref: tuple[float, ...] | None = None
+        self._stuck_declared = False
+        self._bad_n = 0
+        self._healthy_n = 0
+        self._had_estimate = False
+        self._rejects: dict[str, int] = {}  # consecutive messages the decoder refused, per quantity
+        self._prev_imu_t: float | None = None
+        self._imu_period_s = 1.0 / self.ss.imu_hz if self.ss.imu_hz > 0 else 0.02  # vehicle clock, running mean
         self._override = False  # the operator took control away: interaction mode does not grab it back
         self._last_cmd: SetpointCommand | None = None
         self._last_sp_wall = -math.inf
@@ -339,7 +365,21 @@ class Daemon:
         if mid == mav.MAVLINK_MSG_ID_PARAM_VALUE:
             self._on_param_value(msg)
             return
-        sample = self.decoder.decode(msg)
+        quantity = _CHECKED.get(mid)
+        if quantity is not None:
+            before = self.decoder.counters.rejected_total
+            sample = self.decoder.decode(msg)
+            if self.decoder.counters.rejected_total > before:
+                # the followed autopilot's sample was refused (non-finite, implausible, non-unit, stale, duplicate)
+                n = self._rejects[quantity] = self._rejects.get(quantity, 0) + 1
+                if n == BAD_SAMPLES:
+                    rej = {f"{k}.{r.value}": c for (k, r), c in self.decoder.counters.rejected.items()}
+                    self._inhibit(FaultKind.BAD_INPUT, f"{BAD_SAMPLES} {quantity} samples in a row refused by the "
+                                                       f"decoder (so far: {rej})")
+            elif sample is not None:
+                self._rejects[quantity] = 0
+        else:
+            sample = self.decoder.decode(msg)
         if self.decoder.take_reboot():
             self._on_reboot()
         if mid == mav.MAVLINK_MSG_ID_HEARTBEAT and self.decoder.source is not None \
@@ -372,14 +412,104 @@ class Daemon:
             fut.set_result((float(msg.param_value), int(msg.param_type)))
 
     def _on_imu(self, s: ImuSample) -> None:
-        self._last_imu_wall = time.monotonic()
+        now = time.monotonic()
+        if self._last_imu_wall > 0.0:
+            gap = now - self._last_imu_wall
+            if gap < 1.0:  # the expected arrival interval (wall), for the gap watchdog
+                self._imu_wall_period_s += 0.05 * (gap - self._imu_wall_period_s)
+        self._last_imu_wall = now
         self.stats.imu_samples += 1
-        if self._inhibited:
-            self._inhibited = False
-            log.info("t=%.3f IMU stream back: reflexes enabled", s.t_s)
+        self._arm_imu_watchdog()
+        if self._prev_imu_t is not None:
+            dt = s.t_s - self._prev_imu_t
+            if dt > IMU_GAP_PERIODS * self._imu_period_s:
+                self._inhibit(FaultKind.STALE_INPUT, f"{dt * 1e3:.0f} ms without IMU samples (vehicle clock): "
+                                                     "reflexes inhibited")
+            elif dt > 0.0:  # the stream's own period (an autopilot may send fewer than requested)
+                self._imu_period_s += 0.02 * (dt - self._imu_period_s)
+        self._prev_imu_t = s.t_s
+        self._check_stuck(s)
         out = self.pipeline.step(s)
+        if out.per_sample is None and self._had_estimate:
+            self._bad_n += 1
+            if self._bad_n == BAD_SAMPLES:
+                rejected = self.pipeline.raw.stats.rejected_steps  # built only here: it is not free
+                reasons = ", ".join(f"{r.value} {n}" for r, n in rejected.items() if n) or "unknown"
+                self._inhibit(FaultKind.BAD_INPUT, f"{BAD_SAMPLES} IMU samples in a row rejected by the estimator "
+                                                   f"(so far: {reasons})")
+        else:
+            self._bad_n = 0
+            self._had_estimate = self._had_estimate or out.per_sample is not None
+        if self._inhibited:
+            unhealthy = self._bad_n or (self._stuck_declared and self._stuck_n > 0) or any(self._rejects.values())
+            self._healthy_n = 0 if unhealthy else self._healthy_n + 1
+            if self._healthy_n >= RECOVER_SAMPLES:
+                self._recover(s.t_s)
+            else:
+                for ev in out.events:  # journaled, but nothing of them drives a reflex
+                    self._emit(ev)
+                return
         self.driver.on_gyro(s.gyro_b)
         self._on_output(out)
+
+    # ------------------------------------------------------------ input health
+    def _check_stuck(self, s: ImuSample) -> None:
+        """A frozen IMU repeats its values exactly; a real sensor's noise never does, but an ideal simulated
+        one at rest may: frozen means equal samples while the autopilot's attitude or position moves."""
+        if not (s.accel_b == self._prev_imu[0] and s.gyro_b == self._prev_imu[1]):
+            self._prev_imu = (s.accel_b, s.gyro_b)
+            self._stuck_n = 0
+            self._stuck_declared = False
+            return
+        self._stuck_n += 1
+        if self._stuck_n == 1:
+            self._stuck_ref = self._motion_ref()
+        elif self._stuck_n % STUCK_SAMPLES == 0 and not self._inhibited:
+            now = self._motion_ref()
+            ref = self._stuck_ref
+            if ref is not None and now is not None and max(abs(a - b) for a, b in zip(ref, now)) > STUCK_MOTION:
+                self._stuck_declared = True
+                self._inhibit(FaultKind.STUCK_INPUT, f"{self._stuck_n} equal IMU samples while the vehicle moves: "
+                                                     "the sensor or its driver froze")
+
+    def _motion_ref(self) -> tuple[float, ...] | None:
+        att = self.driver.state(self._t())
+        if att is None:
+            return None
+        return (*att.q_ned_b, *att.pos_ned)
+
+    def _arm_imu_watchdog(self) -> None:
+        """A timer that fires when the next IMU sample is late by IMU_GAP_PERIODS periods (wall)."""
+        if self._imu_timer is not None:
+            self._imu_timer.cancel()
+        loop = self._loop
+        if loop is None:
+            return
+        limit = max(IMU_GAP_PERIODS * self._imu_wall_period_s, self.ss.stale_timeout_s)
+        self._imu_timer = loop.call_later(limit, self._on_imu_gap, limit)
+
+    def _on_imu_gap(self, limit_s: float) -> None:
+        self._imu_timer = None
+        if self._autopilot_present:
+            self._inhibit(FaultKind.STALE_INPUT, f"no IMU sample for {limit_s * 1e3:.0f} ms: reflexes inhibited")
+
+    def _inhibit(self, kind: FaultKind, detail: str) -> None:
+        """Input not to be trusted: no reflex, no setpoint from it; control handed back at once."""
+        self._healthy_n = 0
+        if self._inhibited:
+            return
+        self._inhibited = True
+        self.stats.stale_inhibits += 1
+        self._emit(FaultEvent(self._t(), kind, detail))
+        if self.authority in (Authority.COMPANION, Authority.REQUESTING):
+            self._release(kind.value)
+        else:
+            self.driver.hand_back()
+        self._last_cmd = None
+
+    def _recover(self, t_s: float) -> None:
+        self._inhibited = False
+        self._emit(FaultEvent(t_s, FaultKind.INPUT_RECOVERED, f"{RECOVER_SAMPLES} good IMU samples: reflexes enabled"))
 
     def _on_output(self, out: PipelineOutput) -> None:
         e = out.estimate
@@ -585,6 +715,7 @@ class Daemon:
                  "as climb rate" if climb_rate else "as normalised thrust")
 
     def _on_reboot(self) -> None:
+        self._prev_imu_t = None
         self.stats.reboots += 1
         t = self._t()
         if self.authority is not Authority.AUTOPILOT:
@@ -655,16 +786,10 @@ class Daemon:
         while not await self._sleep(period):
             now = time.monotonic()
             stale = now - self._last_imu_wall > self.ss.stale_timeout_s
-            if stale:
-                if not self._inhibited and self._autopilot_present and self.stats.imu_samples > 0:
-                    self._inhibited = True
-                    self.stats.stale_inhibits += 1
-                    self._emit(FaultEvent(self._t(), FaultKind.STALE_INPUT,
-                                          f"no IMU sample for {self.ss.stale_timeout_s:g} s: reflexes inhibited"))
-                    if self.authority in (Authority.COMPANION, Authority.REQUESTING):
-                        self._release("stale input")
-                    else:
-                        self.driver.hand_back()
+            if stale or self._inhibited:
+                if stale and self._autopilot_present and self.stats.imu_samples > 0:
+                    self._inhibit(FaultKind.STALE_INPUT,
+                                  f"no IMU sample for {self.ss.stale_timeout_s:g} s: reflexes inhibited")
                 continue  # never a setpoint built from stale data
             cmd = self._last_cmd
             if cmd is None or now - self._last_sp_wall < period:

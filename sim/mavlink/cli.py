@@ -12,6 +12,7 @@ from pathlib import Path
 from companion.link.modes import AutopilotKind
 from companion.link.signing import load_signing_key
 from companion.link.urls import parse_url
+from sim.mavlink.faults import parse_fault
 from sim.mavlink.personalities import FAST, Timing
 from sim.mavlink.server import MavlinkSimServer, ServerConfig, StopReason
 from sim.runner import write_truth
@@ -74,8 +75,9 @@ def run_mavlink_sim(scenario: Scenario, args: argparse.Namespace) -> int:
     tlog = Path(args.tlog) if getattr(args, "tlog", None) else None
     warm_up(scenario)
     sim = Simulator(scenario, seed=getattr(args, "seed", None), record_truth=truth_dir is not None)
+    faults = tuple(parse_fault(f) for f in (getattr(args, "fault", None) or []))
     cfg = ServerConfig(url=url, autopilot=kind, speed=speed, end_t_s=sim.t_s + duration, signing_key=key,
-                       tlog_path=tlog, sysid=sysid, timing=timing)
+                       tlog_path=tlog, faults=faults, sysid=sysid, timing=timing)
     server = MavlinkSimServer(sim, cfg, on_ready=lambda u: _print_ready(u, kind, speed, sysid, timing))
     try:
         stats = asyncio.run(server.run())

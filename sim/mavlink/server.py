@@ -34,6 +34,7 @@ from companion.link.modes import AutopilotKind
 from companion.link.tlog import TlogWriter
 from companion.link.transport import Link, Peer, open_link
 from companion.link.urls import LinkUrl
+from sim.mavlink.faults import FaultInjector, StreamFault
 from sim.mavlink.handlers import Dispatcher
 from sim.mavlink.personalities import FAST, Personality, Timing, make_personality
 from sim.mavlink.streams import MessageFactory, StreamScheduler, statustext_messages
@@ -65,6 +66,7 @@ class ServerConfig:
     end_t_s: float | None = None  # stop when the simulation reaches this time (None: until stopped)
     signing_key: bytes | None = None
     tlog_path: Path | None = None
+    faults: tuple[StreamFault, ...] = ()  # what the autopilot's streams get wrong (sim/mavlink/faults.py)
     sysid: int = 1
     compid: int = 1
     timing: Timing = FAST  # fast (arm at once) or the real autopilot's timing (docs/MAVLINK_SIM.md)
@@ -109,6 +111,7 @@ class MavlinkSimServer:
         self.boot_unix_us = int(time.time() * 1e6)
         self.factory = MessageFactory(sim, self.personality, self.codec.mav, self.boot_unix_us, self._load,
                                       self._error_summary)
+        self.factory.faults = FaultInjector(cfg.faults)
         self.sched = StreamScheduler(self.factory, self.personality, sim.dt_s, sim.imu.rate_hz, sim.t_s)
         self.dispatcher = Dispatcher(sim, self.personality, self.sched, self.factory, self.counters, self,
                                      cfg.sysid, cfg.compid)

@@ -21,6 +21,7 @@ from companion.link._mav import MAVLink, Message, mav
 from companion.link.msgids import MsgId
 from sim import kernel as K
 from sim.autopilot import FlightMode
+from sim.mavlink.faults import FaultInjector
 from sim.simulator import SimImuSample
 
 if TYPE_CHECKING:
@@ -83,6 +84,7 @@ class MessageFactory:
         self.boot_unix_us = boot_unix_us
         self._load = load_fn
         self._errors = errors_fn
+        self.faults = FaultInjector()  # --fault: what the autopilot says goes wrong (sim/mavlink/faults.py)
         self.last_heartbeat_wall = -math.inf
         self.timesync_sent_ns: dict[int, float] = {}  # our TIMESYNC requests, for the round trip
         self._builders: dict[int, Callable[[], Message | None]] = {
@@ -103,13 +105,17 @@ class MessageFactory:
         return b() if b is not None else None
 
     # ------------------------------------------------------------------ clock
+    def _t_s(self) -> float:
+        t = self.sim.t_s
+        return t + self.faults.time_offset_s(t) if self.faults else t
+
     @property
     def t_boot_ms(self) -> int:
-        return round(self.sim.t_s * 1000.0) & 0xFFFFFFFF
+        return round(self._t_s() * 1000.0) & 0xFFFFFFFF
 
     @property
     def t_usec(self) -> int:
-        return round(self.sim.t_s * 1e6)
+        return round(self._t_s() * 1e6)
 
     # --------------------------------------------------------------- messages
     def heartbeat(self) -> Message:
@@ -141,6 +147,8 @@ class MessageFactory:
     def attitude_quaternion(self) -> Message:
         est = self.sim.est
         q, w = est.q_ned_b, est.rates_b
+        if self.faults:
+            q = self.faults.quat(q, self.sim.t_s)
         return self.m.attitude_quaternion_encode(self.t_boot_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2])
 
     def local_position_ned(self) -> Message:
@@ -207,7 +215,8 @@ class MessageFactory:
 
     def highres_imu(self, s: SimImuSample) -> Message:
         a, g = s.accel_b, s.gyro_b
-        return self.m.highres_imu_encode(round(s.t_s * 1e6), a[0], a[1], a[2], g[0], g[1], g[2], 0.0, 0.0, 0.0,
+        t = s.t_s + self.faults.time_offset_s(s.t_s) if self.faults else s.t_s
+        return self.m.highres_imu_encode(round(t * 1e6), a[0], a[1], a[2], g[0], g[1], g[2], 0.0, 0.0, 0.0,
                                          0.0, 0.0, 0.0, IMU_TEMPERATURE_C, HIGHRES_FIELDS, 0)
 
     def highres_imu_latest(self) -> Message | None:
@@ -359,7 +368,8 @@ class StreamScheduler:
             n = acc[0]
             sample = SimImuSample(sample.t_s, np.array(acc[1:4]) / n, np.array(acc[4:7]) / n)
             self._imu_sum = [0.0] * 7
-        send(self.f.highres_imu(sample))
+        for out in self.f.faults.imu(sample):
+            send(self.f.highres_imu(out))
         s.next_t_s += s.interval_s
         if s.next_t_s <= sample.t_s + EPS_S:
             s.next_t_s = sample.t_s + s.interval_s

@@ -119,14 +119,21 @@ def test_speed_4_gives_the_same_events(tmp_path: Path) -> None:
     # GIVEN the same flight at 1x and at 4x real time
     r1 = run(tmp_path / "x1", DemoSpec(scenario="wall", reaction="stop", speed=1.0))
     r4 = run(tmp_path / "x4", DemoSpec(scenario="wall", reaction="stop", speed=4.0))
-    # THEN the collision and the reflex start are the same, on the vehicle's clock
+    # THEN the daemon decides the same on the vehicle's clock: the collision and the reflex it starts, at the
+    # same sample, with the same normal and contact point. (What the reflex then does to the physics arrives
+    # later in simulated time at 4x whenever the wall-clock round trip of the mode switch is slow: on a loaded
+    # machine a second touch may follow, so later events are not compared.)
     for kind in ("collision", "reflex"):
         a, b = r1.of_type(kind), r4.of_type(kind)
-        assert len(a) == len(b) == 1, (kind, a, b)
+        assert a and b, (kind, a, b)
         assert b[0]["t_s"] == pytest.approx(a[0]["t_s"], abs=0.004 + 1e-6)
     ca, cb = r1.of_type("collision")[0], r4.of_type("collision")[0]
     assert angle_deg(ca["plane_normal_ned"], cb["plane_normal_ned"]) < 0.5
     assert np.linalg.norm(np.subtract(ca["contact_point_b"], cb["contact_point_b"])) < 0.01
+    assert ca["surface_class"] == cb["surface_class"]
+    # and the IMU stream was the requested one at both speeds, on the vehicle's clock
+    for r in (r1, r4):
+        assert r.last_status is not None and r.last_status["streams_hz"]["HIGHRES_IMU"] == pytest.approx(250, rel=0.05)
 
 
 def test_takeoff_and_landing_events(tmp_path: Path) -> None:

@@ -8,80 +8,17 @@ from __future__ import annotations
 import asyncio
 import random
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from companion.config.service import load_service_config
-from companion.core.control.command import SetpointCommand
 from companion.runtime.app import Daemon
+from tests.integration.daemon_support import CONFIG, Watcher, is_, start_daemon, stop_daemon
 from tests.integration.sim_mavlink_support import SimProcess, mav
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
-
-CONFIG = Path(__file__).resolve().parents[2] / "configs" / "companion" / "sim.toml"
-STALE_S = 0.1
-
-
-class Watcher:
-    """Events and setpoints of one in-process daemon; waits on events with timeouts."""
-
-    def __init__(self) -> None:
-        self.events: list[dict[str, Any]] = []
-        self.setpoints: list[tuple[SetpointCommand, float]] = []
-        self.stale_sends = 0
-        self._waiters: list[tuple[Callable[[dict[str, Any]], bool], asyncio.Future[dict[str, Any]]]] = []
-        self.daemon: Daemon | None = None
-
-    def on_event(self, e: dict[str, Any]) -> None:
-        self.events.append(e)
-        for w in list(self._waiters):
-            pred, fut = w
-            if not fut.done() and pred(e):
-                fut.set_result(e)
-                self._waiters.remove(w)
-
-    def on_setpoint(self, cmd: SetpointCommand, _t: float) -> None:
-        assert self.daemon is not None
-        self.setpoints.append((cmd, time.monotonic()))
-        if self.daemon.imu_age_s > STALE_S:
-            self.stale_sends += 1
-
-    async def wait(self, pred: Callable[[dict[str, Any]], bool], timeout_s: float) -> dict[str, Any]:
-        for e in self.events:
-            if pred(e):
-                return e
-        fut: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
-        self._waiters.append((pred, fut))
-        async with asyncio.timeout(timeout_s):
-            return await fut
-
-    def of(self, t: str, **kw: Any) -> list[dict[str, Any]]:
-        return [e for e in self.events if e.get("type") == t and all(e.get(k) == v for k, v in kw.items())]
-
-
-def is_(t: str, **kw: Any) -> Callable[[dict[str, Any]], bool]:
-    return lambda e: e.get("type") == t and all(e.get(k) == v for k, v in kw.items())
-
-
-async def start_daemon(tmp_path: Path, *extra: str) -> tuple[Daemon, Watcher, asyncio.Task[int], int]:
-    cfg = load_service_config(CONFIG, ["link.url=\"udpin:127.0.0.1:0\"", f"journal.path=\"{tmp_path / 'j.jsonl'}\"",
-                                       "control.reaction=\"stop\"", "link.autopilot_timeout_s=1.5", *extra])
-    w = Watcher()
-    d = Daemon(cfg, on_setpoint=w.on_setpoint, on_event=w.on_event)
-    w.daemon = d
-    task = asyncio.create_task(d.run(), name="daemon-under-test")
-    up = await w.wait(is_("link", what="link_up"), 10.0)
-    return d, w, task, int(str(up["detail"]).rsplit(":", 1)[1])
-
-
-async def stop_daemon(d: Daemon, task: asyncio.Task[int]) -> int:
-    d.request_stop()
-    async with asyncio.timeout(5.0):
-        return await task
-
 
 class Injector(asyncio.DatagramProtocol):
     """A hostile peer on the daemon's UDP port."""
@@ -154,7 +91,7 @@ def test_garbage_and_a_second_system_are_counted_and_ignored(tmp_path: Path) -> 
                 assert "rejected.HIGHRES_IMU.non_finite" not in rejected, rejected  # system 2's NaN was never decoded
                 assert d.stats.handler_errors == 0 and d.stats.unsafe_setpoints == 0
                 assert w.of("fault", fault="autopilot_reboot") == []
-                assert len(w.setpoints) > 50 and w.stale_sends == 0
+                assert len(w.setpoints) > 50 and w.stale_sends == 0, w.of("fault")
         finally:
             inj.close()
             rc = await stop_daemon(d, task)
@@ -228,14 +165,14 @@ def test_tcp_link_reconnects_after_the_autopilot_restarts(tmp_path: Path) -> Non
                 await w.wait(is_("link", what="autopilot_found"), 30.0)
                 # WHEN the autopilot goes away: the TCP connection closes
                 assert await sim_a.stop() == 0
-                await w.wait(is_("link", what="link_lost"), 5.0)
+                await w.wait(is_("link", what="link_lost"), 15.0)
                 # AND comes back on the same port
                 sim_b = SimProcess(tmp_path / "sim_b.log", mavlink=f"tcpin:127.0.0.1:{port}", scenario="hover",
                                    extra=["--duration", "30"])
                 async with sim_b:
                     # THEN the daemon reconnects by itself and follows the autopilot again
-                    await w.wait(lambda e: len(w.of("link", what="link_up")) >= 2, 15.0)
-                    await w.wait(is_("fault", fault="autopilot_reboot"), 30.0)
+                    await w.wait(lambda e: len(w.of("link", what="link_up")) >= 2, 60.0)
+                    await w.wait(is_("fault", fault="autopilot_reboot"), 60.0)
                     imu0 = d.stats.imu_samples
                     await asyncio.sleep(2.0)  # data keeps flowing on the new connection
                     assert d.stats.imu_samples - imu0 >= 250

@@ -10,9 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
-
-from companion.core.frames import G_M_S2, Quat, Vec3, rot_to_quat
+from companion.core.frames import G_M_S2, Quat, Vec3, cross_f, norm_f, rot_to_quat_f
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,27 +50,28 @@ def impedance_force(mass_kg: float, m_v_kg: float, d_v: Vec3, k_v: Vec3, ref: Re
 
 def attitude_thrust_from_force(f_i_ned: Vec3, yaw_rad: float, q_ned_b: Quat | None = None) -> tuple[Quat, float]:
     """Lee et al. (2010): ``b3_d = -f_i/|f_i|``, ``b1_c = [cos psi, sin psi, 0]``, R_d = [b1 b2 b3];
-    thrust = |f_i|, or its projection on the current thrust axis ``-z_b`` when the attitude is given."""
-    f = np.asarray(f_i_ned, dtype=float)
-    n = float(np.linalg.norm(f))
+    thrust = |f_i|, or its projection on the current thrust axis ``-z_b`` when the attitude is given.
+    Plain floats: it runs on every control tick (numpy costs ~25x more on 3-vectors)."""
+    fx, fy, fz = float(f_i_ned[0]), float(f_i_ned[1]), float(f_i_ned[2])
+    n = math.sqrt(fx * fx + fy * fy + fz * fz)
     if not math.isfinite(n) or n < 1e-9:
         raise ValueError("thrust force must be finite and non-zero")
-    b3 = -f / n
-    b1c = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
-    b2 = np.cross(b3, b1c)
-    nb2 = float(np.linalg.norm(b2))
+    b3 = (-fx / n, -fy / n, -fz / n)
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    b2 = cross_f(b3, (c, s, 0.0))
+    nb2 = norm_f(b2)
     if nb2 < 1e-6:  # thrust axis horizontal along the heading: keep the previous lateral axis
-        b2 = np.array([-math.sin(yaw_rad), math.cos(yaw_rad), 0.0])
+        b2 = (-s, c, 0.0)
     else:
-        b2 /= nb2
-    b1 = np.cross(b2, b3)
-    q = rot_to_quat(np.column_stack([b1, b2, b3]))
+        b2 = (b2[0] / nb2, b2[1] / nb2, b2[2] / nb2)
+    b1 = cross_f(b2, b3)
+    q = rot_to_quat_f((b1[0], b2[0], b3[0], b1[1], b2[1], b3[1], b1[2], b2[2], b3[2]))  # columns b1 b2 b3
     thrust = n
     if q_ned_b is not None:
         w, x, y, z = q_ned_b
-        zb = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])  # R e3
-        thrust = max(0.0, float(-(f @ zb)))
-    return (float(q[0]), float(q[1]), float(q[2]), float(q[3])), thrust
+        zb = (2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))  # R e3
+        thrust = max(0.0, -(fx * zb[0] + fy * zb[1] + fz * zb[2]))
+    return q, thrust
 
 
 class VirtualSystem:

@@ -48,6 +48,8 @@ class FaultKind(Enum):
     STREAM_RATE_LOW = "stream_rate_low"  # a requested stream arrives well below its rate (or not at all)
     COMMAND_FAILED = "command_failed"  # a command to the autopilot was refused or never acknowledged
     UNSAFE_SETPOINT = "unsafe_setpoint"  # a setpoint failed the encoder's checks and was not sent
+    STUCK_INPUT = "stuck_input"  # the IMU repeats the same values (a frozen sensor or driver)
+    INPUT_RECOVERED = "input_recovered"  # good input again after a stale / stuck / bad-input fault
 
 
 @dataclass(frozen=True, slots=True)

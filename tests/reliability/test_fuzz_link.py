@@ -371,3 +371,113 @@ def test_fuzz_alone_never_creates_an_autopilot() -> None:
     assert r["imu"] == 0 and r["sent_by_daemon"] == {} and r["events"] == []
     assert r["awaiting"] > 0  # valid frames did arrive, and waited for an autopilot
     assert r["handler_errors"] == 0
+
+
+UDP_DATAGRAMS = 10_000
+UDP_SOAK_DATAGRAMS = 100_000
+
+
+@pytest.mark.integration
+def test_fuzz_over_udp_against_a_running_daemon(tmp_path: Path, request: pytest.FixtureRequest) -> None:
+    """The same fuzz over a real loopback socket, from a second UDP peer, to a running daemon that follows
+    the simulator (its own process, hovering): the daemon keeps flying it. Valid-CRC frames in the fuzz
+    claim the simulator's system id too (an unsigned link cannot tell): the daemon may take them for a
+    reboot, and must recover on the simulator's next samples."""
+    from companion.config.service import load_service_config
+    from companion.runtime.app import Daemon
+    from tests.integration.sim_mavlink_support import SimProcess
+    from tests.reliability.conftest import soak
+    from tests.reliability.harness import CONFIG
+
+    n = UDP_SOAK_DATAGRAMS if soak(request.config) else UDP_DATAGRAMS
+
+    async def body() -> dict[str, Any]:
+        cfg = load_service_config(CONFIG, ['link.url="udpin:127.0.0.1:0"', 'control.reaction="stop"',
+                                           "link.autopilot_timeout_s=1.5"])
+        events: list[dict[str, Any]] = []
+        up: asyncio.Future[str] = asyncio.get_running_loop().create_future()
+
+        def on_event(e: dict[str, Any]) -> None:
+            events.append(e)
+            if e.get("what") == "link_up" and not up.done():
+                up.set_result(str(e["detail"]))
+
+        d = Daemon(cfg, on_event=on_event)
+        lat: list[int] = []
+        real_rx = d._on_rx
+
+        def timed_rx(peer: Any, data: bytes) -> None:  # the link's datagram callback, timed
+            t0 = time.perf_counter_ns()
+            real_rx(peer, data)
+            lat.append(time.perf_counter_ns() - t0)
+
+        d._on_rx = timed_rx  # type: ignore[method-assign]
+        task = asyncio.create_task(d.run(), name="daemon-under-test")
+        port = int((await asyncio.wait_for(up, 10.0)).rsplit(":", 1)[1])
+        sim = SimProcess(tmp_path / "sim.log", mavlink=f"udpout:127.0.0.1:{port}", scenario="hover",
+                         extra=["--duration", "120"])
+        loop = asyncio.get_running_loop()
+        tr, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, remote_addr=("127.0.0.1", port))
+        try:
+            async with sim:
+                for _ in range(600):
+                    if d.target is not None and d.encoder is not None:
+                        break
+                    await asyncio.sleep(0.1)
+                assert d.target == (1, 1)
+                await asyncio.sleep(1.0)
+                lat.clear()
+                lag0 = d.stats.loop_lag_max_ms
+                d.stats.loop_lag_max_ms = 0.0
+                imu0, reb0 = d.stats.imu_samples, d.stats.reboots
+                fz = Fuzzer(2026)
+                t0 = time.perf_counter()
+                sent = bytes_sent = 0
+                while sent < n:
+                    for _ in range(50):
+                        data, _k = fz.datagram()
+                        tr.sendto(data)
+                        bytes_sent += len(data)
+                        sent += 1
+                    await asyncio.sleep(0.004)  # ~12 500 datagrams/s, below the per-peer flood limit
+                fuzz_s = time.perf_counter() - t0
+                imu_fuzz = d.stats.imu_samples - imu0
+                lag_fuzz = d.stats.loop_lag_max_ms
+                lag_p99 = d.stats.as_dict()["loop_lag_p99_ms"]
+                # after the fuzz: the simulator's streams decoded at their rate, the autopilot still followed
+                imu1 = d.stats.imu_samples
+                await asyncio.sleep(1.5)
+                imu_after = d.stats.imu_samples - imu1
+                res = {"datagrams": sent, "bytes": bytes_sent, "fuzz_s": round(fuzz_s, 2),
+                       "imu_during_fuzz": imu_fuzz, "imu_in_1.5s_after": imu_after,
+                       "reboots_declared": d.stats.reboots - reb0, "loop_lag_max_ms": round(lag_fuzz, 2),
+                       "loop_lag_p99_ms": lag_p99, "loop_lag_max_before_ms": round(lag0, 2),
+                       "target": list(d.target) if d.target else None, "handler_errors": d.stats.handler_errors,
+                       "flood_drops": d.counters.rx_flood, "overflow": d.counters.rx_overflow,
+                       "rx_datagrams": d.counters.rx_datagrams,
+                       "autopilot_found": sum(1 for e in events if e.get("what") == "autopilot_found"),
+                       "autopilot_lost": sum(1 for e in events if e.get("what") == "autopilot_lost"),
+                       "task_done": task.done()}
+        finally:
+            tr.close()
+            d.request_stop()
+            async with asyncio.timeout(10.0):
+                rc = await task
+        lat.sort()
+        res["handling_ms"] = {"p50": round(_pct(lat, 0.5), 4), "p99": round(_pct(lat, 0.99), 4),
+                              "max": round(lat[-1] / 1e6, 3) if lat else None, "n": len(lat)}
+        res["rc"] = rc
+        return res
+
+    lg, level, h = _quiet()
+    try:
+        r = asyncio.run(body())
+    finally:
+        _unquiet(lg, level, h)
+    r["log_warnings"] = h.n
+    _record("fuzz_udp", r)
+    assert r["rc"] == 0 and not r["task_done"]
+    assert r["handler_errors"] == 0
+    assert r["target"] == [1, 1] and r["autopilot_found"] == 1 and r["autopilot_lost"] == 0
+    assert r["imu_in_1.5s_after"] > 300  # 250 Hz requested: the stream flows again at its rate
+    assert r["handling_ms"]["p99"] < P99_BOUND_MS, r["handling_ms"]

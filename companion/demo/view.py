@@ -12,6 +12,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from rich import box
 from rich.console import Console, Group
 from rich.live import Live
 from rich.panel import Panel
@@ -23,10 +24,10 @@ MAX_EVENTS_SHOWN = 8
 QUIET_EVENTS = ("contact", "contact_end", "calibration")
 
 
-def _vec(v: Any, fmt: str = "{:+.2f}") -> str:
+def _vec(v: Any, fmt: str = "{:+.2f}", sep: str = ", ") -> str:
     if not v:
         return "-"
-    return "(" + ", ".join(fmt.format(x) if x is not None else "nan" for x in v) + ")"
+    return "(" + sep.join(fmt.format(x) if x is not None else "nan" for x in v) + ")"
 
 
 def _event_line(e: dict[str, Any]) -> str:
@@ -102,16 +103,21 @@ def summarise(res: DemoResult, con: Console) -> None:
     if (out / "contacts.jsonl").exists():
         contacts = [json.loads(x) for x in (out / "contacts.jsonl").read_text().splitlines() if x.strip()]
     hits = [c for c in contacts if c["obstacle"] != "ground"]
-    con.print(f"[bold]{res.spec.scenario}[/]: {len(hits)} impact(s) in the simulator's truth, "
-              f"{len(res.of_type('collision'))} collision event(s) from the companion, wall time {res.wall_s:.1f} s")
-    tab = Table(title="collisions (companion) vs truth")
-    for c in ("t s", "truth onset s", "speed m/s", "point_b m", "truth point_b", "normal", "surface"):
-        tab.add_column(c)
+    con.print(f"[bold]{res.spec.scenario}[/]: {len(hits)} impact(s) in the truth, "
+              f"{len(res.of_type('collision'))} collision event(s) from the companion ({res.wall_s:.1f} s)")
+    tab = Table(title="collisions: companion vs truth", box=box.SIMPLE, padding=(0, 1), pad_edge=False)
+    for c in ("t s", "m/s", "point_b m", "cm", "normal NED", "deg", "class"):
+        tab.add_column(c, no_wrap=True)
     for e in res.of_type("collision"):
         near = min(hits, key=lambda h: abs(h["t_start_s"] - e["t_s"]), default=None)
-        tab.add_row(f"{e['t_s']:.3f}", f"{near['t_start_s']:.4f}" if near else "-",
-                    f"{near['impact_speed_m_s']:.2f}" if near else "-", _vec(e.get("contact_point_b"), "{:+.3f}"),
-                    _vec(near["point_b"], "{:+.3f}") if near else "-", _vec(e.get("plane_normal_ned")),
+        p_b, n_e = e.get("contact_point_b"), e.get("plane_normal_ned")
+        perr = nerr = "-"
+        if near is not None and p_b and n_e:
+            perr = f"{100.0 * math.dist(p_b, near['point_b']):.1f}"
+            dot = sum(a * b for a, b in zip(n_e, near["surface_normal_ned"]))
+            nerr = f"{math.degrees(math.acos(max(-1.0, min(1.0, dot)))):.1f}"
+        tab.add_row(f"{e['t_s']:.3f}", f"{near['impact_speed_m_s']:.2f}" if near else "-",
+                    _vec(p_b, "{:+.2f}", " ").strip("()"), perr, _vec(n_e, "{:+.2f}", " ").strip("()"), nerr,
                     str(e.get("surface_class")))
     con.print(tab)
     for e in res.of_type("reflex") + res.of_type("reflex_end"):
@@ -121,13 +127,12 @@ def summarise(res: DemoResult, con: Console) -> None:
         last = rows[-1]
         p = (last["pos_ned_x"], last["pos_ned_y"], last["pos_ned_z"])
         second = [h for h in hits[1:] if h["impact_speed_m_s"] >= 0.1]
-        con.print(f"final position NED {_vec(p, '{:+.3f}')} m; further impacts at >= 0.1 m/s after the first: "
-                  f"{len(second)}")
+        con.print(f"final position NED {_vec(p, '{:+.3f}')} m; later impacts >= 0.1 m/s: {len(second)}")
     s = res.last_status or {}
     st = s.get("stats") or {}
-    con.print(f"daemon: {st.get('imu_samples', 0)} IMU samples, {st.get('setpoints_sent', 0)} setpoints, "
-              f"{st.get('unsafe_setpoints', 0)} refused as unsafe, loop lag p99 {st.get('loop_lag_p99_ms', 0)} ms; "
-              f"exit codes sim {res.sim_rc}, daemon {res.daemon_rc}")
+    con.print(f"daemon: {st.get('imu_samples', 0)} IMU samples, {st.get('setpoints_sent', 0)} setpoints "
+              f"({st.get('unsafe_setpoints', 0)} unsafe), loop lag p99 {st.get('loop_lag_p99_ms', 0)} ms")
+    con.print(f"exit codes: sim {res.sim_rc}, daemon {res.daemon_rc}")
 
 
 def run_demo_cli(args: argparse.Namespace) -> int:

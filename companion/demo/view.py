@@ -34,8 +34,8 @@ def _event_line(e: dict[str, Any]) -> str:
     t = e.get("t_s") or 0.0
     kind = e.get("type")
     if kind == "collision":
-        return (f"{t:7.3f}  [bold red]collision[/]  point_b {_vec(e.get('contact_point_b'))} m  normal "
-                f"{_vec(e.get('plane_normal_ned'))}  {e.get('surface_class')}")
+        return (f"{t:7.3f}  [bold red]collision[/] point_b {_vec(e.get('contact_point_b'), sep=',')} m "
+                f"n {_vec(e.get('plane_normal_ned'), sep=',')} {e.get('surface_class')}")
     if kind == "reflex":
         return f"{t:7.3f}  [bold yellow]reflex[/] {e.get('reaction')} ({e.get('reason')})"
     if kind == "reflex_end":
@@ -158,7 +158,7 @@ def run_demo_cli(args: argparse.Namespace) -> int:
                 res = asyncio.run(runner.run())
         summarise(res, con)
         if args.out:
-            con.print(f"kept in {out}: truth.csv, contacts.jsonl, sim.tlog, events.jsonl, daemon.log, sim.log")
+            con.print(f"kept in {out}: truth.csv contacts.jsonl sim.tlog events.jsonl *.log")
         if not res.ok:
             con.print(runner.log_tails())
         return 0 if res.ok else 1

@@ -21,6 +21,8 @@ from rich.table import Table
 from companion.demo.orchestrate import DemoResult, DemoRun, DemoSpec
 
 MAX_EVENTS_SHOWN = 8
+_SHORT = {"HIGHRES_IMU": "imu", "ATTITUDE_QUATERNION": "attitude", "LOCAL_POSITION_NED": "position",
+          "ACTUATOR_OUTPUT_STATUS": "outputs", "SERVO_OUTPUT_RAW": "outputs", "EXTENDED_SYS_STATE": "landed"}
 QUIET_EVENTS = ("contact", "contact_end", "calibration")
 
 
@@ -81,7 +83,7 @@ class LiveView:
         t.add_row("force NED", f"{_vec(f)} N   |f| {fn:.2f} N")
         t.add_row("torque NED", f"{_vec(s.get('torque_ned'), '{:+.3f}')} N m")
         rates = s.get("streams_hz") or {}
-        t.add_row("streams", "  ".join(f"{k} {v:g}" for k, v in rates.items()) or "-")
+        t.add_row("streams Hz", "  ".join(f"{_SHORT.get(k, k)} {v:g}" for k, v in rates.items()) or "-")
         st = s.get("stats") or {}
         t.add_row("setpoints", f"{st.get('setpoints_sent', 0)} sent, {st.get('setpoints_resent', 0)} re-sent, "
                   f"loop lag max {st.get('loop_lag_max_ms', 0.0):.1f} ms")

@@ -96,6 +96,7 @@ IMU_GAP_PERIODS = 3  # an IMU sample this many periods late inhibits reflexes (a
 STUCK_SAMPLES = 100  # equal consecutive IMU samples: a frozen sensor (PX4's DataValidator uses the same count)
 BAD_SAMPLES = 3  # consecutive IMU samples the estimator rejects (stale attitude, implausible values, ...)
 RECOVER_SAMPLES = 25  # good consecutive samples before reflexes are enabled again
+IMU_PERIOD_WARMUP = 100  # samples before the stream's period is trusted for the gap check
 STUCK_MOTION = 1e-3  # quaternion components / metres: the autopilot's own estimate moved while the IMU froze
 
 
@@ -210,6 +211,7 @@ class Daemon:
         self._had_estimate = False
         self._rejects: dict[str, int] = {}  # consecutive messages the decoder refused, per quantity
         self._prev_imu_t: float | None = None
+        self._imu_dt_n = 0
         self._imu_period_s = 1.0 / self.ss.imu_hz if self.ss.imu_hz > 0 else 0.02  # vehicle clock, running mean
         self._override = False  # the operator took control away: interaction mode does not grab it back
         self._last_cmd: SetpointCommand | None = None
@@ -422,7 +424,9 @@ class Daemon:
         self._arm_imu_watchdog()
         if self._prev_imu_t is not None:
             dt = s.t_s - self._prev_imu_t
-            if dt > IMU_GAP_PERIODS * self._imu_period_s:
+            self._imu_dt_n += 1
+            # judged once the period is known: the stream starts at the autopilot's default rate, not ours
+            if self._imu_dt_n > IMU_PERIOD_WARMUP and dt > IMU_GAP_PERIODS * self._imu_period_s:
                 self._inhibit(FaultKind.STALE_INPUT, f"{dt * 1e3:.0f} ms without IMU samples (vehicle clock): "
                                                      "reflexes inhibited")
             elif dt > 0.0:  # the stream's own period (an autopilot may send fewer than requested)
@@ -716,6 +720,7 @@ class Daemon:
 
     def _on_reboot(self) -> None:
         self._prev_imu_t = None
+        self._imu_dt_n = 0
         self.stats.reboots += 1
         t = self._t()
         if self.authority is not Authority.AUTOPILOT:

@@ -74,10 +74,10 @@ def to_plain(recs: list[dict[str, Any]]) -> str:
                    for r in recs)
 
 
-def _follow(path: Path, last_seq: int, con: Any) -> None:
+def _follow(path: Path, last_seq: int, size: int, con: Any) -> None:
+    """``size``: the file's size before the table was read (a record appended meanwhile is not missed)."""
     from companion.io.journal import read_journal
 
-    size = path.stat().st_size if path.exists() else 0
     while True:
         time.sleep(FOLLOW_POLL_S)
         now = path.stat().st_size if path.exists() else 0
@@ -90,6 +90,7 @@ def _follow(path: Path, last_seq: int, con: Any) -> None:
                 last_seq = seq
                 s, t, ty, d = row(r)
                 con.print(f"{s:>6} {t:>10} [bold]{ty:<12}[/bold] {d}", highlight=False)
+                con.file.flush()  # a follower piped into tee or grep sees each record at once
 
 
 def run_events(args: argparse.Namespace) -> int:
@@ -99,6 +100,7 @@ def run_events(args: argparse.Namespace) -> int:
     from companion.io.journal import read_journal
 
     path = resolve_journal(Path(args.path))
+    size = path.stat().st_size
     recs = read_journal(path)
     if args.jsonl:
         out = Path(args.jsonl)
@@ -114,9 +116,10 @@ def run_events(args: argparse.Namespace) -> int:
     if args.jsonl:
         con.print(f"wrote {len(recs)} events to {args.jsonl}")
     if args.follow:
+        con.file.flush()
         last = max((r["seq"] for r in recs if isinstance(r.get("seq"), int)), default=0)
         try:
-            _follow(path, last, con)
+            _follow(path, last, size, con)
         except KeyboardInterrupt:
             return 0
     return 0

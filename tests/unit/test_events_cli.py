@@ -59,3 +59,39 @@ def test_rotated_files_are_read_oldest_first(tmp_path: Path, capsys: pytest.Capt
 def test_missing_journal_is_one_line_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["events", str(tmp_path / "nope.jsonl")]) == 2
     assert "no such journal" in capsys.readouterr().err
+
+
+def test_follow_prints_records_as_they_are_appended(tmp_path: Path) -> None:
+    import os
+    import select
+    import subprocess
+    import sys
+    import time
+
+    p = journal(tmp_path)
+    proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "events", str(p), "--follow"],
+                            stdout=subprocess.PIPE, text=True, env=dict(os.environ, COLUMNS="200"))
+    try:
+        assert proc.stdout is not None
+        # GIVEN the table of what is there
+        seen = ""
+        while "└" not in seen:  # the table's last line
+            line = proc.stdout.readline()
+            assert line, "companion events exited"
+            seen += line
+        # WHEN the daemon appends a record (the torn line before it is repaired by the journal)
+        j = Journal(p)
+        j.append({"v": 1, "type": "landing", "t_s": 9.5, "consistent": True, "tilt_deg": 1.0})
+        j.close()
+        # THEN it is printed with its seq, within a few polls
+        deadline = time.monotonic() + 10.0
+        line = ""
+        while "landing" not in line:
+            left = deadline - time.monotonic()
+            # select: a missing line fails the test in 10 s instead of blocking readline forever
+            assert left > 0 and select.select([proc.stdout], [], [], left)[0], "the appended record was not printed"
+            line = proc.stdout.readline()
+        assert line.split()[0] == "4" and "consistent=True" in line
+    finally:
+        proc.kill()
+        proc.wait(timeout=5)

@@ -40,9 +40,8 @@ P_OMEGA_MAX = 13
 P_ATT_C = 14
 P_KW = 15  # 15, 16, 17
 P_IMU = 18  # 18, 19, 20
-P_THR_FAC = 21
-P_MAX_SUB = 22
-P_LEN = 23
+P_MAX_SUB = 21
+P_LEN = 22
 
 # ---- state vector X: position, velocity (NED), quaternion body->NED, body rates, rotor speeds
 X_POS = 0
@@ -58,13 +57,12 @@ C_WD = 5  # 5..7 desired body rates (rate mode) / feed-forward
 C_THRUST = 8  # collective thrust, N
 C_EST_Q = 9  # 9..12 autopilot's attitude estimate
 C_EST_W = 13  # 13..15 autopilot's rate estimate (gyro)
-C_MOTORS = 16  # 16.. direct normalised motor outputs (MODE_DIRECT)
+C_LEN = 16
 
 MODE_OFF = 0  # disarmed: motors stopped
 MODE_ATTITUDE = 1
 MODE_RATES = 2
 MODE_IDLE = 3  # armed on the ground: motors at idle
-MODE_DIRECT = 4  # normalised outputs given per motor
 
 # ---- obstacle rows O
 O_TYPE = 0  # 0 plane (half-space), 1 box
@@ -175,28 +173,6 @@ def _attitude_control(
     m_out[0] = Ia[0] + (w[1] * Iw[2] - w[2] * Iw[1])
     m_out[1] = Ia[1] + (w[2] * Iw[0] - w[0] * Iw[2])
     m_out[2] = Ia[2] + (w[0] * Iw[1] - w[1] * Iw[0])
-
-
-@njit(cache=True)
-def _output_from_omega(P: np.ndarray, omega: float) -> float:
-    rel = (omega / P[P_OMEGA_MAX]) ** 2
-    if rel > 1.0:
-        rel = 1.0
-    f = P[P_THR_FAC]
-    if f < 1e-9:
-        return rel
-    return (-(1.0 - f) + math.sqrt((1.0 - f) ** 2 + 4.0 * f * rel)) / (2.0 * f)
-
-
-@njit(cache=True)
-def _omega_from_output(P: np.ndarray, s: float) -> float:
-    if not s > 0.0:
-        return 0.0  # a stopped motor
-    if s > 1.0:
-        s = 1.0
-    f = P[P_THR_FAC]
-    om = P[P_OMEGA_MAX] * math.sqrt(f * s * s + (1.0 - f) * s)
-    return max(om, P[P_OMEGA_MIN])
 
 
 @njit(cache=True)
@@ -588,10 +564,6 @@ def step(
     elif mode == MODE_IDLE:
         for i in range(n):
             omega_cmd[i] = P[P_OMEGA_MIN]
-        m_cmd_b[:] = 0.0
-    elif mode == MODE_DIRECT:
-        for i in range(n):
-            omega_cmd[i] = _omega_from_output(P, C[C_MOTORS + i])
         m_cmd_b[:] = 0.0
     else:
         _attitude_control(P, inertia, C, m_cmd_b)

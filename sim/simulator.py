@@ -72,7 +72,6 @@ class Simulator:
         P[K.P_ATT_C] = g.att_c
         P[K.P_KW : K.P_KW + 3] = g.att_kw
         P[K.P_IMU : K.P_IMU + 3] = v.imu_pos_b
-        P[K.P_THR_FAC] = v.thrust_model_factor
         P[K.P_MAX_SUB] = ph.max_substeps
         self.P = P
         self.inertia = np.ascontiguousarray(v.inertia_kg_m2, dtype=float)
@@ -113,7 +112,7 @@ class Simulator:
             pos[2] = self._resting_z(scenario.ground_material)
             self.X[K.X_VEL : K.X_VEL + 3] = 0.0
         self.X[K.X_POS : K.X_POS + 3] = pos
-        self.C = np.zeros(K.C_MOTORS + n)
+        self.C = np.zeros(K.C_LEN)
         self.C[K.C_QD] = 1.0
         self.Y = np.zeros(K.Y_LEN)
         self.omega_cmd = np.zeros(n)

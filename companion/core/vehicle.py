@@ -5,10 +5,10 @@ A plain, immutable parameter object built once from a validated vehicle file
 ``tau = B u`` with ``u_i = Omega_i^2`` (paper, Section II-A); the output map
 turns the autopilot's normalised motor output (0..1, or PWM) into rotor speed.
 
-Output map (PX4's THR_MDL_FAC model): for a normalised output ``s`` in [0, 1]
-the rotor's relative thrust is ``rel(s) = fac s^2 + (1 - fac) s`` and its
-speed ``Omega = Omega_max sqrt(rel(s))``; ``fac = 0`` means thrust is linear in
-the output. Collective normalised thrust ``thrust_norm`` (MAVLink
+Output map (PX4's THR_MDL_FAC model, defined once in ``companion.core.rotor_map``):
+for a normalised output ``s`` in [0, 1] the rotor's relative thrust is
+``rel(s) = fac s^2 + (1 - fac) s`` and its speed ``Omega = Omega_max sqrt(rel(s))``;
+``fac = 0`` means thrust is linear in the output. Collective normalised thrust ``thrust_norm`` (MAVLink
 SET_ATTITUDE_TARGET) is the output every motor would get with no attitude
 torque, so the total thrust is ``N k_f Omega_max^2 rel(thrust_norm)`` newtons.
 """
@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import ConvexHull
 
+from companion.core import rotor_map
 from companion.core.frames import G_M_S2, FloatArray
 
 
@@ -116,32 +117,22 @@ class VehicleParams:
         return B
 
     # ------------------------------------------------------------ output mapping
+    # companion.core.rotor_map holds the one definition (PX4's THR_MDL_FAC curve); these bind the vehicle's constants
     def rel_thrust(self, s: float) -> float:
-        """Relative thrust (0..1) of a normalised output ``s`` (0..1)."""
-        s = min(1.0, max(0.0, s))
-        f = self.thrust_model_factor
-        return f * s * s + (1.0 - f) * s
+        """Relative thrust (0..1) of a normalised output ``s`` (clipped to 0..1)."""
+        return rotor_map.rel_thrust(min(1.0, max(0.0, s)), self.thrust_model_factor)
 
     def output_from_rel_thrust(self, rel: float) -> float:
         """Inverse of :meth:`rel_thrust`."""
-        rel = min(1.0, max(0.0, rel))
-        f = self.thrust_model_factor
-        if f < 1e-9:
-            return rel
-        # f s^2 + (1 - f) s - rel = 0, positive root
-        return (-(1.0 - f) + math.sqrt((1.0 - f) ** 2 + 4.0 * f * rel)) / (2.0 * f)
+        return rotor_map.output_from_rel_thrust(rel, self.thrust_model_factor)
 
     def omega_from_output(self, s: float) -> float:
         """Steady rotor speed (rad/s) for a normalised output: 0 (or less) is a stopped motor (disarmed);
         any positive output spins at least at the idle speed."""
-        if not s > 0.0:
-            return 0.0
-        omega = self.omega_max_rad_s * math.sqrt(self.rel_thrust(s))
-        return max(self.omega_min_rad_s, omega)
+        return rotor_map.omega_from_output(s, self.thrust_model_factor, self.omega_min_rad_s, self.omega_max_rad_s)
 
     def output_from_omega(self, omega_rad_s: float) -> float:
-        rel = (omega_rad_s / self.omega_max_rad_s) ** 2
-        return self.output_from_rel_thrust(rel)
+        return rotor_map.output_from_omega(omega_rad_s, self.thrust_model_factor, self.omega_max_rad_s)
 
     def output_from_pwm(self, pwm_us: float) -> float:
         return min(1.0, max(0.0, (pwm_us - self.pwm_min_us) / (self.pwm_max_us - self.pwm_min_us)))

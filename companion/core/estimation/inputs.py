@@ -5,7 +5,7 @@ Control wrench in body axes ``w = [f_b; m_b] = B u``, ``u_i = Omega_i^2``
 
 (b) motor outputs: normalised 0..1 in autopilot output order (the rotor order
     of :class:`VehicleParams`, or ``vehicle.motor_order`` when given) ->
-    ``Omega_cmd = vehicle.omega_from_output(s)`` (idle speed is the floor for any
+    ``Omega_cmd = rotor_map.omega_from_output(s, ...)`` (idle speed is the floor for any
     positive output; 0 or below, as a disarmed autopilot reports, is a stopped rotor).
 (a) thrust setpoint: collective thrust ``T`` -> one virtual rotor with
     ``Omega_cmd = sqrt(T / (N k_f))`` and ``B = [0, 0, -N k_f, 0, 0, 0]^T``, so
@@ -26,6 +26,7 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
+from companion.core import rotor_map
 from companion.core.estimation.enums import InputModel
 from companion.core.frames import FloatArray
 from companion.core.vehicle import VehicleParams
@@ -68,24 +69,11 @@ def motor_commands(vehicle: VehicleParams, outputs: tuple[float, ...]) -> tuple[
 
     Callers check finiteness first. Outputs above 1 saturate; 0 or below mean stopped (disarmed).
     """
-    order = vehicle.motor_order
-    n = vehicle.n_rotors
-    if order:
-        if len(outputs) <= max(order):
-            return None
-        vals = [outputs[j] for j in order]
-    else:
-        if len(outputs) < n:
-            return None
-        vals = list(outputs[:n])
-    return tuple(vehicle.omega_from_output(s) for s in vals)
+    return MotorMap(vehicle).commands(outputs)
 
 
 class MotorMap:
-    """:func:`motor_commands` with the vehicle's constants bound (the per-sample push path).
-
-    Same arithmetic as ``VehicleParams.omega_from_output`` (tests check equality).
-    """
+    """:func:`motor_commands` with the vehicle's constants bound (the per-sample push path)."""
 
     __slots__ = ("_fac", "_n", "_need", "_om_max", "_om_min", "_order")
 
@@ -101,28 +89,9 @@ class MotorMap:
         if len(outputs) < self._need:
             return None
         vals = [outputs[j] for j in self._order] if self._order else outputs[: self._n]
-        f = self._fac
-        om_max = self._om_max
-        om_min = self._om_min
-        sqrt = math.sqrt
-        out = []
-        if f == 0.0:  # thrust linear in the output: f s^2 + (1 - f) s == s exactly
-            for s in vals:
-                if not s > 0.0:
-                    out.append(0.0)  # stopped (a disarmed autopilot reports 0)
-                    continue
-                om = om_max * sqrt(s if s < 1.0 else 1.0)
-                out.append(om if om > om_min else om_min)
-            return tuple(out)
-        g = 1.0 - f
-        for s in vals:
-            if not s > 0.0:
-                out.append(0.0)
-                continue
-            s = min(1.0, max(0.0, s))
-            om = om_max * sqrt(f * s * s + g * s)
-            out.append(om if om > om_min else om_min)
-        return tuple(out)
+        f, om_min, om_max = self._fac, self._om_min, self._om_max
+        omega = rotor_map.omega_from_output
+        return tuple([omega(s, f, om_min, om_max) for s in vals])
 
 
 def setpoint_command(vehicle: VehicleParams, thrust_n: float) -> tuple[float]:
@@ -134,9 +103,8 @@ def motor_commands_batch(vehicle: VehicleParams, outputs: FloatArray) -> FloatAr
     """Vectorised :func:`motor_commands`: (M, n_outputs) -> (M, N) rad/s (inputs finite, wide enough)."""
     order = list(vehicle.motor_order) if vehicle.motor_order else list(range(vehicle.n_rotors))
     s = outputs[:, order]
-    sc = np.clip(s, 0.0, 1.0)
-    f = vehicle.thrust_model_factor
-    rel = f * sc * sc + (1.0 - f) * sc
+    rel = rotor_map.rel_thrust(np.clip(s, 0.0, 1.0), vehicle.thrust_model_factor)
+    # rotor_map.omega_from_output, elementwise: idle floor for a positive output, 0 or below stopped
     omega = np.maximum(vehicle.omega_min_rad_s, vehicle.omega_max_rad_s * np.sqrt(rel))
     return np.where(s <= 0.0, 0.0, omega)
 

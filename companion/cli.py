@@ -15,6 +15,7 @@ from pathlib import Path
 from companion.config.errors import ConfigError
 from companion.replay.cli import add_replay_parser
 from companion.runtime.events_cli import add_events_parser
+from companion.runtime.fleet import add_fleet_parser
 
 log = logging.getLogger("companion")
 
@@ -199,6 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_report)
     add_replay_parser(sub)
     add_events_parser(sub)
+    add_fleet_parser(sub)
     return p
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import json
 import re
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -290,6 +291,18 @@ def test_through_a_router_as_ros2_bridges_run(tmp_path: Path) -> None:
             await in_thread(events.wait, lambda it: len(it) >= 1, 10.0)
             (ok, st), = await in_thread(query, client, f"{ROOT}/status")
             assert ok and st["zenoh"]["subscribed"] and st["zenoh"]["cursor_seq"] >= 1
+            # and `companion fleet --once` (a client of the same router) lists the vehicle as up
+            proc = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "companion.cli", "fleet", "--once", "--zenoh-connect", endpoint(port),
+                "--settle", "0.5", stdout=asyncio.subprocess.PIPE)
+            try:
+                async with asyncio.timeout(20.0):
+                    out, _ = await proc.communicate()
+            finally:
+                if proc.returncode is None:
+                    proc.kill()
+            snap = json.loads(out)
+            assert snap["vehicles"][VEHICLE]["alive"] and snap["vehicles"][VEHICLE]["status"]["vehicle_id"] == VEHICLE
         finally:
             await stop(d, task)
 
@@ -301,4 +314,58 @@ def test_through_a_router_as_ros2_bridges_run(tmp_path: Path) -> None:
         assert first == read_journal(tmp_path / "j.jsonl")[0]
     finally:
         client.close()
+        router.close()
+
+
+def test_fleet_two_vehicles_one_subscriber(tmp_path: Path) -> None:
+    from companion.runtime.fleet import FleetView
+
+    # GIVEN a router, and two daemons with their simulators, vehicles quad-a and quad-b, connected to it
+    port = free_port()
+    router = open_session(listen=[endpoint(port)], extra={"mode": "router"})
+    events = Recorder(router, "companion/*/event/**")
+
+    async def body() -> dict[str, Any]:
+        daemons = []
+        for name in ("quad-a", "quad-b"):
+            (tmp_path / name).mkdir()
+            daemons.append(await start(daemon_config(tmp_path / name, f'zenoh.connect=["{endpoint(port)}"]',
+                                                     f'vehicle.vehicle_id="{name}"', "zenoh.wrench_hz=0")))
+        view = await in_thread(FleetView, connect=[endpoint(port)])
+        try:
+            sims = [SimProcess(tmp_path / f"sim-{i}.log", mavlink=f"udpout:127.0.0.1:{mp}", scenario="wall",
+                               speed=2.0, extra=["--duration", "6"]) for i, (_, _, _, mp) in enumerate(daemons)]
+            async with sims[0], sims[1]:
+                # WHEN both fly into their walls
+                for _, w, _, _ in daemons:
+                    await w.wait(is_("collision"), 40.0)
+                await in_thread(view.refresh)
+                snap = view.snapshot()
+                await sims[0].wait(30.0)
+                await sims[1].wait(30.0)
+        finally:
+            for d, _, task, _ in daemons:
+                await stop(d, task)
+        # THEN the view saw both come up (liveliness) and go
+        await asyncio.sleep(0.5)
+        gone = view.snapshot()
+        await in_thread(view.close)
+        return {"snap": snap, "gone": gone}
+
+    try:
+        r = asyncio.run(body())
+        snap = r["snap"]
+        assert set(snap["vehicles"]) == {"quad-a", "quad-b"}
+        for v in snap["vehicles"].values():
+            assert v["alive"] and v["status"]["link_health"]["autopilot_present"] and v["surfaces"] >= 1
+        # the merged contact map holds both walls, each labelled with its vehicle
+        assert {c["vehicle"] for c in snap["contacts"]} == {"quad-a", "quad-b"}
+        assert not any(v["alive"] for v in r["gone"]["vehicles"].values())
+        # one subscriber heard both vehicles' events, each vehicle's numbered from 1 without a gap
+        for name in ("quad-a", "quad-b"):
+            seqs = [p["seq"] for k, p, _ in events.items if k.startswith(f"companion/{name}/")]
+            assert seqs == list(range(1, len(seqs) + 1)) and len(seqs) >= 4
+            assert [p for k, p, _ in events.items if k.startswith(f"companion/{name}/")] == \
+                read_journal(tmp_path / name / "j.jsonl")
+    finally:
         router.close()

@@ -64,6 +64,13 @@ MODE_ATTITUDE = 1
 MODE_RATES = 2
 MODE_IDLE = 3  # armed on the ground: motors at idle
 
+# ---- the simulated autopilot's position controller (5)
+# Lowest upward force it asks for, a fraction of the weight (PX4's MPC_THR_MIN is of this order): it keeps
+# attitude authority in a fast descent. The companion's envelope uses its own, higher floor
+# (EnvelopeParams.thrust_min_frac 0.15); tests/unit/test_position_law_agreement.py checks that the two laws
+# agree with the floors and the tilt limits set alike.
+POS_THRUST_MIN_FRAC = 0.1
+
 # ---- obstacle rows O
 O_TYPE = 0  # 0 plane (half-space), 1 box
 O_P0 = 1  # plane point / box centre, NED
@@ -677,8 +684,8 @@ def position_control(
         f[a] = mass * (a_d[a] - kd[a] * (vel[a] - v_d[a]) - kp[a] * (pos[a] - r_d[a]))
     f[2] -= mass * g
     up = -f[2]
-    if up < 0.1 * mass * g:
-        up = 0.1 * mass * g
+    if up < POS_THRUST_MIN_FRAC * mass * g:
+        up = POS_THRUST_MIN_FRAC * mass * g
         f[2] = -up
     horiz = math.sqrt(f[0] * f[0] + f[1] * f[1])
     max_h = up * math.tan(tilt_max_rad)

@@ -146,15 +146,16 @@ class MavCodec:
         if self.signing_key is not None:
             parser.signing.timestamp = max(parser.signing.timestamp, signing_timestamp_now())
         truncated = 0
+        budget = _Budget()
         try:
-            msgs = _parse(parser, data)
-            while datagram and parser.buf_len() > 0:
+            msgs = _parse(parser, data, budget)
+            while datagram and parser.buf_len() > 0 and budget.left > 0:
                 # a frame start with too few bytes left in the datagram: false (or cut); look behind it
                 truncated += 1
-                parser.buf = parser.buf[parser.buf_index + 1:]
-                parser.buf_index = 0
+                budget.left -= 1
+                parser.buf_index += 1
                 parser.expected_length = mav.HEADER_LEN_V1 + 2
-                msgs += _parse(parser, b"")
+                msgs += _parse(parser, b"", budget)
         except Exception:  # robust mode should never raise; if it does, drop this input, keep serving
             log.exception("parser failed on %d bytes", len(data))
             c.rx_malformed += 1
@@ -200,30 +201,45 @@ class MavCodec:
 
 _BACKTRACK_REASONS = ("invalid MAVLink CRC", "invalid MAVLink message length", "invalid incompat_flags",
                       "Unable to unpack MAVLink header", "Unable to unpack MAVLink CRC")
+# false frame starts searched behind, per received datagram / read: each costs a decode attempt (~5 us), so
+# input made of start markers would otherwise cost ~30 times more than plain garbage; beyond the budget the
+# rest of that input is parsed as pymavlink does (the span skipped)
+MAX_BACKTRACKS = 32
 
 
-def _parse(parser: MAVLink, data: bytes) -> list[Message]:
+class _Budget:
+    __slots__ = ("left",)
+
+    def __init__(self) -> None:
+        self.left = MAX_BACKTRACKS
+
+
+def _parse(parser: MAVLink, data: bytes, budget: _Budget) -> list[Message]:
     """``parser.parse_buffer(data)``, resynchronising after a false frame start.
 
     pymavlink consumes a whole frame's worth of bytes (the length its first bytes declare) before it
     finds the frame invalid, and goes on after them: the valid frames inside that span were lost
     (up to ~280 bytes each time; in noise, one false start leads into the next). Here, a span whose
     frame failed its CRC or framing checks, or whose id is unknown (its CRC cannot be checked), is
-    parsed again from the byte after its start marker. A span that passed its CRC (a real frame, e.g.
-    with a bad signature) is never searched for frames inside it.
+    parsed again from the byte after its start marker (up to ``MAX_BACKTRACKS`` times per input). A span
+    that passed its CRC (a real frame, e.g. with a bad signature) is never searched for frames inside it.
     """
     out: list[Message] = []
     m = parser.parse_char(data)
     while m is not None:
         out.append(m)
         mid = m.get_msgId()
-        if mid in (mav.MAVLINK_MSG_ID_BAD_DATA, mav.MAVLINK_MSG_ID_UNKNOWN):
+        if budget.left > 0 and mid in (mav.MAVLINK_MSG_ID_BAD_DATA, mav.MAVLINK_MSG_ID_UNKNOWN):
             span = getattr(m, "data", None)
             reason = str(getattr(m, "reason", "")) if mid == mav.MAVLINK_MSG_ID_BAD_DATA else "unknown"
-            if (span is not None and len(span) > 1
-                    and (reason == "unknown" or reason.startswith(_BACKTRACK_REASONS))):
-                parser.buf = bytearray(span[1:]) + parser.buf[parser.buf_index:]
-                parser.buf_index = 0
+            n = len(span) if span is not None else 0
+            if n > 1 and (reason == "unknown" or reason.startswith(_BACKTRACK_REASONS)):
+                budget.left -= 1
+                if parser.buf_index >= n:
+                    parser.buf_index -= n - 1  # the span is still in the buffer, just behind the read position
+                else:  # the parser emptied its buffer after the span: put the span back
+                    parser.buf = bytearray(span[1:]) + parser.buf[parser.buf_index:]
+                    parser.buf_index = 0
                 parser.expected_length = mav.HEADER_LEN_V1 + 2
         m = parser.parse_char(b"")
     return out

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import gc
+import heapq
 import json
 import logging
 import math
@@ -168,6 +169,7 @@ def _fuzz_run(n_frames: int, seed: int) -> dict[str, Any]:
         stream_sent = 0
         stream_lag_max = 0
         frames = datagrams = 0
+        slowest: list[tuple[int, int, bytes, bool]] = [(0, -i, b"", False) for i in range(5)]
         rss0 = _rss_mb()
         mem_samples: list[tuple[int, float]] = []
         t_start = time.perf_counter()
@@ -180,7 +182,10 @@ def _fuzz_run(n_frames: int, seed: int) -> dict[str, Any]:
             peer = stream if on_stream else ap_peer
             t0 = pc()
             d._on_rx(peer, data)
-            lat_fuzz.append(pc() - t0)
+            dt_ns = pc() - t0
+            lat_fuzz.append(dt_ns)
+            if dt_ns > slowest[0][0]:
+                heapq.heapreplace(slowest, (dt_ns, datagrams, data, on_stream))
             # resync: the next valid frame is decoded (a datagram at once; a byte stream: no probe ever lost,
             # some held while a false frame start waits for the bytes its length field announced)
             if on_stream:
@@ -221,6 +226,18 @@ def _fuzz_run(n_frames: int, seed: int) -> dict[str, Any]:
             gc.collect()
             snaps.append(tracemalloc.get_traced_memory()[0])
         tracemalloc.stop()
+        # the slowest datagrams, sent again on their own (same peer kind, five times): is it the input or the machine?
+        retimed = []
+        for dt_ns, _i, data, on_st in sorted(slowest, reverse=True):
+            if not data:
+                continue
+            again = []
+            for _ in range(5):
+                t0 = pc()
+                d._on_rx(stream if on_st else ap_peer, data)
+                again.append(pc() - t0)
+            retimed.append({"ms": round(dt_ns / 1e6, 3), "again_max_ms": round(max(again) / 1e6, 3),
+                            "bytes": len(data), "head": data[:10].hex()})
         # after the fuzz: clean data flows, setpoints are built and sent again
         sp0 = len(link.setpoint_frames)
         imu0 = d.stats.imu_samples
@@ -244,13 +261,13 @@ def _fuzz_run(n_frames: int, seed: int) -> dict[str, Any]:
             "fuzz_kinds": dict(sorted(fz.counts.items())),
             "fuzz_handling_ms": stats(lat_fuzz), "valid_tick_handling_ms": stats(lat_valid),
             "clean_tick_handling_ms": stats(lat_clean),
-            "fuzz_over_1ms": sum(1 for x in lat_fuzz if x > 1_000_000),
+            "fuzz_over_1ms": sum(1 for x in lat_fuzz if x > 1_000_000), "slowest_datagrams": retimed,
             "datagram_resync_failures": dgram_resync_fail,
             "stream_probes_sent": stream_sent, "stream_probes_lost": stream_lost,
-            "stream_probes_held_max": stream_lag_max,
+            "stream_probes_behind_max": stream_lag_max,
             "rss_mb_start": round(rss0, 1), "rss_mb_samples": mem_samples,
             "traced_bytes_after_windows": snaps, "events_during_fuzz": events_total,
-            "reboots_declared": d.stats.reboots, "mode_changes": d.stats.events,
+            "reboots_declared": d.stats.reboots,
             "handler_errors": d.stats.handler_errors, "link_drops": d.counters.drops(),
             "rx_frames_valid": d.counters.rx_frames,
             "target": list(d.target) if d.target else None,

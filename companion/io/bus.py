@@ -2,8 +2,8 @@
 
 Threads and who owns what:
 
-- the asyncio loop (the daemon) only *offers*: :meth:`Bus.offer_event` appends the journaled
-  record to a bounded in-memory outbox under a lock (microseconds, never blocks on Zenoh), and
+- the asyncio loop (the daemon) only *offers*: :meth:`Bus.offer_event` hands the journaled
+  record to a bounded in-memory outbox (about a microsecond, no lock shared with the thread), and
   :meth:`Bus.offer_wrench` puts the estimate into a keep-latest slot, decimated to ``wrench_hz``
   on the vehicle's clock (exact rates, no timer);
 - one publisher thread (``zenoh-bus``) does every ``put``: events on reliable publishers with
@@ -29,6 +29,7 @@ import contextlib
 import json
 import logging
 import math
+import queue
 import struct
 import threading
 import time
@@ -122,6 +123,17 @@ def _dumps(d: Any) -> bytes:
     return json.dumps(d, separators=(",", ":"), allow_nan=False).encode()
 
 
+def _clean(d: Any) -> Any:
+    """Non-finite floats as null (JSON has none), recursively: status and contacts are built from live state."""
+    if isinstance(d, float):
+        return d if math.isfinite(d) else None
+    if isinstance(d, dict):
+        return {k: _clean(v) for k, v in d.items()}
+    if isinstance(d, list | tuple):
+        return [_clean(v) for v in d]
+    return d
+
+
 def _finite(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
@@ -185,60 +197,94 @@ class BusStats:
 class Outbox:
     """Events from the loop to the publisher thread: bounded, in ``seq`` order.
 
-    Policy: an event is never dropped. The outbox holds at most ``capacity`` records; beyond that
-    a record is not kept in memory (``spilled``) because it is already in the journal, from which
+    Policy: an event is never dropped. The outbox holds at most ``capacity`` records in memory;
+    beyond that a record is not kept (``spilled``) because it is already in the journal, from which
     the publisher thread re-reads it by ``seq`` when its turn comes. Without a journal a spilled
     record is lost and counted (``events_lost``).
+
+    The loop side shares no Python lock with the publisher thread: records and wake-ups go through a
+    ``queue.SimpleQueue`` (C, ``put`` never blocks), the wrench is one attribute (an atomic store).
+    A lock shared with a thread that the OS can preempt while holding it would stall the loop.
     """
 
     def __init__(self, capacity: int, journal_path: Path | None, start_seq: int, stats: BusStats) -> None:
         self.capacity = capacity
         self.journal_path = journal_path
-        self.cursor = start_seq  # the last seq published (or given up on without a journal)
-        self.last_offered = start_seq
+        self.cursor = start_seq  # the last seq published (or given up on without a journal); publisher thread
+        self.last_offered = start_seq  # loop side
         self.stats = stats
-        self.cond = threading.Condition()
-        self._q: deque[dict[str, Any]] = deque()
+        self._in: queue.SimpleQueue[dict[str, Any] | None] = queue.SimpleQueue()  # None: a wake-up
+        self._held = 0  # records in memory: incremented by the loop ...
+        self._released = 0  # ... and by the publisher thread when it lets one go (each int has one writer)
+        self._q: deque[dict[str, Any]] = deque()  # publisher thread only
         self._backlog: deque[dict[str, Any]] = deque()  # re-read from the journal, publisher thread only
         self._local_seq = start_seq
         self.wrench: tuple[float, Any, Any] | None = None  # keep-latest slot: (t_s, force_ned, torque_ned)
 
+    # ---------------------------------------------------------------- loop side
     def offer(self, rec: dict[str, Any]) -> None:
-        """Loop side: O(1), a short lock, never waits for Zenoh."""
-        with self.cond:
-            if "seq" not in rec:  # no journal: the bus numbers the events itself
-                self._local_seq += 1
-                rec = {**rec, "seq": self._local_seq}
-            self.stats.events_offered += 1
-            self.last_offered = int(rec["seq"])
-            if len(self._q) >= self.capacity:
-                self.stats.events_spilled += 1
-            else:
-                self._q.append(rec)
-            self.cond.notify()
+        """O(1), no lock shared with the publisher thread, never waits for Zenoh."""
+        if "seq" not in rec:  # no journal: the bus numbers the events itself
+            self._local_seq += 1
+            rec = {**rec, "seq": self._local_seq}
+        self.stats.events_offered += 1
+        if self._held - self._released >= self.capacity:
+            self.stats.events_spilled += 1
+        else:
+            self._held += 1
+            self._in.put(rec)
+        # after the put: a publisher that sees the new seq finds the record in memory, not only on disk
+        self.last_offered = int(rec["seq"])
+        self._in.put(None)
 
     def offer_wrench(self, w: tuple[float, Any, Any]) -> None:
-        with self.cond:
-            if self.wrench is not None:
-                self.stats.wrench_replaced += 1
-            self.wrench = w
-            self.cond.notify()
+        if self.wrench is not None:
+            self.stats.wrench_replaced += 1
+        self.wrench = w
+        self._in.put(None)
+
+    def wake(self) -> None:
+        """Any thread: the publisher thread looks again (a subscriber appeared, stopping)."""
+        self._in.put(None)
 
     @property
     def pending(self) -> int:
         return self.last_offered - self.cursor
 
+    # ---------------------------------------------------------------- publisher side
+    def wait(self, timeout_s: float) -> None:
+        """Until something was offered or ``timeout_s``; what arrived is moved to the private deque."""
+        try:
+            item = self._in.get(timeout=timeout_s)
+        except queue.Empty:
+            return
+        while True:
+            if item is not None:
+                self._q.append(item)
+            try:
+                item = self._in.get_nowait()
+            except queue.Empty:
+                return
+
+    def take_wrench(self) -> tuple[float, Any, Any] | None:
+        w, self.wrench = self.wrench, None
+        return w
+
+    def _pop(self) -> None:
+        self._q.popleft()
+        self._released += 1
+
     def peek(self) -> dict[str, Any] | None:
-        """Publisher side: the record with seq ``cursor + 1``, from memory or the journal."""
+        """The record with seq ``cursor + 1``, from memory or the journal."""
+        self.wait(0.0)
         want = self.cursor + 1
-        with self.cond:
-            while self._q and int(self._q[0]["seq"]) < want:
-                self._q.popleft()
-            if self._q and int(self._q[0]["seq"]) == want:
-                return self._q[0]
-            if want > self.last_offered:
-                return None
-            upto = int(self._q[0]["seq"]) if self._q else self.last_offered + 1
+        while self._q and int(self._q[0]["seq"]) < want:
+            self._pop()
+        if self._q and int(self._q[0]["seq"]) == want:
+            return self._q[0]
+        if want > self.last_offered:
+            return None
+        upto = int(self._q[0]["seq"]) if self._q else self.last_offered + 1
         while self._backlog and int(self._backlog[0]["seq"]) < want:
             self._backlog.popleft()
         if not self._backlog and self.journal_path is not None:
@@ -251,18 +297,18 @@ class Outbox:
             return rec
         # not in memory and not on disk: give up on it, say so, go on with the next one
         nxt = int(self._backlog[0]["seq"]) if self._backlog else upto
-        with self.cond:
-            self.stats.events_lost += nxt - want
-            self.cursor = nxt - 1
+        self.stats.events_lost += nxt - want
+        self.cursor = nxt - 1
         log.warning("events %d..%d are in neither the outbox nor a journal: not published", want, nxt - 1)
         return self.peek()
 
     def done(self, rec: dict[str, Any]) -> None:
-        with self.cond:
-            self.cursor = int(rec["seq"])
-            if rec.pop("_from_journal", False):
-                self.stats.events_from_journal += 1
-            self.stats.events_published += 1
+        self.cursor = int(rec["seq"])
+        if rec.pop("_from_journal", False):
+            self.stats.events_from_journal += 1
+        elif self._q and self._q[0] is rec:
+            self._pop()
+        self.stats.events_published += 1
 
 
 class Bus:
@@ -384,8 +430,7 @@ class Bus:
         self._wake()
 
     def _wake(self) -> None:
-        with self.outbox.cond:
-            self.outbox.cond.notify()
+        self.outbox.wake()
 
     def _matching(self) -> bool:
         # Zenoh's routing tables are shared by the session's publishers: once one event publisher
@@ -415,12 +460,11 @@ class Bus:
     def _publisher(self) -> None:
         ob = self.outbox
         while True:
-            with ob.cond:
-                while not self._stopping and ob.wrench is None and not (ob.pending > 0 and self._matching()):
-                    ob.cond.wait(PUBLISHER_IDLE_S)
-                if self._stopping:
-                    return
-                wrench, ob.wrench = ob.wrench, None
+            if ob.wrench is None and not (ob.pending > 0 and self._matching()):
+                ob.wait(PUBLISHER_IDLE_S)
+            if self._stopping:
+                return
+            wrench = ob.take_wrench()
             if wrench is not None and self._wrench_pub is not None:
                 try:
                     self._wrench_pub.put(encode_wrench(wrench[0], wrench[1], wrench[2], self.zs.wrench_encoding))
@@ -443,9 +487,8 @@ class Bus:
                     time.sleep(PUBLISHER_IDLE_S)
                     break
                 ob.done(rec)
-                with ob.cond:
-                    if ob.wrench is not None:
-                        break  # the wrench stream is not starved by a backlog of events
+                if ob.wrench is not None:
+                    break  # the wrench stream is not starved by a backlog of events
 
     # ------------------------------------------------------------------ queries (Zenoh threads)
     def _reply(self, query: zenoh.Query, key: str, payload: bytes | None, error: str | None = None) -> None:
@@ -476,7 +519,7 @@ class Bus:
                 d = fn()
                 if what == "status":
                     d = {**d, "versions": versions(), "zenoh": self.health()}
-                self._submit_reply(query, key, _dumps(d))
+                self._submit_reply(query, key, _dumps(_clean(d)))
             except Exception as e:  # a reply, never a crash in the loop
                 log.exception("%s query failed", what)
                 self._submit_reply(query, key, None, f"{type(e).__name__}: {e}")

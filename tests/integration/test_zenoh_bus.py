@@ -202,9 +202,9 @@ def test_outage_loses_nothing_and_repeats_nothing(tmp_path: Path) -> None:
     assert seqs == list(range(1, len(seqs) + 1))
     assert len(first) >= 5 and len(second) >= 1
     assert first + second == journal[:len(seqs)]
-    # the loop stayed responsive: no Zenoh call blocked it (p99 of the loop's wake-up lag; the max is
-    # left to the machine's load, which also stalls the simulator)
-    assert d.stats.as_dict()["loop_lag_p99_ms"] < 20.0
+    # the loop stayed responsive (p99 of its wake-up lag, a gross check: the machine's load shows here too;
+    # test_zenoh_absent_costs_the_control_path_nothing times the loop's calls into the bus themselves)
+    assert d.stats.as_dict()["loop_lag_p99_ms"] < 50.0
 
 
 def test_commands_when_enabled_and_refused_by_access_control(tmp_path: Path) -> None:
@@ -251,10 +251,21 @@ def test_commands_when_enabled_and_refused_by_access_control(tmp_path: Path) -> 
 def test_zenoh_absent_costs_the_control_path_nothing(tmp_path: Path) -> None:
     # GIVEN the daemon publishing the wrench at 250 Hz to a connect endpoint nobody serves
     port = free_port()
+    calls_ms: list[float] = []  # every call the loop makes into the bus
+
+    def timed(fn: Any) -> Any:
+        def wrapper(*a: Any) -> None:
+            t0 = time.perf_counter()
+            fn(*a)
+            calls_ms.append((time.perf_counter() - t0) * 1e3)
+        return wrapper
 
     async def body() -> Daemon:
         d, w, task, mav_port = await start(daemon_config(tmp_path, f'zenoh.connect=["{endpoint(port)}"]',
                                                          "zenoh.wrench_hz=250"))
+        assert d.bus is not None
+        d.bus.offer_wrench = timed(d.bus.offer_wrench)  # type: ignore[method-assign]
+        d.bus.offer_event = timed(d.bus.offer_event)  # type: ignore[method-assign]
         try:
             sim = SimProcess(tmp_path / "sim.log", mavlink=f"udpout:127.0.0.1:{mav_port}", scenario="wall",
                              speed=1.0, extra=["--duration", "4"])
@@ -268,10 +279,18 @@ def test_zenoh_absent_costs_the_control_path_nothing(tmp_path: Path) -> None:
         return d
 
     d = asyncio.run(body())
-    # THEN the IMU stream was handled at its rate, the loop never waited on Zenoh, the wrench went out
+    # THEN the IMU stream was handled at its rate and the wrench went out (into the void, no error)
     assert d.stats.imu_samples > 0.9 * 250 * 4
-    assert d.stats.as_dict()["loop_lag_p99_ms"] < 20.0
     assert d.bus is not None and d.bus.stats.put_errors == 0 and d.bus.stats.wrench_published > 500
+    # and the loop never waited on Zenoh: no call into the bus blocks (a put, an open or a close in the loop
+    # would take tens to hundreds of ms with nobody there). Alone each call is ~1-70 us (bench_zenoh); the
+    # bounds leave room for the GIL handoff to the bus's thread, which on a loaded 2-core machine can cost
+    # ~2 ms now and then (docs/ZENOH.md, known limits)
+    assert len(calls_ms) > 300
+    calls_ms.sort()
+    assert calls_ms[int(0.99 * len(calls_ms))] < 5.0 and calls_ms[-1] < 50.0, calls_ms[-10:]
+    # a gross check on the loop itself (its wake-up lag includes the machine's load)
+    assert d.stats.as_dict()["loop_lag_p99_ms"] < 50.0
 
 
 def test_through_a_router_as_ros2_bridges_run(tmp_path: Path) -> None:
@@ -369,3 +388,29 @@ def test_fleet_two_vehicles_one_subscriber(tmp_path: Path) -> None:
                 read_journal(tmp_path / name / "j.jsonl")
     finally:
         router.close()
+
+
+def test_companion_demo_wall_publishes_over_zenoh(tmp_path: Path) -> None:
+    from companion.demo.orchestrate import DemoRun, DemoSpec
+
+    # GIVEN `companion demo`'s two processes, the daemon started with --zenoh-connect to this process
+    port = free_port()
+    peer = open_session(listen=[endpoint(port)])
+    events = Recorder(peer, f"{ROOT}/event/**")
+    alive = LivelinessWatch(peer, f"{ROOT}/alive")
+    spec = DemoSpec(scenario="wall", reaction="stop", speed=2.0, duration_s=6.0,
+                    daemon_args=("--zenoh-connect", endpoint(port)))
+    try:
+        res = asyncio.run(DemoRun(spec, tmp_path, verbose=False).run())
+        assert res.ok, res
+        # THEN the journal of the `companion run` process is exactly what this subscriber heard
+        got = events.payloads
+        assert got == res.events and [p["seq"] for p in got] == list(range(1, len(got) + 1))
+        assert {"collision", "mode_change", "link"} <= {p["type"] for p in got}
+        coll = next(p for p in got if p["type"] == "collision")
+        assert not documented_fields()["collision"] - set(coll)
+        # and its token came and went with the process (SIGINT: the bus flushed and closed)
+        alive.wait_for((f"{ROOT}/alive", "put"), 1.0)
+        alive.wait_for((f"{ROOT}/alive", "delete"), 5.0)
+    finally:
+        peer.close()

@@ -132,10 +132,6 @@ class Driver:
         """An attitude and a position have been seen: a tick can build a vehicle state."""
         return self._att is not None and self._pos is not None
 
-    @property
-    def collision_pending(self) -> bool:
-        return bool(self._pending)
-
     # ------------------------------------------------------------------ tick
     def state(self, t_s: float) -> VehicleState | None:
         if self._att is None or self._pos is None:

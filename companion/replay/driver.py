@@ -158,13 +158,9 @@ def _feed(samples: Iterable[object], push: Callable[[InputSample], object], step
 
 
 def _signal(sv: Supervisor) -> float:
-    """max_i |LPF_det(f_i) - LPF_base(f_i)|, the band-passed force the supervisor compares with f_c (18).
-    (read from the supervisor's filter state: there is no public accessor)"""
-    fd = getattr(sv, "_f_det", None)
-    fb = getattr(sv, "_f_base", None)
-    if fd is None or fb is None:
-        return math.nan
-    return max(abs(fd[0] - fb[0]), abs(fd[1] - fb[1]), abs(fd[2] - fb[2]))
+    """max_i |LPF_det(f_i) - LPF_base(f_i)|, the band-passed force the supervisor compares with f_c (18)."""
+    s = sv.detection_signal_ned
+    return max(abs(s[0]), abs(s[1]), abs(s[2]))
 
 
 def _reset_pipeline(pipe: Pipeline) -> None:

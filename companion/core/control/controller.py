@@ -213,7 +213,6 @@ class InteractionController:
         self._still_since = -1.0
         self._speed_t = -1.0
         self._speed_f = math.sqrt(sum(v * v for v in s.vel_ned))
-        self._collision = c
         r = s.pos_ned
         kind = self.p.reaction
         if kind is ReactionKind.STOP:

@@ -41,7 +41,6 @@ BoolArray = npt.NDArray[np.bool_]
 REASONS: tuple[RejectReason, ...] = tuple(RejectReason)
 _CODE = {r: i for i, r in enumerate(REASONS)}
 ACCEPTED = -1
-_LAG_ITERS: list[int] = []  # reject_code of a sample that produced an estimate
 _E3 = np.array([0.0, 0.0, 1.0])
 
 

@@ -1,0 +1,57 @@
+"""Collision detection, paper (18), with hysteresis.
+
+``CD = 1`` if any NED axis of the band-passed force ``s = f_det - f_base``
+(:class:`~companion.core.supervision.filters.WrenchFilters`) exceeds ``f_c,i``. After a
+detection the detector is disarmed; it re-arms once ``max_i |s_i| / f_c,i < 1/2`` has held for
+``rearm_s``, so impacts closer together than that are one collision. Optionally a much
+stronger new impact (``retrigger_ratio`` x ``f_c``) triggers without re-arming (a strong knock
+while a contact still chatters).
+"""
+
+from __future__ import annotations
+
+import math
+
+from companion.core.frames import Vec3
+
+REARM_RATIO = 0.5  # of f_c: the band-passed force must fall below this to re-arm
+
+
+def threshold_ratio(s_ned: Vec3, f_c_n: tuple[float, float, float]) -> float:
+    """``max_i |s_i| / f_c,i``: (18) fires at 1."""
+    return max(abs(s_ned[0]) / f_c_n[0], abs(s_ned[1]) / f_c_n[1], abs(s_ned[2]) / f_c_n[2])
+
+
+class CollisionDetector:
+    """The hysteresis of (18): armed / disarmed, re-armed after ``rearm_s`` of quiet."""
+
+    __slots__ = ("_below_since", "_last_detect_t", "armed", "rearm_s", "retrigger_ratio")
+
+    def __init__(self, rearm_s: float, retrigger_ratio: float = math.inf) -> None:
+        self.rearm_s = rearm_s
+        self.retrigger_ratio = retrigger_ratio
+        self.reset()
+
+    def reset(self) -> None:
+        self.armed = True
+        self._below_since = -1.0
+        self._last_detect_t = -math.inf
+
+    def update(self, t_s: float, ratio: float, busy: bool) -> bool:
+        """One airborne sample with the threshold ratio of (18); True: a new collision starts here.
+
+        ``busy``: an impact is still being measured (no new one starts)."""
+        if ratio < REARM_RATIO:
+            if self._below_since < 0.0:
+                self._below_since = t_s
+            if not self.armed and t_s - self._below_since >= self.rearm_s:
+                self.armed = True
+        else:
+            self._below_since = -1.0
+        # a strong new impact while a contact still chatters (never quiet long enough to re-arm)
+        strong = ratio >= self.retrigger_ratio and t_s - self._last_detect_t >= self.rearm_s
+        if (self.armed or strong) and ratio >= 1.0 and not busy:
+            self._last_detect_t = t_s
+            self.armed = False
+            return True
+        return False

@@ -1,0 +1,258 @@
+"""One collision from detection to its event: isolation (19), then the pulse for classification.
+
+At detection the impact's impulse (force and torque, baseline removed) is summed over
+``isolation_window_s`` in body axes (from the impact's first sample to the one after detection:
+the gyro's interval average spreads the momentum jump over two samples), then (19) against the
+hull gives the contact point and the plane: a :class:`Detection` for reflexes at once. The force
+pulse along the normal is then followed until it ends (below 5 % of its peak for two samples, or
+``pulse_window_max_s``), and its shape classifies the surface
+(:mod:`companion.core.supervision.classify`): the :class:`CollisionEvent`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core.frames import FloatArray, Mat3, Quat, Vec3, mat_t_vec_f, mat_vec_f, rot_f
+from companion.core.supervision.classify import classify, pulse_features
+from companion.core.supervision.events import CollisionEvent, Event, FaultEvent, FaultKind, SupervisorSettings
+from companion.core.supervision.filters import WrenchFilters
+from companion.core.supervision.isolation import isolate
+from companion.core.vehicle import VehicleParams
+
+log = logging.getLogger(__name__)
+
+ONSET_SHARE = 0.5  # of f_c: the sample before the detection belongs to the impact when its innovation exceeds this
+HULL_MISS_MAX_M = 0.05  # the line of action passing farther from the hull: isolation failed (confidence 0)
+CONFIDENCE_SIGNAL_SCALE = 3.0  # x max(f_c): a detection signal this strong gives confidence 1 - 1/e
+PULSE_END_FRAC = 0.05  # of the peak: the pulse has ended after two samples below it
+
+RawSample = tuple[float, Vec3, Vec3, Quat]  # (t_s, force_ned, torque_b, q_ned_b) of one supervisor sample
+
+
+@dataclass(frozen=True, slots=True)
+class Detection:
+    """A collision as soon as it is isolated (two IMU samples after onset), for reflexes; the
+    CollisionEvent with the surface class follows when the force pulse has ended."""
+
+    t_s: float
+    plane_normal_ned: Vec3
+    plane_point_ned: Vec3 | None
+    contact_point_b: Vec3
+
+
+@dataclass(slots=True)
+class _Impact:
+    """A collision being measured: the isolation window and the pulse for classification."""
+
+    t_detect: float
+    t_onset: float
+    signal: float
+    base_f_ned: Vec3
+    base_m_b: Vec3
+    imp_f_b: list[float]
+    imp_m_b: list[float]
+    imp_f_ned: list[float]
+    first_f_ned: Vec3
+    first_m_b: Vec3
+    q: Quat
+    pos_ned: Vec3 | None
+    vel_ned: Vec3 | None
+    window_end: float
+    pulse: list[float]
+    pulse_dir_ned: Vec3 | None
+    pulse_end: float
+    emitted: bool = False
+    below_since: float = -1.0
+    event_fields: dict | None = None
+
+
+def _nlerp(a: Quat, b: Quat) -> Quat:
+    """Normalised mid-way quaternion (same hemisphere)."""
+    sgn = 1.0 if a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3] >= 0.0 else -1.0
+    w, x, y, z = a[0] + sgn * b[0], a[1] + sgn * b[1], a[2] + sgn * b[2], a[3] + sgn * b[3]
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    return (w / n, x / n, y / n, z / n)
+
+
+class ImpactTracker:
+    """The impact being measured (at most one): isolation window, detection, pulse, collision event."""
+
+    def __init__(self, vehicle: VehicleParams, f_c_n: tuple[float, float, float], isolation_window_s: float,
+                 pulse_window_max_s: float, settings: SupervisorSettings) -> None:
+        self.vehicle = vehicle
+        self.f_c_n = f_c_n
+        self.isolation_window_s = isolation_window_s
+        self.pulse_window_max_s = pulse_window_max_s
+        self.settings = settings
+        inv = _inverse3(vehicle.inertia_kg_m2)
+        self._inertia_inv = inv
+        self.impact: _Impact | None = None
+        self._detections: list[Detection] = []
+
+    def reset(self) -> None:
+        self.impact = None
+        self._detections = []
+
+    def drain_detections(self) -> list[Detection]:
+        d, self._detections = self._detections, []
+        return d
+
+    @property
+    def onset_s(self) -> float | None:
+        """Onset time of the impact being measured (None: none)."""
+        return self.impact.t_onset if self.impact is not None else None
+
+    def drop(self) -> None:
+        """Forget the impact being measured (it was a ground reaction, not a collision)."""
+        self.impact = None
+
+    # ---------------------------------------------------------------- start
+    def start(self, t_s: float, dt_s: float, q: Quat, pos: Vec3 | None, vel: Vec3 | None, sig: float,
+              prev: RawSample | None, filters: WrenchFilters) -> None:
+        """A detection at ``t_s``: freeze the baseline, rewind it to before the impact's first sample."""
+        filters.freeze(t_s)
+        # the baseline before this sample, or before the previous one if the impact began there
+        began_before = False
+        fc = self.f_c_n
+        if prev is not None:
+            bf1, _ = filters.base_hist[1]
+            inn = [prev[1][i] - bf1[i] for i in range(3)]
+            began_before = max(abs(inn[i]) / fc[i] for i in range(3)) > ONSET_SHARE
+        base_f, base_m = filters.base_hist[0] if began_before else filters.base_hist[1]
+        filters.set_baseline(base_f, base_m)
+        imp = _Impact(t_detect=t_s, t_onset=t_s, signal=sig, base_f_ned=base_f, base_m_b=base_m,
+                      imp_f_b=[0.0, 0.0, 0.0], imp_m_b=[0.0, 0.0, 0.0], imp_f_ned=[0.0, 0.0, 0.0],
+                      first_f_ned=(0.0, 0.0, 0.0), first_m_b=(0.0, 0.0, 0.0), q=q, pos_ned=pos, vel_ned=vel,
+                      window_end=t_s + max(self.isolation_window_s, dt_s) - 1e-9, pulse=[], pulse_dir_ned=None,
+                      pulse_end=t_s + self.pulse_window_max_s)
+        # the impact may have begun in the previous sample (its share was below f_c): include it
+        if began_before and prev is not None:
+            pt, pf, pm, pq = prev
+            imp.t_onset = pt
+            self._accumulate(imp, pf, pm, rot_f(pq), t_s - pt if t_s > pt else dt_s)
+        self.impact = imp
+
+    def _accumulate(self, imp: _Impact, f_ned: Vec3, m_b: Vec3, R: Mat3, dt: float,
+                    q: Quat | None = None, q_prev: Quat | None = None) -> None:
+        df = (f_ned[0] - imp.base_f_ned[0], f_ned[1] - imp.base_f_ned[1], f_ned[2] - imp.base_f_ned[2])
+        dm = (m_b[0] - imp.base_m_b[0], m_b[1] - imp.base_m_b[1], m_b[2] - imp.base_m_b[2])
+        dfb = mat_t_vec_f(R, df)
+        # the sample's force is a mean over its interval, in body axes: the mid-interval attitude
+        # points it in NED better than the end-of-interval one when the body turns during an impact
+        dfn = df
+        if q is not None and q_prev is not None:
+            dfn = mat_vec_f(rot_f(_nlerp(q_prev, q)), dfb)
+        for i in range(3):
+            imp.imp_f_b[i] += dfb[i] * dt
+            imp.imp_m_b[i] += dm[i] * dt
+            imp.imp_f_ned[i] += dfn[i] * dt
+        if imp.first_f_ned == (0.0, 0.0, 0.0):
+            imp.first_f_ned = df
+            imp.first_m_b = dm
+        imp.pulse.append(math.sqrt(df[0] ** 2 + df[1] ** 2 + df[2] ** 2) if imp.pulse_dir_ned is None
+                         else max(0.0, df[0] * imp.pulse_dir_ned[0] + df[1] * imp.pulse_dir_ned[1]
+                                  + df[2] * imp.pulse_dir_ned[2]))
+
+    # --------------------------------------------------------------- follow
+    def measure(self, t_s: float, dt_s: float, f_ned: Vec3, m_b: Vec3, q: Quat, q_prev: Quat | None,
+                out: list[Event]) -> CollisionEvent | None:
+        """One sample of the impact being measured (call only while :attr:`impact` is set).
+
+        Appends a FaultEvent when the isolation fails and the CollisionEvent when the pulse has ended;
+        returns that CollisionEvent (None otherwise)."""
+        imp = self.impact
+        assert imp is not None
+        if not imp.emitted:
+            self._accumulate(imp, f_ned, m_b, rot_f(q), dt_s, q, q_prev)
+            if t_s >= imp.window_end:
+                self._isolate(imp, t_s, out)
+            return None
+        # after the detection: keep following the pulse for classification only
+        df = (f_ned[0] - imp.base_f_ned[0], f_ned[1] - imp.base_f_ned[1], f_ned[2] - imp.base_f_ned[2])
+        d = imp.pulse_dir_ned
+        fn = max(0.0, df[0] * d[0] + df[1] * d[1] + df[2] * d[2]) if d is not None else 0.0
+        peak = max(imp.pulse) if imp.pulse else 0.0
+        imp.pulse.append(fn)
+        if fn < PULSE_END_FRAC * peak:
+            if imp.below_since < 0.0:
+                imp.below_since = t_s
+        else:
+            imp.below_since = -1.0
+        if (imp.below_since >= 0.0 and t_s - imp.below_since >= 2 * dt_s) or t_s >= imp.pulse_end:
+            ev = self._classify(imp, dt_s)
+            out.append(ev)
+            return ev
+        return None
+
+    def _isolate(self, imp: _Impact, t_s: float, out: list[Event]) -> None:
+        """(19) on the impulse of the isolation window: the Detection, and the event's fields."""
+        fb = (imp.imp_f_b[0], imp.imp_f_b[1], imp.imp_f_b[2])
+        mb = (imp.imp_m_b[0], imp.imp_m_b[1], imp.imp_m_b[2])
+        iso = isolate(fb, mb, self.vehicle.hull)
+        jn = math.sqrt(sum(x * x for x in imp.imp_f_ned))
+        if iso is None or jn <= 0.0:
+            self.impact = None
+            return
+        n_ned = (imp.imp_f_ned[0] / jn, imp.imp_f_ned[1] / jn, imp.imp_f_ned[2] / jn)
+        Rq = rot_f(imp.q)
+        rc_ned = mat_vec_f(Rq, iso.contact_point_b)
+        plane_point = None
+        if imp.pos_ned is not None:
+            plane_point = (imp.pos_ned[0] + rc_ned[0], imp.pos_ned[1] + rc_ned[1], imp.pos_ned[2] + rc_ned[2])
+        approach = math.nan
+        if imp.vel_ned is not None:
+            # velocity of the contact point toward the surface (rotation neglected over the approach)
+            approach = -(imp.vel_ned[0] * n_ned[0] + imp.vel_ned[1] * n_ned[1] + imp.vel_ned[2] * n_ned[2])
+        # confidence: the line must meet the hull, and the impulse must stand out of the noise
+        conf = (max(0.0, 1.0 - iso.miss_m / HULL_MISS_MAX_M)
+                * (1.0 - math.exp(-imp.signal / (CONFIDENCE_SIGNAL_SCALE * max(self.f_c_n)))))
+        imp.pulse_dir_ned = n_ned
+        self._detections.append(Detection(imp.t_detect, n_ned, plane_point, iso.contact_point_b))
+        # re-express the pulse so far as normal force (it was accumulated as magnitude)
+        imp.pulse = [max(0.0, x) for x in imp.pulse]
+        imp.emitted = True
+        imp.event_fields = {
+            "t_s": imp.t_detect, "t_onset_s": imp.t_onset, "force_ned": imp.first_f_ned,
+            "torque_ned": mat_vec_f(Rq, imp.first_m_b),
+            "impulse_ned": (imp.imp_f_ned[0], imp.imp_f_ned[1], imp.imp_f_ned[2]),
+            "contact_point_b": iso.contact_point_b,
+            "plane_point_ned": plane_point if plane_point is not None else (math.nan, math.nan, math.nan),
+            "plane_normal_ned": n_ned, "confidence": conf, "approach_speed_m_s": approach,
+            "hull_miss_m": iso.miss_m, "detection_signal_n": imp.signal,
+        }
+        if iso.miss_m > HULL_MISS_MAX_M:
+            out.append(FaultEvent(t_s, FaultKind.ISOLATION_FAILED,
+                                  f"line of action passes {iso.miss_m:.3f} m from the hull"))
+
+    def _classify(self, imp: _Impact, dt_s: float) -> CollisionEvent:
+        assert imp.event_fields is not None
+        approach = imp.event_fields["approach_speed_m_s"]
+        feats = pulse_features(imp.pulse, dt_s, self._effective_mass(imp), approach)
+        cls = classify(feats, dt_s)
+        ev = CollisionEvent(**imp.event_fields, surface_class=cls, surface_stiffness_n_m15=feats.stiffness_n_m15,
+                            restitution=feats.restitution, pulse_duration_s=feats.duration_s,
+                            settings=self.settings)
+        log.info("t=%.3f collision: normal %s, point_b %s, %s", ev.t_s, tuple(round(x, 3) for x in ev.plane_normal_ned),
+                 tuple(round(x, 3) for x in ev.contact_point_b), cls.value)
+        self.impact = None
+        return ev
+
+    def _effective_mass(self, imp: _Impact) -> float:
+        """Mass seen at the contact point along the normal: 1/m_eff = 1/m + (r x n)^T I^-1 (r x n)."""
+        assert imp.event_fields is not None
+        r = imp.event_fields["contact_point_b"]
+        n_b = mat_t_vec_f(rot_f(imp.q), imp.event_fields["plane_normal_ned"])
+        c = (r[1] * n_b[2] - r[2] * n_b[1], r[2] * n_b[0] - r[0] * n_b[2], r[0] * n_b[1] - r[1] * n_b[0])
+        Ii = self._inertia_inv
+        q = sum(c[i] * (Ii[i][0] * c[0] + Ii[i][1] * c[1] + Ii[i][2] * c[2]) for i in range(3))
+        return 1.0 / (1.0 / self.vehicle.mass_kg + q)
+
+
+def _inverse3(m: FloatArray) -> list[list[float]]:
+    inv = np.linalg.inv(np.asarray(m, dtype=float))
+    return [[float(inv[i, j]) for j in range(3)] for i in range(3)]

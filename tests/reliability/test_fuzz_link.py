@@ -276,7 +276,7 @@ def _fuzz_run(n_frames: int, seed: int) -> dict[str, Any]:
             "imu_after": d.stats.imu_samples - imu0, "non_finite_setpoints": len(bad_sp),
             "max_tilt_deg": round(max(tilts), 3) if tilts else None,
             "tilt_limit_deg": d.params.envelope.tilt_max_deg,
-            "parser_buffer_bytes": max(len(ap_peer.parser.buf), len(stream.parser.buf)),
+            "parser_buffer_bytes": max(ap_peer.parser.buf_len(), stream.parser.buf_len()),
         }
         await shutdown(d)
         return res
@@ -304,7 +304,7 @@ def test_fuzz_the_receive_path(fuzz_frames: int) -> None:
     assert r["target"] == [1, 1] and r["autopilot_found_events"] == 1
     # bounded memory: the parsers hold no backlog; the last window of fuzz adds no memory (allocator noise
     # and the decoder's per-reason counters aside: 256 kB)
-    assert r["parser_buffer_bytes"] <= 300
+    assert r["parser_buffer_bytes"] <= 280  # at most one pending frame (10 + 255 + 2 + 13 bytes)
     s = r["traced_bytes_after_windows"]
     assert s[2] - s[1] < 256_000, s
     # handling time per datagram (the loop is stalled for as long)
@@ -506,5 +506,5 @@ def test_fuzz_over_udp_against_a_running_daemon(tmp_path: Path, request: pytest.
     assert r["imu_in_1.5s_after"] > 300  # 250 Hz requested: the stream flows again at its rate
     # the simulator shares the two cores with this process: a generous bound here (the 1 ms one is asserted
     # on the direct feed, where nothing else runs); both recorded
-    assert r["fuzz_handling_ms"]["n"] > 0.5 * n
+    assert r["fuzz_handling_ms"]["n"] > 0.25 * n  # a loop behind loses datagrams in the socket buffer
     assert r["fuzz_handling_ms"]["p99"] < UDP_P99_BOUND_MS, r["fuzz_handling_ms"]

@@ -147,13 +147,25 @@ def test_wall_flight_on_zenoh(tmp_path: Path) -> None:
         peer.close()
 
 
+def timed(fn: Any, calls_ms: list[float]) -> Any:
+    def wrapper(*a: Any) -> None:
+        t0 = time.perf_counter()
+        fn(*a)
+        calls_ms.append((time.perf_counter() - t0) * 1e3)
+    return wrapper
+
+
 def test_outage_loses_nothing_and_repeats_nothing(tmp_path: Path) -> None:
     port = free_port()
+    calls_ms: list[float] = []  # every call the loop makes into the bus
 
     async def body() -> tuple[list[Any], list[Any], Daemon]:
-        # GIVEN no Zenoh peer at the daemon's connect endpoint
+        # GIVEN no Zenoh peer at the daemon's connect endpoint, the wrench at 250 Hz
         d, w, task, mav_port = await start(daemon_config(tmp_path, f'zenoh.connect=["{endpoint(port)}"]',
-                                                         "zenoh.wrench_hz=0"))
+                                                         "zenoh.wrench_hz=250"))
+        assert d.bus is not None
+        d.bus.offer_wrench = timed(d.bus.offer_wrench, calls_ms)  # type: ignore[method-assign]
+        d.bus.offer_event = timed(d.bus.offer_event, calls_ms)  # type: ignore[method-assign]
         first: list[Any] = []
         second: list[Any] = []
         try:
@@ -202,8 +214,15 @@ def test_outage_loses_nothing_and_repeats_nothing(tmp_path: Path) -> None:
     assert seqs == list(range(1, len(seqs) + 1))
     assert len(first) >= 5 and len(second) >= 1
     assert first + second == journal[:len(seqs)]
-    # the loop stayed responsive (p99 of its wake-up lag, a gross check: the machine's load shows here too;
-    # test_zenoh_absent_costs_the_control_path_nothing times the loop's calls into the bus themselves)
+    # the loop never waited on Zenoh: no call into the bus blocks (a put, an open or a close in the loop
+    # would take tens to hundreds of ms with nobody there). Alone each call is ~1-70 us (bench_zenoh); the
+    # bounds leave room for the GIL handoff to the bus's thread, which on a loaded 2-core machine can cost
+    # ~2 ms now and then (docs/ZENOH.md, known limits)
+    assert len(calls_ms) > 300
+    calls_ms.sort()
+    assert calls_ms[int(0.99 * len(calls_ms))] < 5.0 and calls_ms[-1] < 50.0, calls_ms[-10:]
+    assert d.bus is not None and d.bus.stats.put_errors == 0 and d.bus.stats.wrench_published > 300
+    # a gross check on the loop itself (its wake-up lag includes the machine's load)
     assert d.stats.as_dict()["loop_lag_p99_ms"] < 50.0
 
 
@@ -246,51 +265,6 @@ def test_commands_when_enabled_and_refused_by_access_control(tmp_path: Path) -> 
         assert len(st) == 1 and st[0][0]
 
     asyncio.run(body())
-
-
-def test_zenoh_absent_costs_the_control_path_nothing(tmp_path: Path) -> None:
-    # GIVEN the daemon publishing the wrench at 250 Hz to a connect endpoint nobody serves
-    port = free_port()
-    calls_ms: list[float] = []  # every call the loop makes into the bus
-
-    def timed(fn: Any) -> Any:
-        def wrapper(*a: Any) -> None:
-            t0 = time.perf_counter()
-            fn(*a)
-            calls_ms.append((time.perf_counter() - t0) * 1e3)
-        return wrapper
-
-    async def body() -> Daemon:
-        d, w, task, mav_port = await start(daemon_config(tmp_path, f'zenoh.connect=["{endpoint(port)}"]',
-                                                         "zenoh.wrench_hz=250"))
-        assert d.bus is not None
-        d.bus.offer_wrench = timed(d.bus.offer_wrench)  # type: ignore[method-assign]
-        d.bus.offer_event = timed(d.bus.offer_event)  # type: ignore[method-assign]
-        try:
-            sim = SimProcess(tmp_path / "sim.log", mavlink=f"udpout:127.0.0.1:{mav_port}", scenario="wall",
-                             speed=1.0, extra=["--duration", "4"])
-            async with sim:
-                await w.wait(is_("link", what="autopilot_found"), 40.0)
-                t0 = time.monotonic()
-                await sim.wait(30.0)
-                assert time.monotonic() - t0 > 2.0
-        finally:
-            await stop(d, task)
-        return d
-
-    d = asyncio.run(body())
-    # THEN the IMU stream was handled at its rate and the wrench went out (into the void, no error)
-    assert d.stats.imu_samples > 0.9 * 250 * 4
-    assert d.bus is not None and d.bus.stats.put_errors == 0 and d.bus.stats.wrench_published > 500
-    # and the loop never waited on Zenoh: no call into the bus blocks (a put, an open or a close in the loop
-    # would take tens to hundreds of ms with nobody there). Alone each call is ~1-70 us (bench_zenoh); the
-    # bounds leave room for the GIL handoff to the bus's thread, which on a loaded 2-core machine can cost
-    # ~2 ms now and then (docs/ZENOH.md, known limits)
-    assert len(calls_ms) > 300
-    calls_ms.sort()
-    assert calls_ms[int(0.99 * len(calls_ms))] < 5.0 and calls_ms[-1] < 50.0, calls_ms[-10:]
-    # a gross check on the loop itself (its wake-up lag includes the machine's load)
-    assert d.stats.as_dict()["loop_lag_p99_ms"] < 50.0
 
 
 def test_through_a_router_as_ros2_bridges_run(tmp_path: Path) -> None:

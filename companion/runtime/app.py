@@ -89,6 +89,7 @@ STATUS_LOG_PERIOD_S = 5.0
 RELEASE_ON_EXIT_TIMEOUT_S = 1.0  # hand-back at shutdown: exit within 2 s whatever the autopilot says
 TILT_ENCODER_MARGIN_DEG = 0.5  # the envelope clips to its limit exactly; the encoder's check must not trip on it
 MODE_REQUEST_RETRY_S = 0.2
+EVENTS_KEPT = 10_000  # Daemon.events keeps the latest this many (the journal keeps them all)
 IMU_GAP_PERIODS = 3  # an IMU sample this many periods late inhibits reflexes (and hands control back)
 # while the stream is silent, the wall-clock watchdog waits streams.stale_timeout_s (links and busy boards deliver
 # in bursts; meanwhile no new setpoint is computed and the last one is only re-sent); a gap on the vehicle's clock
@@ -190,7 +191,8 @@ class Daemon:
         self.ap_state: AutopilotStateSample | None = None
         self.encoder: SetpointEncoder | None = None
         self.last_estimate: tuple[float, tuple[float, float, float], tuple[float, float, float]] | None = None
-        self.events: list[dict[str, Any]] = []  # this run's, for the summary (bounded by what a flight produces)
+        # this run's latest events, for the summary and the status (bounded: hostile input can make an event per frame)
+        self.events: deque[dict[str, Any]] = deque(maxlen=EVENTS_KEPT)
         self._stop: asyncio.Event | None = None
         self._done = asyncio.Event()  # set when the shutdown's hand-back is over: the link may close
         self._loop: asyncio.AbstractEventLoop | None = None

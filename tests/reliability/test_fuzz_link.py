@@ -318,8 +318,6 @@ def test_fuzz_the_receive_path(fuzz_frames: int) -> None:
 EVENT_HISTORY_BOUND = 10_000
 
 
-@pytest.mark.xfail(strict=True, reason="Daemon.events (app.py) is a plain list: under hostile input every "
-                   "reboot / mode-change event is kept for ever (docs/RELIABILITY.md, findings)")
 def test_the_event_history_is_bounded_under_fuzz() -> None:
     async def body() -> int:
         d = make_daemon()

@@ -44,6 +44,16 @@ def make_bus(d: Daemon) -> Bus | None:
                command_fn=lambda n, a: command(d, n, a))
 
 
+def inhibit_reason(d: Daemon) -> str | None:
+    """Why reflexes are inhibited: the fault that inhibited them (the last fault before recovery)."""
+    if not d._inhibited:
+        return None
+    for e in reversed(d.events):
+        if e.get("type") == "fault" and e.get("fault") != "input_recovered":
+            return f"{e.get('fault')}: {e.get('detail')}"
+    return "inhibited"
+
+
 def bus_status(d: Daemon) -> dict[str, Any]:
     """``status()`` plus link health: what ``companion/<vehicle>/status`` answers."""
     s = d.status()
@@ -55,6 +65,7 @@ def bus_status(d: Daemon) -> dict[str, Any]:
                         "imu_age_s": round(age, 3) if math.isfinite(age) else None,
                         "low_streams": sorted(d._low_streams),
                         "requested_hz": {r.name: r.hz for r in d._requested}}
+    s["inhibited_why"] = inhibit_reason(d)
     s["calibration"] = [e for e in d.events if e.get("type") == "calibration"][-5:]
     s["journal"] = ({"path": str(d.journal.path), "seq": d.journal.seq} if d.journal is not None else None)
     return s
@@ -102,8 +113,9 @@ def _status_line(d: Daemon, why: str) -> str:
              f"autopilot {'present' if d._autopilot_present else 'absent'}",
              f"mode {st.mode.value if st is not None else '-'}", f"imu {d.stats.imu_samples}",
              f"events {d.stats.events}"]
-    if d._inhibited:
-        parts.append("reflexes inhibited (stale input)")
+    why_inhibited = inhibit_reason(d)
+    if why_inhibited is not None:
+        parts.append(f"reflexes inhibited ({why_inhibited})")
     if bus is not None:
         parts.append(f"zenoh {'subscribed' if bus['subscribed'] else 'no subscriber'}, "
                      f"{bus['pending_events']} pending")

@@ -39,7 +39,7 @@ def drain(s: socket.socket) -> list[str]:
 
 def fake_daemon() -> Any:
     ctrl = SimpleNamespace(state=SimpleNamespace(value="monitor"))
-    return SimpleNamespace(link=None, _autopilot_present=False, _inhibited=False, ap_state=None, bus=None,
+    return SimpleNamespace(link=None, _autopilot_present=False, _inhibited=False, ap_state=None, bus=None, events=[],
                            authority=SimpleNamespace(value="autopilot"), driver=SimpleNamespace(controller=ctrl),
                            stats=SimpleNamespace(imu_samples=0, events=0))
 
@@ -102,3 +102,18 @@ def test_ready_status_and_watchdog_only_while_healthy(notify_socket: Any) -> Non
     assert any("MAVLink link down" in m for m in down)
     assert stalled and "WATCHDOG=1" not in stalled[0] and "event loop" in stalled[0]
     assert end[-1] == "STOPPING=1"
+
+
+def test_status_says_why_reflexes_are_inhibited() -> None:
+    from companion.runtime.services import _status_line, inhibit_reason
+
+    d = fake_daemon()
+    assert inhibit_reason(d) is None
+    d._inhibited = True
+    d.events = [{"type": "fault", "fault": "stale_input", "detail": "no IMU sample for 40 ms"},
+                {"type": "link", "what": "link_up"}]
+    assert inhibit_reason(d) == "stale_input: no IMU sample for 40 ms"
+    assert "reflexes inhibited (stale_input: no IMU sample for 40 ms)" in _status_line(d, "ok")
+    # recovered: no reason any more
+    d._inhibited = False
+    assert inhibit_reason(d) is None and "inhibited" not in _status_line(d, "ok")

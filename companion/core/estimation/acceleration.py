@@ -20,9 +20,8 @@ from __future__ import annotations
 import math
 
 from companion.core.estimation.enums import EstimatorKind
-from companion.core.estimation.inputs import Wrench6
-from companion.core.estimation.streaming import StreamingEstimator
-from companion.core.frames import G_M_S2, Mat3, Vec3
+from companion.core.estimation.streaming import StepContext, StreamingEstimator
+from companion.core.frames import G_M_S2, Vec3
 
 
 class AccelerationEstimator(StreamingEstimator):
@@ -45,9 +44,8 @@ class AccelerationEstimator(StreamingEstimator):
         pz = I[6] * gx + I[7] * gy + I[8] * gz
         return (gy * pz - gz * py, gz * px - gx * pz, gx * py - gy * px)
 
-    def _core_start(
-        self, t: float, R: Mat3, a: Vec3, g: Vec3, now: Wrench6, drag_b: Vec3 | None, vel: Vec3 | None, vel_t: float
-    ) -> None:
+    def _core_start(self, c: StepContext) -> None:
+        R, g, now, drag_b = c.R, c.gyro_b, c.wrench_b, c.drag_b
         # Start the filter where the force estimate is zero, like the other kinds' residuals.
         m = self._m
         bx, by, bz = now[0], now[1], now[2]
@@ -65,20 +63,8 @@ class AccelerationEstimator(StreamingEstimator):
         self._f = (0.0, 0.0, 0.0)
         self._tb = (0.0, 0.0, 0.0)
 
-    def _core_update(
-        self,
-        dt: float,
-        R: Mat3,
-        R_prev: Mat3,
-        a: Vec3,
-        g: Vec3,
-        g_prev: Vec3,
-        avg: Wrench6,
-        drag_b: Vec3 | None,
-        vel: Vec3 | None,
-        vel_t: float,
-        vel_new: bool,
-    ) -> None:
+    def _core_update(self, c: StepContext) -> None:
+        dt, R, a, g, g_prev, avg, drag_b = c.dt_s, c.R, c.accel_b, c.gyro_b, c.gyro_prev_b, c.wrench_b, c.drag_b
         m = self._m
         ax, ay, az = a
         rx = R[0] * ax + R[1] * ay + R[2] * az

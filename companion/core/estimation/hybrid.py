@@ -36,8 +36,8 @@ import math
 
 from companion.core.estimation.enums import EstimatorKind
 from companion.core.estimation.inputs import Wrench6
-from companion.core.estimation.streaming import StreamingEstimator
-from companion.core.frames import Mat3, Vec3
+from companion.core.estimation.streaming import StepContext, StreamingEstimator
+from companion.core.frames import Vec3
 
 
 class HybridEstimator(StreamingEstimator):
@@ -63,9 +63,8 @@ class HybridEstimator(StreamingEstimator):
         self._c_prev = (gy * pz - gz * py, gz * px - gx * pz, gx * py - gy * px)
         self._tb = (0.0, 0.0, 0.0)
 
-    def _core_start(
-        self, t: float, R: Mat3, a: Vec3, g: Vec3, now: Wrench6, drag_b: Vec3 | None, vel: Vec3 | None, vel_t: float
-    ) -> None:
+    def _core_start(self, c: StepContext) -> None:
+        g = c.gyro_b
         self._f = (0.0, 0.0, 0.0)  # both residuals start at zero, as the integral of (12) does
         self._momentum_start(g)
 
@@ -92,20 +91,8 @@ class HybridEstimator(StreamingEstimator):
         self._p_prev = (px, py, pz)
         self._c_prev = (cx, cy, cz)
 
-    def _core_update(
-        self,
-        dt: float,
-        R: Mat3,
-        R_prev: Mat3,
-        a: Vec3,
-        g: Vec3,
-        g_prev: Vec3,
-        avg: Wrench6,
-        drag_b: Vec3 | None,
-        vel: Vec3 | None,
-        vel_t: float,
-        vel_new: bool,
-    ) -> None:
+    def _core_update(self, c: StepContext) -> None:
+        dt, R, a, g, avg, drag_b = c.dt_s, c.R, c.accel_b, c.gyro_b, c.wrench_b, c.drag_b
         m = self._m
         # (11) in body axes first: R^T f_e = m a_b - f_b - f_drag_b; one rotation to NED.
         bx = m * a[0] - avg[0]

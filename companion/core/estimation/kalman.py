@@ -28,9 +28,8 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from companion.core.estimation.enums import EstimatorKind
-from companion.core.estimation.inputs import Wrench6
 from companion.core.estimation.params import EstimatorParams
-from companion.core.estimation.streaming import StreamingEstimator
+from companion.core.estimation.streaming import StepContext, StreamingEstimator
 from companion.core.frames import G_M_S2, FloatArray, Mat3, Vec3
 from companion.core.vehicle import VehicleParams
 
@@ -81,9 +80,8 @@ class KalmanEstimator(StreamingEstimator):
         w = np.array(g)
         return np.cross(w, self._In @ w)
 
-    def _core_start(
-        self, t: float, R: Mat3, a: Vec3, g: Vec3, now: Wrench6, drag_b: Vec3 | None, vel: Vec3 | None, vel_t: float
-    ) -> None:
+    def _core_start(self, c: StepContext) -> None:
+        g, vel = c.gyro_b, c.vel_ned
         kp = self._kp
         kf = self.kf
         kf.x = np.zeros((12, 1))
@@ -106,20 +104,9 @@ class KalmanEstimator(StreamingEstimator):
         c.setflags(write=False)
         return c
 
-    def _core_update(
-        self,
-        dt: float,
-        R: Mat3,
-        R_prev: Mat3,
-        a: Vec3,
-        g: Vec3,
-        g_prev: Vec3,
-        avg: Wrench6,
-        drag_b: Vec3 | None,
-        vel: Vec3 | None,
-        vel_t: float,
-        vel_new: bool,
-    ) -> None:
+    def _core_update(self, c: StepContext) -> None:
+        dt, R, R_prev, a, g, avg = c.dt_s, c.R, c.R_prev, c.accel_b, c.gyro_b, c.wrench_b
+        drag_b, vel, vel_t, vel_new = c.drag_b, c.vel_ned, c.vel_t_s, c.vel_new
         kf = self.kf
         m = self._m
         Rm = _mat(R)
@@ -127,9 +114,9 @@ class KalmanEstimator(StreamingEstimator):
         f_b = np.array(avg[0:3])
         m_b = np.array(avg[3:6])
         d_b = np.zeros(3) if drag_b is None else np.array(drag_b)
-        c = self._cor(g)
-        cbar = 0.5 * (c + self._c_prev)
-        self._c_prev = c
+        cor = self._cor(g)
+        cbar = 0.5 * (cor + self._c_prev)
+        self._c_prev = cor
         Iinv = self._In_inv
 
         # ---- predict: exact for constant inputs over dt

@@ -27,8 +27,8 @@ import math
 
 from companion.core.estimation.enums import EstimatorKind
 from companion.core.estimation.hybrid import HybridEstimator
-from companion.core.estimation.inputs import Wrench6
-from companion.core.frames import G_M_S2, Mat3, Vec3
+from companion.core.estimation.streaming import StepContext
+from companion.core.frames import G_M_S2, Vec3
 
 
 class MomentumEstimator(HybridEstimator):
@@ -44,9 +44,8 @@ class MomentumEstimator(HybridEstimator):
         self._acc_int: Vec3 = (0.0, 0.0, 0.0)  # int of the known force since t_ref, N s
         self._pre_s = 0.0  # part of the window before the first integrated IMU interval
 
-    def _core_start(
-        self, t: float, R: Mat3, a: Vec3, g: Vec3, now: Wrench6, drag_b: Vec3 | None, vel: Vec3 | None, vel_t: float
-    ) -> None:
+    def _core_start(self, c: StepContext) -> None:
+        t, g, vel, vel_t = c.t_s, c.gyro_b, c.vel_ned, c.vel_t_s
         self._f = (0.0, 0.0, 0.0)
         self._momentum_start(g)
         assert vel is not None  # needs_velocity: the front end rejects steps without one
@@ -55,20 +54,9 @@ class MomentumEstimator(HybridEstimator):
         self._acc_int = (0.0, 0.0, 0.0)
         self._pre_s = t - vel_t  # (vel_t, t] is integrated with the first interval's rate
 
-    def _core_update(
-        self,
-        dt: float,
-        R: Mat3,
-        R_prev: Mat3,
-        a: Vec3,
-        g: Vec3,
-        g_prev: Vec3,
-        avg: Wrench6,
-        drag_b: Vec3 | None,
-        vel: Vec3 | None,
-        vel_t: float,
-        vel_new: bool,
-    ) -> None:
+    def _core_update(self, c: StepContext) -> None:
+        dt, R, R_prev, g, avg = c.dt_s, c.R, c.R_prev, c.gyro_b, c.wrench_b
+        drag_b, vel, vel_t, vel_new = c.drag_b, c.vel_ned, c.vel_t_s, c.vel_new
         self._momentum_update(dt, g, avg)
         m = self._m
         fbx, fby, fbz = avg[0], avg[1], avg[2]

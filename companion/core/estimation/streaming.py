@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import math
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -59,6 +60,30 @@ InputSample = AttitudeSample | MotorOutputs | LocalPosition | ThrustSetpoint
 _Front = tuple[float, float, bool, bool, Quat, Mat3, Vec3, Vec3, "Vec3 | None", float, int, Wrench6]
 
 
+class StepContext(NamedTuple):
+    """One accepted IMU sample as the kind-specific update sees it (``_core_start`` / ``_core_update``).
+
+    The interval is ``(t_s - dt_s, t_s]``; at the start of a run ``dt_s`` is 0, the ``*_prev`` fields
+    equal the current ones and ``wrench_b`` is the command in effect (not a mean).
+    """
+
+    t_s: float  # IMU sample time, s
+    dt_s: float  # sample period, s (0 at a start)
+    R: Mat3  # attitude at t_s, body-to-NED, row-major
+    R_prev: Mat3  # attitude at the previous sample
+    accel_b: Vec3  # specific force at the centre of mass (lever arm removed), m/s^2, mean over the interval
+    gyro_b: Vec3  # body rates, rad/s
+    gyro_prev_b: Vec3  # body rates at the previous sample
+    wrench_b: Wrench6  # control wrench [f_b; m_b] (N, N m), mean over the interval
+    drag_b: Vec3 | None  # modelled body drag f_drag_b (N) when a fresh velocity is held and drag is on
+    vel_ned: Vec3 | None  # the held velocity (m/s), None when stale
+    vel_t_s: float  # its timestamp, s
+    vel_new: bool  # the held velocity arrived since the previous step
+
+
+_new_context = tuple.__new__  # StepContext without its keyword-checking constructor (the per-sample path)
+
+
 def _mat3(a: npt.ArrayLike) -> Mat3:
     m = np.asarray(a, dtype=float)
     return (
@@ -82,8 +107,8 @@ class StreamingEstimator:
     """Base class: alignment, gating, lever arm, calibration; subclasses implement the wrench update.
 
     Subclass contract: ``_core_reset()``, ``_core_start(...)`` and
-    ``_core_update(...)`` set ``self._f`` (force, NED) and ``self._tb`` (torque,
-    body) and, optionally, ``self._cov``.
+    ``_core_update(...)``, each given one :class:`StepContext`, set ``self._f`` (force, NED) and
+    ``self._tb`` (torque, body) and, optionally, ``self._cov``.
     """
 
     kind: EstimatorKind = EstimatorKind.HYBRID
@@ -160,25 +185,12 @@ class StreamingEstimator:
     def _core_reset(self) -> None:
         raise NotImplementedError
 
-    def _core_start(
-        self, t: float, R: Mat3, a: Vec3, g: Vec3, now: Wrench6, drag_b: Vec3 | None, vel: Vec3 | None, vel_t: float
-    ) -> None:
+    def _core_start(self, c: StepContext) -> None:
+        """The first sample of a run (``c.dt_s == 0``): set the residuals' initial state."""
         raise NotImplementedError
 
-    def _core_update(
-        self,
-        dt: float,
-        R: Mat3,
-        R_prev: Mat3,
-        a: Vec3,
-        g: Vec3,
-        g_prev: Vec3,
-        avg: Wrench6,
-        drag_b: Vec3 | None,
-        vel: Vec3 | None,
-        vel_t: float,
-        vel_new: bool,
-    ) -> None:
+    def _core_update(self, c: StepContext) -> None:
+        """One interval: update ``self._f`` / ``self._tb`` (and ``self._cov``)."""
         raise NotImplementedError
 
     # ------------------------------------------------------------------ inputs
@@ -568,7 +580,7 @@ class StreamingEstimator:
             )
         self._drag_used = drag_b is not None
         if first:
-            self._core_start(t, R, a_cm, g, w, drag_b, vel, vel_t)
+            self._core_start(_new_context(StepContext, (t, 0.0, R, R, a_cm, g, g, w, drag_b, vel, vel_t, False)))
             self._pos_seq = seq
             self._running = True
             self._t_start = self._t_prev = t
@@ -579,7 +591,8 @@ class StreamingEstimator:
             return self._emit(t, 0.0, q, R)
 
         vel_new = seq != self._pos_seq and vel is not None
-        self._core_update(dt, R, self._R_prev, a_cm, g, self._g_prev, w, drag_b, vel, vel_t, vel_new)
+        self._core_update(_new_context(StepContext, (t, dt, R, self._R_prev, a_cm, g, self._g_prev, w, drag_b, vel,
+                                                     vel_t, vel_new)))
         if vel_new:
             self._pos_seq = seq
         self._t_prev = t

@@ -100,7 +100,7 @@ def test_wall_flight_on_zenoh(tmp_path: Path) -> None:
                 (ok, st), = await in_thread(query, peer, f"{ROOT}/status")
                 assert ok and st["v"] == 1 and st["vehicle_id"] == VEHICLE
                 for k in ("authority", "mode", "streams_hz", "link", "link_health", "stats", "versions", "zenoh",
-                          "calibration", "journal"):
+                          "calibration", "journal", "inhibited_why"):
                     assert k in st, k
                 assert st["link_health"]["link_up"] and st["link_health"]["autopilot_present"]
                 assert st["streams_hz"]["HIGHRES_IMU"] > 100.0
@@ -236,11 +236,32 @@ def test_commands_when_enabled_and_refused_by_access_control(tmp_path: Path) -> 
                    "key_exprs": ["companion/*/cmd/**"]}],
         "subjects": [{"id": "loopback", "interfaces": ["lo"]}],
         "policies": [{"rules": ["no-commands"], "subjects": ["loopback"]}]}}))
+    # the realistic set-up: peers authenticate (user/password); only the viewer's queries on cmd/** are refused
+    creds = tmp_path / "zenoh-users.txt"
+    creds.write_text("gcs:gcs-secret\nviewer:viewer-secret\n")
+    acl_users = tmp_path / "zenoh-acl-users.json5"
+    acl_users.write_text(json.dumps({
+        "transport": {"auth": {"usrpwd": {"user": "companion", "password": "companion-secret",
+                                          "dictionary_file": str(creds)}}},
+        "access_control": {
+            "enabled": True, "default_permission": "allow",
+            "rules": [{"id": "no-commands", "permission": "deny", "flows": ["ingress"], "messages": ["query"],
+                       "key_exprs": ["companion/*/cmd/**"]}],
+            "subjects": [{"id": "viewer", "usernames": ["viewer"]}],
+            "policies": [{"rules": ["no-commands"], "subjects": ["viewer"]}]}}))
 
-    async def one(extra: list[str]) -> tuple[list[Any], list[Any], list[Any]]:
-        peer = await in_thread(open_session, listen=[endpoint(port)])
-        d, w, task, _ = await start(daemon_config(tmp_path, f'zenoh.connect=["{endpoint(port)}"]',
-                                                  "zenoh.commands=true", *extra))
+    async def one(extra: list[str], user: str | None = None) -> tuple[list[Any], list[Any], list[Any]]:
+        if user is None:
+            peer = await in_thread(open_session, listen=[endpoint(port)])
+            d, w, task, _ = await start(daemon_config(tmp_path, f'zenoh.connect=["{endpoint(port)}"]',
+                                                      "zenoh.commands=true", *extra))
+        else:
+            # user/password: the side holding the dictionary (the vehicle) accepts, the user connects to it
+            ep = endpoint(free_port())
+            d, w, task, _ = await start(daemon_config(tmp_path, f'zenoh.listen=["{ep}"]', "zenoh.commands=true",
+                                                      *extra))
+            auth = {"transport/auth/usrpwd": {"user": user, "password": f"{user}-secret"}}
+            peer = await in_thread(open_session, connect=[ep], extra=auth)
         try:
             alive = LivelinessWatch(peer, f"{ROOT}/alive")
             await in_thread(alive.wait_for, (f"{ROOT}/alive", "put"), 10.0)
@@ -263,6 +284,11 @@ def test_commands_when_enabled_and_refused_by_access_control(tmp_path: Path) -> 
         # THEN commands get no answer at all, status still does
         assert mode == [] and ref == []
         assert len(st) == 1 and st[0][0]
+        # WHEN peers authenticate: the ground station's user is answered, the viewer's is not
+        mode, ref, st = await one([f'zenoh.config_file="{acl_users}"'], user="gcs")
+        assert len(mode) == 1 and mode[0][1]["command"] == "mode" and len(st) == 1
+        mode, ref, st = await one([f'zenoh.config_file="{acl_users}"'], user="viewer")
+        assert mode == [] and ref == [] and len(st) == 1 and st[0][0]
 
     asyncio.run(body())
 

@@ -414,3 +414,52 @@ def test_companion_demo_wall_publishes_over_zenoh(tmp_path: Path) -> None:
         alive.wait_for((f"{ROOT}/alive", "delete"), 5.0)
     finally:
         peer.close()
+
+
+def offboard_entries(w: Watcher) -> int:
+    """OFFBOARD entered after the command (the daemon asked: nothing else flies this scenario offboard)."""
+    return sum(1 for e in w.events if e.get("type") == "mode_change" and e.get("new_mode") == "offboard")
+
+
+def test_cmd_mode_switches_interaction_in_flight(tmp_path: Path) -> None:
+    # GIVEN commands enabled, the vehicle flying (the wall scenario, monitor mode, no reflex)
+    port = free_port()
+    peer = open_session(listen=[endpoint(port)])
+
+    async def body() -> tuple[list[Any], list[Any], Watcher]:
+        d, w, task, mav_port = await start(daemon_config(tmp_path, f'zenoh.connect=["{endpoint(port)}"]',
+                                                         "zenoh.commands=true", 'control.reaction="none"'))
+        try:
+            sim = SimProcess(tmp_path / "sim.log", mavlink=f"udpout:127.0.0.1:{mav_port}", scenario="wall",
+                             speed=1.0, extra=["--duration", "5"])
+            async with sim:
+                await w.wait(is_("mode_change"), 40.0)
+                # WHEN the ground station asks for admittance (retried until the daemon has a vehicle state)
+                on: list[Any] = []
+                for _ in range(20):
+                    on = await in_thread(query, peer, f"{ROOT}/cmd/mode", payload={"mode": "admittance"})
+                    if on and on[0][1]["ok"]:
+                        break
+                    await asyncio.sleep(0.1)
+                # THEN the companion takes control for interaction: OFFBOARD asked for and granted
+                await w.wait(lambda e: e.get("type") == "mode_change" and e.get("new_mode") == "offboard", 5.0)
+                # WHEN it asks for off: the controller holds, and (monitor mode) control goes back
+                off = await in_thread(query, peer, f"{ROOT}/cmd/mode", payload={"mode": "off"})
+                bad = await in_thread(query, peer, f"{ROOT}/cmd/mode", payload={"mode": "warp"})
+                await w.wait(lambda e: e.get("type") == "mode_change" and e.get("old_mode") == "offboard", 5.0)
+                await sim.stop()
+        finally:
+            await stop(d, task)
+        return on, off + bad, w
+
+    try:
+        on, rest, w = asyncio.run(body())
+        (ok_on, r_on), = on
+        assert ok_on and r_on["ok"] and r_on["old_mode"] == "off" and r_on["new_mode"] == "admittance"
+        assert r_on["control_state"] == "interaction"
+        (ok_off, r_off), (ok_bad, r_bad) = rest
+        assert r_off["ok"] and r_off["new_mode"] == "off" and r_off["control_state"] == "hold"
+        assert ok_bad and r_bad["ok"] is False and "mode" in r_bad["error"]
+        assert offboard_entries(w) >= 1
+    finally:
+        peer.close()

@@ -319,8 +319,8 @@ class ControlSection(_Strict):
     after_reflex: AfterReflex = _CP.after_reflex
     bounce_distance_m: float = _pos(_CP.bounce_distance_m, 10)  # delta_c
     virtual_mass_kg: float = _pos(_CP.m_v_kg, 100)  # of the reflexes
-    admittance_damping_n_s_m: float = _pos(_CP.admittance_damping, 1000)
-    impedance_damping_n_s_m: float = _pos(_CP.impedance_damping, 1000)
+    admittance_damping_n_s_m: float = _pos(_CP.admittance_damping_n_s_m, 1000)
+    impedance_damping_n_s_m: float = _pos(_CP.impedance_damping_n_s_m, 1000)
     k_r: float = _pos(_CP.k_r, 100)  # collision-force amplification
     settle_speed_m_s: float = _pos(_CP.settle_speed_m_s, 10)
     settle_time_s: float = _pos(_CP.settle_time_s, 60)
@@ -328,8 +328,8 @@ class ControlSection(_Strict):
     min_reflex_height_m: float = _pos(_CP.min_reflex_height_m, 1000)
     ground_z_ned_m: float = Field(_CP.ground_z_ned_m, ge=-10_000, le=10_000)
     interaction_virtual_mass_kg: float = _pos(_CP.interaction_m_v_kg, 100)
-    interaction_damping_n_s_m: Vec3 = Field(list(_CP.interaction_damping))
-    interaction_stiffness_n_m: Vec3 = Field(list(_CP.interaction_stiffness))
+    interaction_damping_n_s_m: Vec3 = Field(list(_CP.interaction_damping_n_s_m))
+    interaction_stiffness_n_m: Vec3 = Field(list(_CP.interaction_stiffness_n_m))
     admittance_force_compensation: bool = _CP.admittance_force_compensation
     envelope: EnvelopeSection = Field(default_factory=EnvelopeSection)
 
@@ -340,11 +340,12 @@ class ControlSection(_Strict):
         return ControllerParams(
             rate_hz=self.rate_hz, reaction=self.reaction, interaction=_INTERACTION[self.mode],
             after_reflex=self.after_reflex, bounce_distance_m=self.bounce_distance_m, m_v_kg=self.virtual_mass_kg,
-            admittance_damping=self.admittance_damping_n_s_m, impedance_damping=self.impedance_damping_n_s_m,
+            admittance_damping_n_s_m=self.admittance_damping_n_s_m,
+            impedance_damping_n_s_m=self.impedance_damping_n_s_m,
             k_r=self.k_r, settle_speed_m_s=self.settle_speed_m_s, settle_time_s=self.settle_time_s,
             reflex_timeout_s=self.reflex_timeout_s, min_reflex_height_m=self.min_reflex_height_m,
             ground_z_ned_m=self.ground_z_ned_m, interaction_m_v_kg=self.interaction_virtual_mass_kg,
-            interaction_damping=(d[0], d[1], d[2]), interaction_stiffness=(k[0], k[1], k[2]),
+            interaction_damping_n_s_m=(d[0], d[1], d[2]), interaction_stiffness_n_m=(k[0], k[1], k[2]),
             admittance_force_compensation=self.admittance_force_compensation, envelope=self.envelope.to_params(),
         )
 

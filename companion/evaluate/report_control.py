@@ -55,7 +55,7 @@ def cascade_velocity(t: np.ndarray, f: float, d: float, m_v: float, k_f: float) 
 def _fig4_job(m_v: float) -> dict[str, Any]:
     d = 2.0
     cp = ControllerParams(interaction=InteractionMode.ADMITTANCE, interaction_m_v_kg=m_v,
-                          interaction_damping=(d, d, 2.0), interaction_stiffness=(0.0, 0.0, 2.0))
+                          interaction_damping_n_s_m=(d, d, 2.0), interaction_stiffness_n_m=(0.0, 0.0, 2.0))
     res, _m = evaluate(push_scenario(6.0), k_force=3.0, control=cp, offboard=True)
     tr = res.sim.truth
     t, v = tr.column("t_s"), tr.column("vel_ned_x")
@@ -75,7 +75,7 @@ def _fig4_job(m_v: float) -> dict[str, Any]:
 def _fig5_job(m_v: float) -> dict[str, Any]:
     d = 1.0
     cp = ControllerParams(interaction=InteractionMode.IMPEDANCE, interaction_m_v_kg=m_v,
-                          interaction_damping=(d, d, 2.0), interaction_stiffness=(0.0, 0.0, 2.0))
+                          interaction_damping_n_s_m=(d, d, 2.0), interaction_stiffness_n_m=(0.0, 0.0, 2.0))
     res, _m = evaluate(push_scenario(4.0, imu="ideal", tail_s=1.0), k_force=30.0, control=cp, offboard=True)
     tr = res.sim.truth
     t, v = tr.column("t_s"), tr.column("vel_ned_x")
@@ -113,7 +113,7 @@ def _rot_job(axis: int) -> dict[str, Any]:
     ang = 0.5 * (E[:, 2, 1] if axis == 0 else E[:, 1, 0])
     sel = (t > 2.0) & (t < 6.0)
     tt = t[sel] - 2.0
-    Iv, D, K = cp.rot_inertia_kg_m2[axis], cp.rot_damping[axis], cp.rot_stiffness[axis]
+    Iv, D, K = cp.rot_inertia_kg_m2[axis], cp.rot_damping_n_m_s_rad[axis], cp.rot_stiffness_n_m_rad[axis]
     _, pred, _ = lsim(([1.0], [Iv, D, K]), torque * np.ones_like(tt), tt)
     y = ang[sel] - float(np.mean(ang[(t > 1.5) & (t < 2.0)]))
     return {"axis": "roll" if axis == 0 else "yaw", "torque_nm": torque, "i_v": Iv, "d": D, "k": K,
@@ -156,7 +156,7 @@ def _push_job(kind: str) -> dict[str, Any]:
     yaw = np.unwrap(np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2)))
     rate = float(yaw[(t > 5.5)][0] - yaw[(t > 4.5)][0])
     p = ControllerParams()
-    return {"kind": kind, "yaw_rate_rad_s": rate, "expected_rad_s": 0.02 / p.yaw_damping,
+    return {"kind": kind, "yaw_rate_rad_s": rate, "expected_rad_s": 0.02 / p.yaw_damping_n_m_s_rad,
             "yaw_turned_deg": float(np.degrees(yaw[-1] - yaw[0]))}
 
 

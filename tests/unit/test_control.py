@@ -236,3 +236,22 @@ def test_interaction_after_a_resumed_reflex_starts_where_the_vehicle_is() -> Non
     c.set_interaction(InteractionMode.IMPEDANCE, far)
     out = c.step(far, (0.0, 0.0, 0.0), 0.0, None, 0.01)
     np.testing.assert_allclose(out.reference.pos_ned, (5.0, 3.0, -3.0))
+
+
+@pytest.mark.parametrize(("field", "value"), [
+    ("rot_inertia_kg_m2", (0.0, 0.003, 0.008)),  # divides: (17)'s target dynamics
+    ("autopilot_rate_gain_1_s", (32.0, 0.0, 32.0)),  # divides: the rate setpoint
+    ("rot_damping_n_m_s_rad", (0.1, -0.1, 0.1)),
+    ("rot_stiffness_n_m_rad", (0.1, 0.1, math.nan)),
+    ("kp_1_s2", (1.0, 1.0)),
+    ("max_rate_rad_s", 0.0),
+    ("yaw_inertia_kg_m2", -1.0),
+    ("ground_z_ned_m", math.inf),
+    ("reaction", "stop"),
+    ("envelope", None),
+    ("admittance_force_compensation", 1),
+    ("k_r", True),
+])
+def test_controller_params_validate_every_field(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=f"ControllerParams.{field}"):
+        ControllerParams(**{field: value})  # type: ignore[arg-type]

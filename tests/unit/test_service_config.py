@@ -391,10 +391,10 @@ thrust_rate_max_frac_s = 5
     )
     assert cfg.to_controller_params() == ControllerParams(
         rate_hz=150.0, reaction=ReactionKind.BOUNCE, interaction=InteractionMode.ADMITTANCE,
-        after_reflex=AfterReflex.RESUME, bounce_distance_m=0.3, m_v_kg=0.4, admittance_damping=4.0,
-        impedance_damping=0.5, k_r=2.0, settle_speed_m_s=0.1, settle_time_s=1.0, reflex_timeout_s=5.0,
-        min_reflex_height_m=0.5, interaction_m_v_kg=0.3, interaction_damping=(1.0, 2.0, 3.0),
-        interaction_stiffness=(0.0, 0.0, 1.0), admittance_force_compensation=True,
+        after_reflex=AfterReflex.RESUME, bounce_distance_m=0.3, m_v_kg=0.4, admittance_damping_n_s_m=4.0,
+        impedance_damping_n_s_m=0.5, k_r=2.0, settle_speed_m_s=0.1, settle_time_s=1.0, reflex_timeout_s=5.0,
+        min_reflex_height_m=0.5, interaction_m_v_kg=0.3, interaction_damping_n_s_m=(1.0, 2.0, 3.0),
+        interaction_stiffness_n_m=(0.0, 0.0, 1.0), admittance_force_compensation=True,
         envelope=EnvelopeParams(tilt_max_deg=25.0, thrust_min_frac=0.2, thrust_max_frac=0.8,
                                 tilt_rate_max_deg_s=300.0, thrust_rate_max_frac_s=5.0),
     )

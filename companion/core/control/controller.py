@@ -78,13 +78,13 @@ class Reason(Enum):
 @dataclass(frozen=True, slots=True)
 class ControllerParams:
     rate_hz: float = 100.0  # the paper ran its position loop at 60 Hz
-    kp: Vec3 = (2.25, 2.25, 5.06)  # Table II, per unit mass
-    kd: Vec3 = (3.0, 3.0, 4.5)
+    kp_1_s2: Vec3 = (2.25, 2.25, 5.06)  # Table II, per unit mass (m/s^2 per m)
+    kd_1_s: Vec3 = (3.0, 3.0, 4.5)  # m/s^2 per m/s
     reaction: ReactionKind = ReactionKind.IMPEDANCE
     bounce_distance_m: float = 0.5  # delta_c
     m_v_kg: float = 0.25  # virtual mass of the reflexes and interaction modes
-    admittance_damping: float = 3.0  # N s/m, the paper's Fig. 8 admittance reflex
-    impedance_damping: float = 0.25  # N s/m, the paper's Fig. 8 impedance reflex
+    admittance_damping_n_s_m: float = 3.0  # N s/m, the paper's Fig. 8 admittance reflex
+    impedance_damping_n_s_m: float = 0.25  # N s/m, the paper's Fig. 8 impedance reflex
     k_r: float = 1.0  # collision-force amplification
     settle_speed_m_s: float = 0.05
     settle_time_s: float = 0.5
@@ -95,39 +95,56 @@ class ControllerParams:
     # interaction mode (admittance: virtual system; impedance: (22) around the reference)
     interaction: InteractionMode = InteractionMode.OFF
     interaction_m_v_kg: float = 0.25
-    interaction_damping: Vec3 = (2.0, 2.0, 2.0)  # N s/m (admittance D_v; impedance d_v)
-    interaction_stiffness: Vec3 = (0.0, 0.0, 2.0)  # N/m (the paper's Fig. 10 keeps altitude with K_v,z = 2)
+    interaction_damping_n_s_m: Vec3 = (2.0, 2.0, 2.0)  # N s/m (admittance D_v; impedance d_v)
+    interaction_stiffness_n_m: Vec3 = (0.0, 0.0, 2.0)  # N/m (the paper's Fig. 10 keeps altitude with K_v,z = 2)
     # admittance: cancel the estimated external force in the inner position loop, so the vehicle follows
     # the virtual system instead of lagging it by f/(m K_p) (0.8 m for 1 N at Table II gains)
     admittance_force_compensation: bool = False
-    interaction_kp: Vec3 = (9.0, 9.0, 5.06)  # inner loop in interaction mode: omega_n 3 rad/s horizontally
-    interaction_kd: Vec3 = (6.0, 6.0, 4.5)
-    yaw_inertia: float = 0.01  # kg m^2, virtual yaw inertia of the admittance
-    yaw_damping: float = 0.05  # N m s/rad
+    interaction_kp_1_s2: Vec3 = (9.0, 9.0, 5.06)  # inner loop in interaction mode: omega_n 3 rad/s horizontally
+    interaction_kd_1_s: Vec3 = (6.0, 6.0, 4.5)
+    yaw_inertia_kg_m2: float = 0.01  # kg m^2, virtual yaw inertia of the admittance
+    yaw_damping_n_m_s_rad: float = 0.05  # N m s/rad
     # rotational impedance of IMPEDANCE_FULL: I_v w~' + D_w w~ + K_R e_R = m_e (body axes), realised through
     # the autopilot's rate loop m = I (-K_w (w - w_d)) + w x I w, whose gain the companion must know
     # roll and pitch default to the autopilot's own stiff attitude loop (I_v = I, D = I K_w, K = I c for the paper
     # quad): a compliant tilt fights the position loop; yaw, decoupled from translation, is compliant
     rot_inertia_kg_m2: Vec3 = (0.003, 0.003, 0.008)
-    rot_damping: Vec3 = (0.096, 0.096, 0.08)  # N m s/rad
-    rot_stiffness: Vec3 = (0.768, 0.768, 0.2)  # N m/rad
-    autopilot_rate_gain: Vec3 = (32.0, 32.0, 32.0)  # K_w of the autopilot's rate loop, 1/s
+    rot_damping_n_m_s_rad: Vec3 = (0.096, 0.096, 0.08)  # N m s/rad
+    rot_stiffness_n_m_rad: Vec3 = (0.768, 0.768, 0.2)  # N m/rad
+    autopilot_rate_gain_1_s: Vec3 = (32.0, 32.0, 32.0)  # K_w of the autopilot's rate loop, 1/s
     max_rate_rad_s: float = 4.0
     envelope: EnvelopeParams = field(default_factory=EnvelopeParams)
 
     def __post_init__(self) -> None:
-        for name in ("rate_hz", "bounce_distance_m", "m_v_kg", "admittance_damping", "impedance_damping", "k_r",
-                     "settle_speed_m_s", "settle_time_s", "reflex_timeout_s", "min_reflex_height_m",
-                     "interaction_m_v_kg", "yaw_inertia", "yaw_damping"):
+        """Every field checked: ``ValueError`` names it (a zero inertia or rate gain would divide by zero)."""
+        for name in ("rate_hz", "bounce_distance_m", "m_v_kg", "admittance_damping_n_s_m", "impedance_damping_n_s_m",
+                     "k_r", "settle_speed_m_s", "settle_time_s", "reflex_timeout_s", "min_reflex_height_m",
+                     "interaction_m_v_kg", "yaw_inertia_kg_m2", "yaw_damping_n_m_s_rad", "max_rate_rad_s"):
             v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
                 raise ValueError(f"ControllerParams.{name} must be a finite number > 0, got {v!r}")
         if not 20.0 <= self.rate_hz <= 1000.0:
             raise ValueError("ControllerParams.rate_hz must be within [20, 1000]")
-        for name in ("kp", "kd", "interaction_damping", "interaction_stiffness", "interaction_kp", "interaction_kd"):
+        g = self.ground_z_ned_m
+        if not (isinstance(g, int | float) and not isinstance(g, bool) and math.isfinite(g)):
+            raise ValueError(f"ControllerParams.ground_z_ned_m must be a finite number, got {g!r}")
+        for name, strict in (("kp_1_s2", False), ("kd_1_s", False), ("interaction_damping_n_s_m", False),
+                             ("interaction_stiffness_n_m", False), ("interaction_kp_1_s2", False),
+                             ("interaction_kd_1_s", False), ("rot_inertia_kg_m2", True),
+                             ("rot_damping_n_m_s_rad", False), ("rot_stiffness_n_m_rad", False),
+                             ("autopilot_rate_gain_1_s", True)):
             v = getattr(self, name)
-            if len(v) != 3 or not all(math.isfinite(x) and x >= 0 for x in v):
-                raise ValueError(f"ControllerParams.{name} must be three finite numbers >= 0")
+            if not (isinstance(v, tuple | list) and len(v) == 3
+                    and all(isinstance(x, int | float) and math.isfinite(x) and (x > 0 if strict else x >= 0)
+                            for x in v)):
+                raise ValueError(f"ControllerParams.{name} must be three finite numbers {'> 0' if strict else '>= 0'},"
+                                 f" got {v!r}")
+        for name, kind in (("reaction", ReactionKind), ("after_reflex", AfterReflex), ("interaction", InteractionMode),
+                           ("envelope", EnvelopeParams)):
+            if not isinstance(getattr(self, name), kind):
+                raise ValueError(f"ControllerParams.{name} must be a {kind.__name__}, got {getattr(self, name)!r}")
+        if not isinstance(self.admittance_force_compensation, bool):
+            raise ValueError("ControllerParams.admittance_force_compensation must be a bool")
 
 
 @dataclass(frozen=True, slots=True)
@@ -184,11 +201,13 @@ class InteractionController:
         self._reflex_t0 = -1.0
         self._still_since = -1.0
         self._hold_ref: Reference | None = None
-        self._vs = VirtualSystem((self.p.m_v_kg,) * 3 + (self.p.yaw_inertia,),
-                                 (self.p.admittance_damping,) * 3 + (self.p.yaw_damping,), (0.0, 0.0, 0.0, 0.0))
-        im = self.p.interaction_m_v_kg
-        self._ivs = VirtualSystem((im, im, im, self.p.yaw_inertia), (*self.p.interaction_damping, self.p.yaw_damping),
-                                  (*self.p.interaction_stiffness, 0.0))
+        p = self.p
+        self._vs = VirtualSystem((p.m_v_kg,) * 3 + (p.yaw_inertia_kg_m2,),
+                                 (p.admittance_damping_n_s_m,) * 3 + (p.yaw_damping_n_m_s_rad,), (0.0, 0.0, 0.0, 0.0))
+        im = p.interaction_m_v_kg
+        self._ivs = VirtualSystem((im, im, im, p.yaw_inertia_kg_m2),
+                                  (*p.interaction_damping_n_s_m, p.yaw_damping_n_m_s_rad),
+                                  (*p.interaction_stiffness_n_m, 0.0))
         self._ivs_started = False
         self._pending: list[Transition] = []
         self._speed_t = -1.0
@@ -263,7 +282,7 @@ class InteractionController:
             hr = self._hold_ref or Reference(s.pos_ned, yaw_rad=s.yaw_rad)
             self._hold_ref = hr
             self._ref = hr
-            f_i = position_control(m, p.kp, p.kd, hr, s.pos_ned, s.vel_ned)
+            f_i = position_control(m, p.kp_1_s2, p.kd_1_s, hr, s.pos_ned, s.vel_ned)
             if state is ControlState.STABILISED:
                 if p.after_reflex is AfterReflex.HOLD:
                     self._go(s.t_s, ControlState.HOLD, Reason.SETTLED)
@@ -276,10 +295,10 @@ class InteractionController:
         elif state is ControlState.NORMAL:
             r = ref or Reference(s.pos_ned, yaw_rad=s.yaw_rad)
             self._ref = r
-            f_i = position_control(m, p.kp, p.kd, r, s.pos_ned, s.vel_ned)
+            f_i = position_control(m, p.kp_1_s2, p.kd_1_s, r, s.pos_ned, s.vel_ned)
         else:  # MONITOR: hold-here setpoint (tracks the vehicle; harmless until OFFBOARD is entered)
             self._ref = Reference(s.pos_ned, s.vel_ned, yaw_rad=s.yaw_rad)
-            f_i = position_control(m, p.kp, p.kd, self._ref, s.pos_ned, s.vel_ned)
+            f_i = position_control(m, p.kp_1_s2, p.kd_1_s, self._ref, s.pos_ned, s.vel_ned)
         sp = self.envelope.apply(s.t_s, f_i, self._ref.yaw_rad, s.q_ned_b)
         engaged = self.state not in (ControlState.MONITOR,)
         transitions, self._pending = tuple(self._pending), []
@@ -306,8 +325,9 @@ class InteractionController:
             Iv = p.rot_inertia_kg_m2[i]
             Ii = float(I[i, i])
             # angular acceleration the target dynamics ask for (diagonal inertia)
-            alpha = (m_hat_b[i] - p.rot_damping[i] * w[i] - p.rot_stiffness[i] * e[i]) / Iv - m_hat_b[i] / Ii
-            wd = w[i] + alpha / p.autopilot_rate_gain[i]
+            alpha = ((m_hat_b[i] - p.rot_damping_n_m_s_rad[i] * w[i] - p.rot_stiffness_n_m_rad[i] * e[i]) / Iv
+                     - m_hat_b[i] / Ii)
+            wd = w[i] + alpha / p.autopilot_rate_gain_1_s[i]
             out.append(max(-p.max_rate_rad_s, min(p.max_rate_rad_s, wd)) if math.isfinite(wd) else 0.0)
         return (out[0], out[1], out[2])
 
@@ -322,19 +342,19 @@ class InteractionController:
             x, v, a = self._vs.x, self._vs.v, self._vs.a
             self._ref = Reference(self._floor((x[0], x[1], self._ref.pos_ned[2])), (v[0], v[1], 0.0), (a[0], a[1], 0.0),
                                   self._ref.yaw_rad)
-            return position_control(m, p.kp, p.kd, self._ref, s.pos_ned, s.vel_ned)
+            return position_control(m, p.kp_1_s2, p.kd_1_s, self._ref, s.pos_ned, s.vel_ned)
         if kind is ReactionKind.IMPEDANCE:
             # (21): impedance damping (K_v = 0) on x, y driven by K_r f_hat; z regulated as (5) does
             mv = p.m_v_kg
-            d = (p.impedance_damping, p.impedance_damping, mv * p.kd[2])
-            k = (0.0, 0.0, mv * p.kp[2])
+            d = (p.impedance_damping_n_s_m, p.impedance_damping_n_s_m, mv * p.kd_1_s[2])
+            k = (0.0, 0.0, mv * p.kp_1_s2[2])
             zref = self._floor(self._ref.pos_ned)
             ref = Reference(zref, (0.0, 0.0, 0.0), yaw_rad=self._ref.yaw_rad)
             self._ref = ref
             f = impedance_force(m, mv, d, k, ref, s.pos_ned, s.vel_ned, (f_hat[0], f_hat[1], 0.0), p.k_r)
             fd = self._drag_ned(s)
             return (f[0] - fd[0], f[1] - fd[1], f[2] - fd[2])
-        return position_control(m, p.kp, p.kd, self._ref, s.pos_ned, s.vel_ned)
+        return position_control(m, p.kp_1_s2, p.kd_1_s, self._ref, s.pos_ned, s.vel_ned)
 
     def _check_settled(self, s: VehicleState) -> None:
         p = self.p
@@ -375,7 +395,7 @@ class InteractionController:
             self._ivs.step((f_hat[0], f_hat[1], f_hat[2], mz), dt)
             x, v, a = self._ivs.x, self._ivs.v, self._ivs.a
             self._ref = Reference((x[0], x[1], x[2]), (v[0], v[1], v[2]), (a[0], a[1], a[2]), wrap_pi(x[3]))
-            f = position_control(m, p.interaction_kp, p.interaction_kd, self._ref, s.pos_ned, s.vel_ned)
+            f = position_control(m, p.interaction_kp_1_s2, p.interaction_kd_1_s, self._ref, s.pos_ned, s.vel_ned)
             if p.admittance_force_compensation:
                 f = (f[0] - f_hat[0], f[1] - f_hat[1], f[2] - f_hat[2])
             return f
@@ -383,7 +403,7 @@ class InteractionController:
         # model as feed-forward so
         # the closed loop is m_v e'' + D_v e' + K_v e = f_e rather than having the airframe's drag added
         self._ref = home
-        f = impedance_force(m, p.interaction_m_v_kg, p.interaction_damping, p.interaction_stiffness, home,
+        f = impedance_force(m, p.interaction_m_v_kg, p.interaction_damping_n_s_m, p.interaction_stiffness_n_m, home,
                             s.pos_ned, s.vel_ned, f_hat, 1.0)
         fd = self._drag_ned(s)
         return (f[0] - fd[0], f[1] - fd[1], f[2] - fd[2])

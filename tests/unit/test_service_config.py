@@ -530,7 +530,7 @@ def test_bad_zenoh_values_name_the_key(table: dict[str, object], key: str) -> No
 
 
 def test_zenoh_config_file_must_exist_and_is_relative_to_the_file(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="zenoh.config_file: no such file"):
+    with pytest.raises(ConfigError, match=r"zenoh\.config_file: no such file"):
         load_service_config(_write(tmp_path, '[zenoh]\nconfig_file = "acl.json5"\n'))
     (tmp_path / "acl.json5").write_text("{}")
     cfg = load_service_config(_write(tmp_path, '[zenoh]\nconfig_file = "acl.json5"\n'))

@@ -4,8 +4,9 @@
 * the sample's MAVSDK and pymavlink tests pass (both autopilots, realistic timing, a swarm, the
   companion daemon, a signed link);
 * a deliberately failing sample shows the simulator's log and the truth summary in the report;
-* many fixture uses that pass, fail, time out or error, and an interrupted session, leave no
-  child process and no open port (SIM_TEARDOWN_USES, default 20; 100 for the full count).
+* many fixture uses that pass, fail, time out or error, an interrupted session and a pytest
+  process ended by pytest-timeout's thread method leave no child process and no open port
+  (SIM_TEARDOWN_USES, default 16: four of each kind; 100 for the full count).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from sim.harness import REPO, port_in_use
 pytestmark = [pytest.mark.integration]
 
 SAMPLE = REPO / "tests" / "plugin_sample"
-USES = int(os.environ.get("SIM_TEARDOWN_USES", "20"))
+USES = int(os.environ.get("SIM_TEARDOWN_USES", "16"))
 
 
 def pytest_cmd(*args: str) -> list[str]:
@@ -55,11 +56,14 @@ def recorded(record: Path) -> list[tuple[str, int, int]]:
     return out
 
 
-def assert_nothing_left(record: Path, n_expected: int) -> None:
+def assert_nothing_left(record: Path, n_expected: int, grace_s: float = 0.0) -> None:
     uses = recorded(record)
     assert len(uses) == n_expected
     assert len({pid for _, pid, _ in uses}) == n_expected
+    deadline = time.monotonic() + grace_s  # a killed parent's children are reaped by init, not at once
     for kind, pid, port in uses:
+        while (alive(pid) or port_in_use(port)) and time.monotonic() < deadline:
+            time.sleep(0.05)  # polling the kernel's process table
         assert not alive(pid), f"{kind} use: simulator pid {pid} still alive"
         assert not port_in_use(port), f"{kind} use: port {port} still open"
 
@@ -74,13 +78,13 @@ def test_sample_project_passes() -> None:
 
 @pytest.mark.timeout(120)
 def test_failing_sample_reports_the_log_and_the_truth() -> None:
-    r = run_sample("-q", "failing", timeout_s=110)
+    r = run_sample("-q", "--sim-speed", "4", "failing", timeout_s=110)
     out = r.stdout
     assert r.returncode == 1, out[-3000:]
     assert "deliberately wrong" in out
+    assert "ardupilot personality on udpin:127.0.0.1:" in out and "speed 4x" in out  # --sim-speed applied
     # THEN the report carries the simulator's log tail and its truth summary
     assert "sim_vehicle ardupilot sysid 1: log tail" in out
-    assert "MAVLink ardupilot personality on udpin:127.0.0.1:" in out  # a line of the simulator's log
     assert "sim_vehicle ardupilot sysid 1: truth summary" in out
     assert "max altitude" in out and "contacts:" in out and "external force" in out
 
@@ -122,3 +126,10 @@ def test_teardown_leaves_no_process_and_no_port(tmp_path: Path) -> None:
     assert p.returncode == 2, out2[-3000:]
     assert "KeyboardInterrupt" in out2
     assert_nothing_left(record2, 2)
+
+    # WHEN pytest-timeout's thread method ends the pytest process itself (os._exit: no teardown at all)
+    record3 = tmp_path / "record3.txt"
+    r = run_sample("-q", "teardown/test_killed_runner.py", timeout_s=60, env={"SIM_TEARDOWN_RECORD": str(record3)})
+    # THEN the simulator died with it (PR_SET_PDEATHSIG)
+    assert r.returncode == 1 and "Timeout" in r.stdout + r.stderr, (r.stdout + r.stderr)[-3000:]
+    assert_nothing_left(record3, 1, grace_s=5.0)

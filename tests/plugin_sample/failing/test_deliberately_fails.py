@@ -4,7 +4,7 @@ import pytest
 from droneapp.link import connect, read_param
 
 
-@pytest.mark.sim_vehicle(autopilot="ardupilot", speed=4, realistic=False)
+@pytest.mark.sim_vehicle(autopilot="ardupilot", realistic=False)  # speed: --sim-speed
 def test_expects_the_wrong_spin_min(sim_vehicle):
     m = connect(sim_vehicle.pymavlink_url)
     try:

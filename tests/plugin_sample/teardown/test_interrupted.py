@@ -8,7 +8,7 @@ RECORD = Path(os.environ.get("SIM_TEARDOWN_RECORD", "teardown-record.txt"))
 
 
 def test_interrupted_mid_flight(sim_vehicle_factory):
-    vs = [sim_vehicle_factory(speed=20, realistic=False, tlog=False) for _ in range(2)]
+    vs = [sim_vehicle_factory(autopilot="ardupilot", speed=20, realistic=False, tlog=False) for _ in range(2)]
     with RECORD.open("a") as f:
         for v in vs:
             f.write(f"interrupt {v.pid} {v.port}\n")

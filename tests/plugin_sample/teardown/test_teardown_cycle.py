@@ -1,6 +1,6 @@
 """Many uses of the fixture that pass, fail and time out: none leaves a child process or a port.
 
-SIM_TEARDOWN_USES (default 20) uses; each records its simulator's PID and port in
+SIM_TEARDOWN_USES (default 16: four of each kind) uses; each records its simulator's PID and port in
 SIM_TEARDOWN_RECORD for the outer test to check after this run has exited."""
 
 import os
@@ -11,7 +11,7 @@ import pytest
 
 from sim.harness import child_pids, port_in_use
 
-N = int(os.environ.get("SIM_TEARDOWN_USES", "20"))
+N = int(os.environ.get("SIM_TEARDOWN_USES", "16"))
 RECORD = Path(os.environ.get("SIM_TEARDOWN_RECORD", "teardown-record.txt"))
 KINDS = ("pass", "fail", "timeout", "error")
 
@@ -33,7 +33,7 @@ def _cases():
         yield pytest.param(i, kind, marks=marks, id=f"{i}-{kind}")
 
 
-@pytest.mark.sim_vehicle(speed=20, realistic=False, tlog=False)
+@pytest.mark.sim_vehicle(autopilot="ardupilot", realistic=False, tlog=False)  # streams nothing unasked: cheap
 @pytest.mark.parametrize(("i", "kind"), list(_cases()))
 def test_use(i, kind, sim_vehicle):
     with RECORD.open("a") as f:

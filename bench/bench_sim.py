@@ -161,7 +161,7 @@ def rotorpy_or_reason() -> tuple[RotorPyHover | None, str]:
 # -------------------------------------------------------------------------------- baseline without RotorPy
 def _rigid_body_rhs(params: tuple[float, np.ndarray, np.ndarray, np.ndarray]) -> Callable[..., np.ndarray]:
     """A 17-state quadrotor ODE (pos, vel, quat, rates, rotor speeds) in numpy: the per-call cost that a
-    ``solve_ivp`` simulator pays (numpy on 3-vectors, DESIGN.md's "Costs measured")."""
+    ``solve_ivp`` simulator pays (numpy on 3-vectors)."""
     mass, inertia, inertia_inv, w_cmd = params
     kf, km, arm, tau = 8.5e-6, 1.4e-7, 0.2, 0.03
 

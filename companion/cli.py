@@ -160,7 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--mode", choices=["admittance", "impedance", "impedance-full"], default=None,
                    help="interaction mode from the start (impedance-full: (17) with a rotational impedance)")
     e.add_argument("--offboard", action="store_true", help="the companion flies the reference from the start")
-    e.add_argument("--control-rate", type=float, default=100.0, help="companion control rate, Hz (60-250)")
+    e.add_argument("--control-rate", type=float, default=100.0,
+                   help="companion control rate, Hz (50-250, as the config's [control] rate_hz)")
     e.set_defaults(func=_cmd_evaluate)
 
     d = sub.add_parser("run", help="the companion daemon: MAVLink in, estimation, supervision, reflexes, setpoints out")

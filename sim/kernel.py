@@ -4,7 +4,7 @@ One call advances the world by one physics step (default 1 ms) and runs, in
 order, the simulated autopilot's attitude controller (paper (6), with the
 autopilot's *estimated* attitude and rates), its mixer (allocation inverse with
 yaw-first desaturation), the motors (first-order lag, saturation) and the
-rigid-body dynamics (MATH.md (1)-(3)) with aerodynamic drag, wind and
+rigid-body dynamics (docs/THEORY.md (1)-(3)) with aerodynamic drag, wind and
 Hunt-Crossley contacts with elasto-plastic Coulomb friction.
 
 Integration: velocity-Verlet (leapfrog) sub-steps, symplectic for the position-

@@ -1,7 +1,7 @@
 """Surface materials for Hunt-Crossley contact: F = k d^n + lambda d^n d', lambda = 1.5 alpha k.
 
 Stiffness is the *effective* contact stiffness of a 5 cm polycarbonate bumper
-against the surface (Hertz, textbook moduli; docs/PHYSICS.md). None is softened:
+against the surface (Hertz, textbook moduli; the table in docs/SIMULATOR.md, "Contacts"). None is softened:
 the kernel sub-steps hard contacts down to ~20 us instead, so contact time,
 peak force and impulse keep their physical values. Restitution e ~ 1 - alpha v.
 """

@@ -3,7 +3,7 @@
 Inertial frame NED, body frame FRD. ``R_ned_b`` maps body vectors to NED
 (``v_ned = R_ned_b @ v_b``); quaternions are ``(w, x, y, z)`` of that same
 body-to-NED rotation, as MAVLink's ATTITUDE_QUATERNION and ATTITUDE_TARGET carry
-them (docs/MATH.md, "Frames, symbols, units").
+them (docs/THEORY.md, "Frames, symbols, units").
 
 Two flavours of every helper: numpy arrays (batch work, tests) and plain-float
 tuples (the per-sample path, where a numpy 3-vector costs ~25x more than the

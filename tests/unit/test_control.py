@@ -53,7 +53,7 @@ def test_impedance_law_with_matched_mass_is_pure_damping() -> None:
 
 
 def test_virtual_system_steady_velocity_is_force_over_damping() -> None:
-    # MATH.md: with K_v = 0 the steady velocity is D_v^-1 tau (the paper's D_v M_v^-1 is a typo)
+    # docs/THEORY.md: with K_v = 0 the steady velocity is D_v^-1 tau (the paper's D_v M_v^-1 is a typo)
     vs = VirtualSystem((0.25, 0.25, 0.25, 0.01), (2.0, 2.0, 2.0, 0.05), (0.0, 0.0, 0.0, 0.0))
     vs.reset([0.0, 0.0, -1.0, 0.0])
     for _ in range(400):

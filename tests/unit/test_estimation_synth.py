@@ -1,10 +1,10 @@
-"""Synthetic sensor data for the estimator tests, from docs/MATH.md (1)-(3), plus tests of the generator.
+"""Synthetic sensor data for the estimator tests, from docs/THEORY.md (1)-(3), plus tests of the generator.
 
 Independent of the estimators: RK4 on ``[r, v, q, w, Omega, int a_imu]`` with
 the external wrench, control wrench (from motor outputs through the vehicle's
 allocation and output map) and motor lag all held over each RK4 sub-step.
 The IMU reports the specific force *averaged* over each sample interval (a
-delta-velocity IMU, as docs/MATH.md asks of the simulator) at the IMU position,
+delta-velocity IMU, as docs/THEORY.md asks of the simulator) at the IMU position,
 and the gyro / attitude / velocity *point-sampled* at the sample time. The
 motor command computed at ``t_k`` is applied on ``(t_k, t_{k+1}]`` and reported
 as a MotorOutputs sample stamped ``t_k``.

@@ -39,7 +39,7 @@ def test_wall_first_contact_is_the_plane_at_one_metre_per_second(tmp_path: Path)
     assert first.impact_speed_m_s == pytest.approx(1.0, rel=0.10)
     np.testing.assert_allclose(first.point_b, [0.27, 0.0, 0.0], atol=1e-9)
     assert first.surface_point_ned[0] == pytest.approx(1.0, abs=1e-9)
-    # the contact of a rigid wall lasts about a millisecond with a kilonewton peak (docs/PHYSICS.md)
+    # the contact of a rigid wall lasts about a millisecond with a kilonewton peak (Hertz contact, docs/THEORY.md)
     assert 0.3e-3 < first.t_end_s - first.t_start_s < 2e-3
     assert 500.0 < first.peak_force_n < 5000.0
     lines = (tmp_path / "contacts.jsonl").read_text().splitlines()

@@ -1,5 +1,5 @@
 """Control laws (pure functions): position control (5), thrust/attitude extraction,
-admittance (14)/(15)/(20), impedance (22)/(21) — docs/MATH.md's forms.
+admittance (14)/(15)/(20), impedance (22)/(21) — docs/THEORY.md's forms.
 
 All vectors NED unless the name says otherwise; gains are per unit mass
 (accelerations), as in Table II.
@@ -33,7 +33,7 @@ def position_control(mass_kg: float, kp: Vec3, kd: Vec3, ref: Reference, pos_ned
 
 def impedance_force(mass_kg: float, m_v_kg: float, d_v: Vec3, k_v: Vec3, ref: Reference, pos_ned: Vec3,
                     vel_ned: Vec3, f_hat_ned: Vec3, k_r: float = 1.0) -> Vec3:
-    """Paper (22) (with MATH.md's correction) / (21) with ``k_r``:
+    """Paper (22) (with docs/THEORY.md's correction) / (21) with ``k_r``:
 
         f_i = m a_d + (K_r m/m_v - 1) f_hat - (m/m_v) (D_v (v - v_d) + K_v (r - r_d)) - m g e3
 

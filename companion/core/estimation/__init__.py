@@ -10,7 +10,7 @@ Batch (whole arrays, vectorised, for replay)::
 
     result = estimate_batch("hybrid", vehicle, params, BatchInputs(...))
 
-Conventions: docs/MATH.md (NED / FRD, ``R`` body-to-NED). API: docs/ESTIMATION_API.md.
+Conventions: docs/THEORY.md (NED / FRD, ``R`` body-to-NED). API: docs/ESTIMATION_API.md.
 """
 
 from companion.core.estimation.acceleration import AccelerationEstimator

@@ -1,4 +1,4 @@
-"""Acceleration-based wrench estimator, paper (10), in docs/MATH.md's convention.
+"""Acceleration-based wrench estimator, paper (10), in docs/THEORY.md's convention.
 
     tau_hat = M nu' + C(nu) nu + D(nu) nu + g_vec - J^T tau,   g_vec = [-m g e3; 0]
 

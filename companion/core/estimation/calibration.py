@@ -2,8 +2,8 @@
 
 A wrong thrust model ``T_true = s T_model`` puts a body-z force offset
 ``f_raw_b_z = m a_b_z + T_model = -(s - 1) T_model`` into the hybrid force
-(11) in steady flight: an offset proportional to thrust (docs/MATH.md, "Input
-wrench"). In a hover window (not accelerating, slow rates, small tilt, thrust
+(11) in steady flight: an offset proportional to thrust (docs/THEORY.md, "Rotor
+output map and input wrench"). In a hover window (not accelerating, slow rates, small tilt, thrust
 near the weight) with no external force, the thrust the accelerometer sees is
 ``T_meas = -m a_b_z + c`` and ``s = T_meas / T_model``.
 

@@ -15,7 +15,8 @@ class EstimatorKind(Enum):
 
 
 class InputModel(Enum):
-    """Where the estimator takes the control wrench ``[f_b; m_b]`` from (docs/MATH.md, "Input wrench")."""
+    """Where the estimator takes the control wrench ``[f_b; m_b]`` from (docs/THEORY.md, "Rotor output map
+    and input wrench")."""
 
     MOTOR_OUTPUTS = "motor_outputs"  # MotorOutputs -> Omega -> u = Omega^2 -> B u; force and torque
     SETPOINT = "setpoint"  # ThrustSetpoint: force only; the attitude loop's torque is unknown

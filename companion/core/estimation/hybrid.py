@@ -1,4 +1,4 @@
-"""The paper's hybrid wrench estimator, (11)-(13), in docs/MATH.md's convention.
+"""The paper's hybrid wrench estimator, (11)-(13), in docs/THEORY.md's convention.
 
 Force (11), acceleration-based, then a first-order low-pass with ``K_I^f``:
 

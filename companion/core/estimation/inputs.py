@@ -1,4 +1,4 @@
-"""Input wrench models (docs/MATH.md, "Input wrench") and the zero-order-hold streams.
+"""Input wrench models (docs/THEORY.md, "Rotor output map and input wrench") and the zero-order-hold streams.
 
 Control wrench in body axes ``w = [f_b; m_b] = B u``, ``u_i = Omega_i^2``
 (paper Section II-A). Two sources:

@@ -1,4 +1,4 @@
-"""Full momentum observer, paper (7)-(9), with docs/MATH.md's correction.
+"""Full momentum observer, paper (7)-(9), with docs/THEORY.md's correction.
 
     p   = [m v ; I w]
     rho = K_I [ p - p(0) - int ( J^T tau - N + rho ) ds ]     (tau_e is NOT inside the integral)

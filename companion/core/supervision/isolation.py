@@ -1,4 +1,4 @@
-"""Collision isolation, paper (19) in docs/MATH.md's form.
+"""Collision isolation, paper (19) in docs/THEORY.md's form.
 
 A single contact force ``f`` (body axes) at ``r_c`` produces ``m = r_c x f``;
 the points that satisfy it lie on the line ``r(a) = (f x m)/|f|^2 + a f``. The

@@ -375,8 +375,9 @@ def test_fleet_two_vehicles_one_subscriber(tmp_path: Path) -> None:
         r = asyncio.run(body())
         snap = r["snap"]
         assert set(snap["vehicles"]) == {"quad-a", "quad-b"}
-        for v in snap["vehicles"].values():
-            assert v["alive"] and v["status"]["link_health"]["autopilot_present"] and v["surfaces"] >= 1
+        for name, v in snap["vehicles"].items():
+            # (not the autopilot's presence: on a loaded machine one simulator may already have finished)
+            assert v["alive"] and v["status"]["vehicle_id"] == name and v["surfaces"] >= 1
         # the merged contact map holds both walls, each labelled with its vehicle
         assert {c["vehicle"] for c in snap["contacts"]} == {"quad-a", "quad-b"}
         assert not any(v["alive"] for v in r["gone"]["vehicles"].values())

@@ -40,9 +40,10 @@ the first HEARTBEAT from component ``compid`` whose ``autopilot`` field is PX4 (
 ArduPilot (3) and whose type is not a GCS or an onboard controller. Everything from
 any other system or component is counted as ``other_system``.
 
-Reboot: a vehicle time going backwards by more than ``reboot_tolerance_s`` means the
-autopilot restarted; it is counted and :meth:`MavlinkDecoder.take_reboot` returns True
-once, so the daemon can reset its pipeline before feeding the next sample.
+Reboot: vehicle times going backwards by more than ``reboot_tolerance_s``, on REBOOT_CONFIRM samples
+in a row (one stray old-stamped frame is refused as stale, not taken for a reboot), mean the
+autopilot restarted; it is counted and :meth:`MavlinkDecoder.take_reboot` returns True once, so the
+daemon can reset its pipeline before feeding the next sample.
 
 Bad input (non-finite or implausible fields, non-unit quaternions, stale timestamps)
 is rejected and counted per message type and :class:`RejectReason`; only the fields the
@@ -92,6 +93,10 @@ _AUTOPILOT_OF_FIELD = {mav.MAV_AUTOPILOT_PX4: AutopilotKind.PX4,
                        mav.MAV_AUTOPILOT_ARDUPILOTMEGA: AutopilotKind.ARDUPILOT}
 _NOT_AUTOPILOT_TYPES = frozenset({mav.MAV_TYPE_GCS, mav.MAV_TYPE_ONBOARD_CONTROLLER})
 _ANGLE_MAX_RAD = 2.0 * math.pi + 1e-3  # Euler angles: some senders use 0..2pi for yaw
+
+
+REBOOT_CONFIRM = 3  # consecutive samples on a restarted clock before a reboot is declared
+REBOOT_SPAN_S = 1.0  # and they lie this close together
 
 
 class RejectReason(Enum):
@@ -266,6 +271,7 @@ class MavlinkDecoder:
         self._out_rank: dict[int, int] = {}
         self._set_output_ranks()
         self._reboot_pending = False
+        self._back: list[float] = []  # vehicle times from before the clock's high-water mark, not yet a reboot
         # best stream rank seen per quantity; kept across a reboot (the same streams come back), cleared by reset()
         self._best: dict[Quantity, int] = {}
         self._clear_time_state()
@@ -276,6 +282,7 @@ class MavlinkDecoder:
         self._t_last: dict[Quantity | int, float] = {}  # per quantity (or message id): last accepted sample time
         self._imu_msg: str | None = None
         self._imu_dt_mean_s: float | None = None
+        self._back = []
 
     def _set_output_ranks(self) -> None:
         pref = self.cfg.output_stream
@@ -388,10 +395,21 @@ class MavlinkDecoder:
         """Check a vehicle time against the clock (a reboot restarts it) and this quantity's last sample
         (stale: rejected); advance the clock."""
         if t_s < self._t_max_s - self.cfg.reboot_tolerance_s:
+            # a reboot restarts every stream: confirmed by REBOOT_CONFIRM samples in a row, all from the new
+            # clock (within REBOOT_SPAN_S of each other); one stray old-stamped frame is refused, not a reboot
+            back = self._back
+            if back and abs(t_s - back[-1]) > REBOOT_SPAN_S:
+                back.clear()
+            back.append(t_s)
+            if len(back) < REBOOT_CONFIRM:
+                raise _Reject(_STALE)
+            back.clear()
             self.counters.reboots += 1
             log.warning("autopilot time went back from %.3f s to %.3f s: reboot", self._t_max_s, t_s)
             self._clear_time_state()
             self._reboot_pending = True
+        elif self._back:
+            self._back.clear()
         last = self._t_last.get(key)
         if last is not None and t_s <= last:
             raise _Reject(_STALE)

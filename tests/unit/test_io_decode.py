@@ -265,7 +265,14 @@ def test_reboot_is_detected_once_and_streams_restart() -> None:
     assert rig.feed(rig.tx.attitude_quaternion_encode(99_900, *q, 0, 0, 0)) is None
     assert rig.dec.counters.rejected == {("ATTITUDE_QUATERNION", RejectReason.STALE): 1}
     assert not rig.dec.take_reboot()
-    # the autopilot restarts: its clock begins again
+    # one stray frame with an old stamp is refused, not a reboot
+    assert rig.feed(rig.tx.attitude_quaternion_encode(50, *q, 0, 0, 0)) is None
+    assert isinstance(rig.feed(rig.tx.attitude_quaternion_encode(100_010, *q, 0, 0, 0)), AttitudeSample)
+    assert rig.dec.counters.reboots == 0 and not rig.dec.take_reboot()
+    # the autopilot restarts: its clock begins again (confirmed on the third sample of the new clock)
+    assert rig.feed(rig.tx.attitude_quaternion_encode(330, *q, 0, 0, 0)) is None
+    assert rig.feed(rig.tx.local_position_ned_encode(340, 0, 0, -1, 0, 0, 0)) is None
+    assert rig.dec.counters.reboots == 0
     s = rig.feed(rig.tx.attitude_quaternion_encode(350, *q, 0, 0, 0))
     assert isinstance(s, AttitudeSample) and s.t_s == pytest.approx(0.35)
     assert rig.dec.counters.reboots == 1

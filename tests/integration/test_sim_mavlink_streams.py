@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import time
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -101,7 +102,12 @@ def test_highres_imu_rate_and_values(speed: float, duration_s: float, tmp_path: 
     # AND the values on the wire are the sensor model's output (float32 on the wire)
     model = model_imu(duration_s)
     assert len(imu) > IMU_HZ * 1.0  # at least a second of samples (start-up on a loaded machine aside)
-    for m in imu:
+    # PX4 sends the mean of the IMU samples since its previous HIGHRES_IMU: the messages of the default
+    # 50 Hz stream and the first one after the request span several samples; every later one is one sample
+    one_sample_us = round(1e6 / IMU_HZ)
+    single = [m for prev, m in pairwise(imu) if m.time_usec - prev.time_usec == one_sample_us]
+    assert len(single) >= len(imu) - 3
+    for m in single:
         s = model[m.time_usec]
         wire = np.array([m.xacc, m.yacc, m.zacc, m.xgyro, m.ygyro, m.zgyro], dtype=np.float32)
         ref = np.concatenate([s.accel_b, s.gyro_b]).astype(np.float32)

@@ -40,6 +40,7 @@ from companion.core.control.controller import (
     ControlState,
     InteractionController,
     Reference,
+    ReferenceRefused,
     Transition,
     VehicleState,
 )
@@ -178,6 +179,20 @@ class Driver:
         return tick
 
     # --------------------------------------------------------------- control
+    def set_interaction_reference(self, pos_ned: Vec3, yaw_rad: float | None, t_s: float, *,
+                                  max_step_m: float) -> Reference:
+        """The reference the interaction mode flies around, moved to ``pos_ned`` (m NED, ``yaw_rad`` or None:
+        the current yaw), checked against the vehicle state at ``t_s``
+        (:meth:`InteractionController.set_interaction_reference`). Refused
+        (:class:`~companion.core.control.controller.ReferenceRefused`) without a vehicle state and while
+        the driver flies its own reference source (``fly_reference``: that reference is the home)."""
+        s = self.state(t_s)
+        if s is None:
+            raise ReferenceRefused("no vehicle state yet (attitude and position)")
+        if self.dp.fly_reference and self.reference is not None:
+            raise ReferenceRefused("the companion flies its mission reference (fly_reference): that is the home")
+        return self.controller.set_interaction_reference(pos_ned, yaw_rad, s, max_step_m=max_step_m)
+
     @property
     def engaged(self) -> bool:
         return self.controller.state is not ControlState.MONITOR

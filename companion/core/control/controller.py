@@ -32,6 +32,13 @@ from companion.core.vehicle import VehicleParams
 
 log = logging.getLogger(__name__)
 
+REFERENCE_SPEED_M_S = 0.5  # a commanded interaction reference is approached at this speed, not stepped to
+REFERENCE_YAW_RATE_RAD_S = 0.5
+
+
+class ReferenceRefused(ValueError):
+    """An interaction reference that is not flown; the message says why."""
+
 
 class ReactionKind(Enum):
     NONE = "none"
@@ -201,6 +208,8 @@ class InteractionController:
         self._reflex_t0 = -1.0
         self._still_since = -1.0
         self._hold_ref: Reference | None = None
+        self._ref_target: Reference | None = None  # a commanded interaction reference, approached by _glide
+        self._ref_speed_m_s = REFERENCE_SPEED_M_S
         p = self.p
         self._vs = VirtualSystem((p.m_v_kg,) * 3 + (p.yaw_inertia_kg_m2,),
                                  (p.admittance_damping_n_s_m,) * 3 + (p.yaw_damping_n_m_s_rad,), (0.0, 0.0, 0.0, 0.0))
@@ -224,6 +233,7 @@ class InteractionController:
         """A collision was detected: start (or restart) the reflex."""
         if self.p.reaction is ReactionKind.NONE:
             return
+        self._ref_target = None  # a reflex ends any commanded interaction reference
         second = self.state is ControlState.REFLEX
         if second:
             self.second_collisions += 1
@@ -252,6 +262,7 @@ class InteractionController:
         return (p[0], p[1], min(p[2], zmax))
 
     def set_interaction(self, mode: InteractionMode, s: VehicleState) -> None:
+        self._ref_target = None
         if mode is InteractionMode.OFF:
             if self.state is ControlState.INTERACTION:
                 self._go(s.t_s, ControlState.HOLD, Reason.INTERACTION_OFF)
@@ -262,6 +273,89 @@ class InteractionController:
         self._ivs_started = False
         self._hold_ref = None  # interact around where the vehicle is now, not an old hold point
         self._go(s.t_s, ControlState.INTERACTION, Reason.INTERACTION_ON)
+
+    @property
+    def interaction_reference(self) -> Reference | None:
+        """Where the interaction is anchored now (None before its first step or outside interaction)."""
+        return self._hold_ref if self.state is ControlState.INTERACTION else None
+
+    @property
+    def interaction_target(self) -> Reference | None:
+        """A commanded interaction reference not reached yet (the anchor glides towards it)."""
+        return self._ref_target
+
+    def set_interaction_reference(self, pos_ned: Vec3, yaw_rad: float | None, s: VehicleState, *,
+                                  max_step_m: float, speed_m_s: float = REFERENCE_SPEED_M_S) -> Reference:
+        """Move the reference the interaction flies around (admittance's rest point, impedance's home) to
+        ``pos_ned`` (and ``yaw_rad``; None keeps the current yaw). The anchor then glides there at
+        ``speed_m_s`` (yaw at ``REFERENCE_YAW_RATE_RAD_S``) rather than stepping. In admittance, axes
+        without stiffness rest where the virtual system is, so that is where the glide starts: the
+        vehicle comes to rest at ``pos_ned``.
+
+        Refused (:class:`ReferenceRefused`, the reason) outside interaction mode, for a non-finite value,
+        farther than ``max_step_m`` from the vehicle's position ``s``, or lower than ``min_reflex_height_m``
+        above the ground. Returns the target."""
+        p = self.p
+        if self.state is not ControlState.INTERACTION or p.interaction is InteractionMode.OFF:
+            raise ReferenceRefused(f"not in interaction mode (control state {self.state.value}, interaction "
+                                   f"{p.interaction.value})")
+        if len(pos_ned) != 3 or not all(isinstance(x, int | float) and math.isfinite(x) for x in pos_ned):
+            raise ReferenceRefused(f"pos_ned must be three finite numbers (m, NED), got {pos_ned!r}")
+        if yaw_rad is not None and not math.isfinite(yaw_rad):
+            raise ReferenceRefused(f"yaw_rad must be finite, got {yaw_rad!r}")
+        if not (math.isfinite(speed_m_s) and speed_m_s > 0.0):
+            raise ReferenceRefused(f"speed_m_s must be finite and > 0, got {speed_m_s!r}")
+        target = (float(pos_ned[0]), float(pos_ned[1]), float(pos_ned[2]))
+        step = math.dist(target, s.pos_ned)
+        if not step <= max_step_m:
+            raise ReferenceRefused(f"{step:.2f} m from the vehicle's position, more than the limit of {max_step_m:g} m")
+        zmax = p.ground_z_ned_m - p.min_reflex_height_m
+        if target[2] > zmax:
+            raise ReferenceRefused(f"z = {target[2]:.2f} m is lower than {p.min_reflex_height_m:g} m above the ground "
+                                   f"(z <= {zmax:.2f} m NED)")
+        anchor = self._interaction_anchor(s)
+        self._hold_ref = anchor
+        yaw = wrap_pi(yaw_rad) if yaw_rad is not None else anchor.yaw_rad
+        self._ref_target = Reference(target, yaw_rad=yaw)
+        self._ref_speed_m_s = speed_m_s
+        log.info("t=%.3f interaction reference -> %s yaw %.2f (from %s)", s.t_s, target, yaw, anchor.pos_ned)
+        return self._ref_target
+
+    def _interaction_anchor(self, s: VehicleState) -> Reference:
+        """Where the interaction rests now: admittance's virtual system on its axes without stiffness (the
+        spring's anchor on the others), impedance's home."""
+        home = self._hold_ref or Reference(s.pos_ned, yaw_rad=s.yaw_rad)
+        if self.p.interaction is not InteractionMode.ADMITTANCE or not self._ivs_started:
+            return home
+        vs = self._ivs
+        x = [vs.x[i] if vs.k_v[i] == 0.0 else vs.x_star[i] for i in range(4)]
+        return Reference((x[0], x[1], x[2]), yaw_rad=wrap_pi(x[3]))
+
+    def _glide(self, dt: float) -> tuple[float, float, float, float]:
+        """Move the anchor (and admittance's virtual system with it) towards the commanded reference; the
+        anchor's velocity (m/s NED, yaw rad/s)."""
+        tgt, h = self._ref_target, self._hold_ref
+        if tgt is None or h is None or not dt > 0.0:
+            return (0.0, 0.0, 0.0, 0.0)
+        d = [tgt.pos_ned[i] - h.pos_ned[i] for i in range(3)]
+        dist = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        move = min(dist, self._ref_speed_m_s * dt)
+        k = move / dist if dist > 0.0 else 0.0
+        dp = [k * x for x in d]
+        dyaw_all = wrap_pi(tgt.yaw_rad - h.yaw_rad)
+        lim = REFERENCE_YAW_RATE_RAD_S * dt
+        dyaw = max(-lim, min(lim, dyaw_all))
+        done = move >= dist and abs(dyaw_all) <= lim
+        pos = tgt.pos_ned if done else (h.pos_ned[0] + dp[0], h.pos_ned[1] + dp[1], h.pos_ned[2] + dp[2])
+        self._hold_ref = Reference(pos, yaw_rad=tgt.yaw_rad if done else wrap_pi(h.yaw_rad + dyaw))
+        if self.p.interaction is InteractionMode.ADMITTANCE and self._ivs_started:
+            vs = self._ivs
+            for i, delta in enumerate((*dp, dyaw)):
+                vs.x[i] += delta
+                vs.x_star[i] += delta
+        if done:
+            self._ref_target = None
+        return (dp[0] / dt, dp[1] / dt, dp[2] / dt, dyaw / dt)
 
     # ------------------------------------------------------------------ step
     def step(self, s: VehicleState, f_hat_ned: Vec3, m_hat_ned_z: float, ref: Reference | None, dt_s: float,
@@ -391,10 +485,12 @@ class InteractionController:
                 self._ivs.reset([s.pos_ned[0], s.pos_ned[1], s.pos_ned[2], s.yaw_rad],
                                 x_star=[home.pos_ned[0], home.pos_ned[1], home.pos_ned[2], home.yaw_rad])
                 self._ivs_started = True
+            gv = self._glide(dt) if ref is None else (0.0, 0.0, 0.0, 0.0)  # a commanded reference: the system moves
             # (14): the virtual system driven by the estimated force and yaw torque
             self._ivs.step((f_hat[0], f_hat[1], f_hat[2], mz), dt)
             x, v, a = self._ivs.x, self._ivs.v, self._ivs.a
-            self._ref = Reference((x[0], x[1], x[2]), (v[0], v[1], v[2]), (a[0], a[1], a[2]), wrap_pi(x[3]))
+            self._ref = Reference((x[0], x[1], x[2]), (v[0] + gv[0], v[1] + gv[1], v[2] + gv[2]),
+                                  (a[0], a[1], a[2]), wrap_pi(x[3]))
             f = position_control(m, p.interaction_kp_1_s2, p.interaction_kd_1_s, self._ref, s.pos_ned, s.vel_ned)
             if p.admittance_force_compensation:
                 f = (f[0] - f_hat[0], f[1] - f_hat[1], f[2] - f_hat[2])
@@ -402,6 +498,10 @@ class InteractionController:
         # impedance (22) around the home reference (IMPEDANCE and IMPEDANCE_FULL), plus the vehicle file's drag
         # model as feed-forward so
         # the closed loop is m_v e'' + D_v e' + K_v e = f_e rather than having the airframe's drag added
+        if ref is None and self._ref_target is not None:
+            gv = self._glide(dt)
+            assert self._hold_ref is not None
+            home = Reference(self._hold_ref.pos_ned, (gv[0], gv[1], gv[2]), yaw_rad=self._hold_ref.yaw_rad)
         self._ref = home
         f = impedance_force(m, p.interaction_m_v_kg, p.interaction_damping_n_s_m, p.interaction_stiffness_n_m, home,
                             s.pos_ned, s.vel_ned, f_hat, 1.0)

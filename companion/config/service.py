@@ -403,6 +403,7 @@ class ZenohSection(_Strict):
     commands: bool = False  # companion/<vehicle>/cmd/* answered; off: not even declared
     config_file: Path | None = None  # a Zenoh JSON5 file for the rest (access control, TLS, auth)
     event_queue: int = Field(1024, ge=16, le=1_000_000)  # events held in memory; beyond, re-read from the journal
+    reference_max_step_m: float = Field(2.0, gt=0, le=20)  # cmd/reference: at most this far from the vehicle
 
     _eps = field_validator("listen", "connect")(_endpoints)
     _path = field_validator("config_file", mode="before")(_non_empty_path)
@@ -485,6 +486,7 @@ class ZenohSettings:
     commands: bool
     config_file: Path | None
     event_queue: int
+    reference_max_step_m: float = 2.0
 
 
 def _fields(model: BaseModel, cls: type) -> dict[str, Any]:
@@ -539,7 +541,8 @@ class ServiceConfig(_Strict):
         z = self.zenoh
         return ZenohSettings(enabled=z.enabled, mode=z.mode, listen=tuple(z.listen), connect=tuple(z.connect),
                              wrench_hz=z.wrench_hz, wrench_encoding=z.wrench_encoding, commands=z.commands,
-                             config_file=z.config_file, event_queue=z.event_queue)
+                             config_file=z.config_file, event_queue=z.event_queue,
+                             reference_max_step_m=z.reference_max_step_m)
 
     @property
     def log_level(self) -> int:

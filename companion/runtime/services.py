@@ -16,7 +16,7 @@ import time
 from collections.abc import Coroutine
 from typing import TYPE_CHECKING, Any
 
-from companion.core.control.controller import ControlState, InteractionMode
+from companion.core.control.controller import ControlState, InteractionMode, ReferenceRefused
 from companion.runtime.systemd import Notifier
 
 if TYPE_CHECKING:
@@ -66,6 +66,9 @@ def bus_status(d: Daemon) -> dict[str, Any]:
                         "low_streams": sorted(d._low_streams),
                         "requested_hz": {r.name: r.hz for r in d._requested}}
     s["inhibited_why"] = inhibit_reason(d)
+    vs = d.driver.state(d._t())
+    s["pos_ned"] = [round(x, 4) for x in vs.pos_ned] if vs is not None else None  # m, local NED
+    s["interaction"] = interaction_status(d)
     s["calibration"] = [e for e in d.events if e.get("type") == "calibration"][-5:]
     s["journal"] = ({"path": str(d.journal.path), "seq": d.journal.seq} if d.journal is not None else None)
     return s
@@ -74,9 +77,9 @@ def bus_status(d: Daemon) -> dict[str, Any]:
 def command(d: Daemon, name: str, args: dict[str, Any]) -> dict[str, Any]:
     """``cmd/mode``: interaction on (admittance / impedance) or off, as the controller's
     ``set_interaction`` does it; refused during a reflex, on stale input or without a vehicle state.
-    ``cmd/reference`` is answered, and refused: the daemon flies no external reference yet."""
+    ``cmd/reference``: :func:`reference_command`."""
     if name == "reference":
-        return {"ok": False, "error": "not supported: the daemon flies no external reference (docs/ZENOH.md)"}
+        return reference_command(d, args)
     if name != "mode":
         return {"ok": False, "error": f"unknown command {name!r}"}
     mode = _MODES.get(str(args.get("mode")))
@@ -96,6 +99,48 @@ def command(d: Daemon, name: str, args: dict[str, Any]) -> dict[str, Any]:
         d._override = False  # an explicit request: interaction may take control again
     log.info("cmd/mode: interaction %s -> %s", old, mode.value)
     return {"ok": True, "old_mode": old, "new_mode": mode.value, "control_state": d.driver.controller.state.value}
+
+
+def _number(v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ReferenceRefused(f"a number expected, got {v!r}")
+    return float(v)
+
+
+def reference_command(d: Daemon, args: dict[str, Any]) -> dict[str, Any]:
+    """``cmd/reference`` ``{"pos_ned": [n, e, d], "yaw_rad": y}`` (m, local NED; ``yaw_rad`` optional): the
+    reference the interaction mode flies around, approached at a bounded speed
+    (``Driver.set_interaction_reference``). Refused, with the reason, outside interaction mode, when
+    non-finite, farther than ``zenoh.reference_max_step_m`` from the vehicle, lower than the controller's
+    ``min_reflex_height_m`` above the ground, on stale input or without an autopilot."""
+    try:
+        raw = args.get("pos_ned")
+        if not isinstance(raw, list) or len(raw) != 3:
+            raise ReferenceRefused(f"pos_ned: three numbers (m, NED) expected, got {raw!r}")
+        pos = (_number(raw[0]), _number(raw[1]), _number(raw[2]))
+        yaw = _number(args["yaw_rad"]) if args.get("yaw_rad") is not None else None
+        if d._inhibited or not d._autopilot_present:
+            raise ReferenceRefused("input stale or no autopilot: the reference stays as it is")
+        t = d._t()
+        s = d.driver.state(t)
+        tgt = d.driver.set_interaction_reference(pos, yaw, t, max_step_m=d.cfg.zenoh.reference_max_step_m)
+    except ReferenceRefused as e:
+        return {"ok": False, "error": str(e), "control_state": d.driver.controller.state.value}
+    assert s is not None
+    log.info("cmd/reference: %s yaw %.3f (vehicle at %s)", tgt.pos_ned, tgt.yaw_rad, s.pos_ned)
+    return {"ok": True, "pos_ned": list(tgt.pos_ned), "yaw_rad": tgt.yaw_rad, "from_ned": list(s.pos_ned),
+            "distance_m": math.dist(tgt.pos_ned, s.pos_ned), "control_state": d.driver.controller.state.value}
+
+
+def interaction_status(d: Daemon) -> dict[str, Any] | None:
+    """The interaction's anchor and a commanded reference not reached yet (status), None outside interaction."""
+    c = d.driver.controller
+    a = c.interaction_reference
+    if a is None:
+        return None
+    tgt = c.interaction_target
+    return {"mode": c.p.interaction.value, "anchor_ned": list(a.pos_ned), "yaw_rad": a.yaw_rad,
+            "target_ned": list(tgt.pos_ned) if tgt is not None else None}
 
 
 def _healthy(d: Daemon, lag_s: float) -> tuple[bool, str]:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import re
 import sys
 import time
@@ -19,6 +20,7 @@ import pytest
 from companion.config.service import load_service_config
 from companion.io.journal import read_journal
 from companion.runtime.app import Daemon
+from sim.harness import SimOptions
 from tests.integration.sim_mavlink_support import SimProcess
 from tests.integration.zenoh_support import (
     LivelinessWatch,
@@ -278,7 +280,7 @@ def test_commands_when_enabled_and_refused_by_access_control(tmp_path: Path) -> 
         mode, ref, st = await one([])
         assert len(mode) == 1 and mode[0][0]
         assert mode[0][1]["command"] == "mode" and mode[0][1]["ok"] is False and "autopilot" in mode[0][1]["error"]
-        assert ref[0][1]["ok"] is False and "not supported" in ref[0][1]["error"]
+        assert ref[0][1]["command"] == "reference" and ref[0][1]["ok"] is False and ref[0][1]["error"]
         # WHEN the session's access control denies queries on cmd/**
         mode, ref, st = await one([f'zenoh.config_file="{acl}"'])
         # THEN commands get no answer at all, status still does
@@ -462,5 +464,103 @@ def test_cmd_mode_switches_interaction_in_flight(tmp_path: Path) -> None:
         assert r_off["ok"] and r_off["new_mode"] == "off" and r_off["control_state"] == "hold"
         assert ok_bad and r_bad["ok"] is False and "mode" in r_bad["error"]
         assert offboard_entries(w) >= 1
+    finally:
+        peer.close()
+
+
+def test_cmd_reference_moves_the_admittance_reference_in_flight(tmp_path: Path) -> None:
+    # GIVEN commands enabled, the vehicle hovering at 1 m (the autopilot flies; no reflex), the truth recorded
+    port = free_port()
+    peer = open_session(listen=[endpoint(port)])
+    truth = tmp_path / "truth"
+
+    async def ask(payload: dict[str, Any], key: str = "reference") -> dict[str, Any]:
+        (ok, r), = await in_thread(query, peer, f"{ROOT}/cmd/{key}", payload=payload)
+        assert ok
+        return dict(r)
+
+    async def status() -> dict[str, Any]:
+        (ok, st), = await in_thread(query, peer, f"{ROOT}/status")
+        assert ok
+        return dict(st)
+
+    async def body() -> dict[str, Any]:
+        d, w, task, mav_port = await start(daemon_config(tmp_path, f'zenoh.connect=["{endpoint(port)}"]',
+                                                         "zenoh.commands=true", 'control.reaction="none"'))
+        out: dict[str, Any] = {}
+        try:
+            sim = SimProcess(tmp_path / "sim.log", options=SimOptions(
+                mavlink=f"udpout:127.0.0.1:{mav_port}", scenario="hover", duration_s=14.0, truth_dir=truth))
+            async with sim:
+                await w.wait(is_("mode_change"), 40.0)
+                # WHEN a reference is asked for outside interaction mode THEN it is refused, and why
+                for _ in range(20):
+                    out["before"] = await ask({"pos_ned": [0.5, 0.0, -1.0]})
+                    if "interaction" in out["before"]["error"]:
+                        break
+                    await asyncio.sleep(0.1)  # (no vehicle state yet)
+                for _ in range(20):
+                    on = await ask({"mode": "admittance"}, "mode")
+                    if on["ok"]:
+                        break
+                    await asyncio.sleep(0.1)
+                assert on["ok"], on
+                await w.wait(lambda e: e.get("type") == "mode_change" and e.get("new_mode") == "offboard", 5.0)
+                await asyncio.sleep(1.0)
+                st = await status()
+                p0 = st["pos_ned"]
+                out["p0"] = p0
+                assert st["interaction"]["mode"] == "admittance" and st["interaction"]["target_ned"] is None
+                # refused: too far, too low, not finite, not three numbers
+                out["far"] = await ask({"pos_ned": [p0[0] + 3.0, p0[1], p0[2]]})
+                out["low"] = await ask({"pos_ned": [p0[0], p0[1], -0.1]})
+                out["nan"] = await ask({"pos_ned": [float("nan"), p0[1], p0[2]]})
+                out["shape"] = await ask({"pos_ned": [1.0, 2.0]})
+                # WHEN a reference 0.9 m away is asked for
+                target = [round(p0[0] + 0.6, 3), round(p0[1] - 0.5, 3), round(p0[2] - 0.4, 3)]
+                out["target"] = target
+                out["ok"] = await ask({"pos_ned": target})
+                # THEN the vehicle flies there (0.5 m/s glide) and stays, still in admittance
+                deadline = time.monotonic() + 10.0
+                while time.monotonic() < deadline:
+                    st = await status()
+                    if st["interaction"]["target_ned"] is None and \
+                            math.dist(st["pos_ned"], target) < 0.1:
+                        break
+                    await asyncio.sleep(0.2)
+                out["reached_s"] = 10.0 - (deadline - time.monotonic())
+                await asyncio.sleep(1.0)
+                out["status"] = await status()
+                await sim.stop()
+        finally:
+            await stop(d, task)
+        out["handler_errors"] = d.stats.handler_errors
+        return out
+
+    try:
+        r = asyncio.run(body())
+        assert r["before"]["ok"] is False and "not in interaction mode" in r["before"]["error"]
+        assert r["far"]["ok"] is False and "more than the limit of 2 m" in r["far"]["error"]
+        assert r["low"]["ok"] is False and "above the ground" in r["low"]["error"]
+        assert r["nan"]["ok"] is False and "finite" in r["nan"]["error"]
+        assert r["shape"]["ok"] is False and "three numbers" in r["shape"]["error"]
+        ok = r["ok"]
+        assert ok["ok"] and ok["command"] == "reference" and ok["pos_ned"] == r["target"], ok
+        assert ok["control_state"] == "interaction" and ok["distance_m"] == pytest.approx(0.88, abs=0.1)
+        st = r["status"]
+        assert st["control_state"] == "interaction" and st["authority"] == "companion"
+        assert st["interaction"]["anchor_ned"] == pytest.approx(r["target"], abs=1e-6)
+        assert math.dist(st["pos_ned"], r["target"]) < 0.1, (st["pos_ned"], r["target"], r["reached_s"])
+        assert r["handler_errors"] == 0
+        # and the simulator's truth agrees: the vehicle ended near the reference (the last 0.5 s)
+        import numpy as np
+
+        from sim.runner import load_truth_csv
+
+        cols, data = load_truth_csv(truth / "truth.csv")
+        t = data[:, cols.index("t_s")]
+        pos = data[:, [cols.index(f"pos_ned_{a}") for a in "xyz"]]
+        end = pos[t >= t[-1] - 0.5]
+        assert float(np.max(np.linalg.norm(end - np.array(r["target"]), axis=1))) < 0.15, end[-1]
     finally:
         peer.close()

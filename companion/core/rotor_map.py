@@ -23,6 +23,7 @@ is against the documented curve, not against another copy of it
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from typing import TYPE_CHECKING, overload
 
 if TYPE_CHECKING:
@@ -59,6 +60,24 @@ def omega_from_output(s: float, fac: float, omega_min_rad_s: float, omega_max_ra
         s = 1.0
     omega = omega_max_rad_s * math.sqrt(rel_thrust(s, fac))
     return omega if omega > omega_min_rad_s else omega_min_rad_s
+
+
+def omegas_from_outputs(outputs: Iterable[float], fac: float, omega_min_rad_s: float,
+                        omega_max_rad_s: float) -> tuple[float, ...]:
+    """:func:`omega_from_output` of each output (the per-sample push path: the loop and ``rel_thrust``
+    inlined; tests/unit/test_rotor_map.py checks it against PX4's curve as it does the scalar form)."""
+    g = 1.0 - fac
+    sqrt = math.sqrt
+    out = []
+    for s in outputs:
+        if not s > 0.0:
+            out.append(0.0)  # stopped
+            continue
+        if s > 1.0:
+            s = 1.0
+        omega = omega_max_rad_s * sqrt(fac * s * s + g * s)
+        out.append(omega if omega > omega_min_rad_s else omega_min_rad_s)
+    return tuple(out)
 
 
 def output_from_omega(omega_rad_s: float, fac: float, omega_max_rad_s: float) -> float:

@@ -21,6 +21,7 @@ from companion.core.estimation import (
 from companion.core.estimation.discrete import lag_piece, lowpass_alpha
 from companion.core.estimation.inputs import InputChannel, MotorMap, motor_allocation, motor_commands
 from companion.core.frames import G_M_S2, euler_to_quat, quat_to_rot
+from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs
 from companion.core.vehicle import VehicleParams
 from tests.unit.test_estimation_synth import Scenario, SynthData, at_rest, run, simulate, step_fn
 
@@ -314,3 +315,41 @@ def test_gravity_sign_in_free_fall() -> None:
     f, _, _ = _arrays(run(est, d))
     np.testing.assert_allclose(f[-1], 0.0, atol=1e-9)
     assert G_M_S2 > 0
+
+
+def test_the_fused_step_is_the_general_path() -> None:
+    # GIVEN two hybrid estimators on the same streams, one forced onto the general path, with gaps, stale and
+    # rejected samples, late and duplicate inputs, motor samples at either end of the IMU interval and between
+    rng = np.random.default_rng(11)
+    fused = HybridEstimator(QUAD, EstimatorParams())
+    general = HybridEstimator(QUAD, EstimatorParams())
+    general._fused = False
+    assert fused._fused
+    t = 0.0
+    for k in range(3000):
+        dt = float(rng.choice([1e-3] * 12 + [4e-3, 0.0, 0.2]))
+        t += dt
+        q = euler_to_quat(*rng.normal(0.0, 0.1, 3))
+        outs = tuple(float(x) for x in np.clip(QUAD.hover_thrust_norm + rng.normal(0, 0.05, 4), 0, 1))
+        t_in = t + float(rng.choice([0.0, 0.0, -dt, -0.5 * dt, 1e-3]))
+        samples: list[object] = []
+        if rng.random() < 0.9:
+            samples.append(AttitudeSample(t_in, tuple(q)))  # type: ignore[arg-type]
+        if rng.random() < 0.9:
+            samples.append(MotorOutputs(t_in, outs))
+        if k % 20 == 0:
+            samples.append(LocalPosition(t, (0.0, 0.0, -1.0), tuple(rng.normal(0, 0.5, 3))))  # type: ignore[arg-type]
+        acc = tuple(rng.normal(0.0, 0.3, 3) + np.array([0.0, 0.0, -G_M_S2]))
+        if rng.random() < 0.002:
+            acc = (math.nan, 0.0, 0.0)
+        imu = ImuSample(t, acc, tuple(rng.normal(0.0, 0.05, 3)))  # type: ignore[arg-type]
+        outs_f, outs_g = [], []
+        for est, out in ((fused, outs_f), (general, outs_g)):
+            for smp in samples:
+                est.push(smp)  # type: ignore[arg-type]
+            out.append(est.step(imu))
+        # WHEN both step THEN the same estimate (bit for bit) or the same rejection
+        assert outs_f[0] == outs_g[0]
+        assert fused.last_reject is general.last_reject
+    assert fused.stats == general.stats
+    assert fused.stats.accepted > 2000 and fused.stats.resets > 20

@@ -43,6 +43,8 @@ def test_relative_thrust_is_px4s_curve(fac: float, u: float, rel: float) -> None
     outs = (u,) * v.n_rotors
     cmd = MotorMap(v).commands(outs)
     assert cmd == (omega,) * v.n_rotors
+    assert rotor_map.omegas_from_outputs((u, 0.0, -1.0, 2.0), fac, v.omega_min_rad_s, v.omega_max_rad_s) == (
+        omega, 0.0, 0.0, v.omega_max_rad_s)
     np.testing.assert_allclose(motor_commands_batch(v, np.array([outs])), [[omega] * v.n_rotors], rtol=1e-15)
     assert v.output_from_omega(v.omega_max_rad_s * math.sqrt(rel)) == pytest.approx(u, abs=1e-12)
     assert v.thrust_norm_from_n(rel * v.thrust_max_n) == pytest.approx(u, abs=1e-12)

@@ -34,16 +34,26 @@ from __future__ import annotations
 
 import math
 
-from companion.core.estimation.enums import EstimatorKind
+from companion.core.estimation.enums import EstimatorKind, RejectReason
 from companion.core.estimation.inputs import Wrench6
-from companion.core.estimation.streaming import StepContext, StreamingEstimator
-from companion.core.frames import Vec3
+from companion.core.estimation.outputs import WrenchEstimate
+from companion.core.estimation.params import EstimatorParams
+from companion.core.estimation.streaming import _CALIB_PERIOD_S, StepContext, StreamingEstimator
+from companion.core.frames import Mat3, Vec3
+from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs, ThrustSetpoint
+from companion.core.vehicle import VehicleParams
 
 
 class HybridEstimator(StreamingEstimator):
     """Paper (11)-(13): acceleration-based force, momentum-observer torque. Streaming; see batch.py."""
 
     kind = EstimatorKind.HYBRID
+
+    def __init__(self, vehicle: VehicleParams, params: EstimatorParams | None = None) -> None:
+        super().__init__(vehicle, params)
+        # the fused step() covers this configuration (subclasses with their own update use the general path)
+        self._fused = (type(self)._core_update is HybridEstimator._core_update and self._setpoint is None
+                       and self._motors is not None and not self.lever_arm)
 
     def _core_reset(self) -> None:
         self._f = (0.0, 0.0, 0.0)
@@ -92,19 +102,25 @@ class HybridEstimator(StreamingEstimator):
         self._c_prev = (cx, cy, cz)
 
     def _core_update(self, c: StepContext) -> None:
-        dt, R, a, g, avg, drag_b = c.dt_s, c.R, c.accel_b, c.gyro_b, c.wrench_b, c.drag_b
+        self._update(c.dt_s, c.R, c.accel_b, c.gyro_b, c.wrench_b, c.drag_b)
+
+    def _update(self, dt: float, R: Mat3, a: Vec3, g: Vec3, avg: Wrench6, drag_b: Vec3 | None) -> None:
+        """(11) and (12)-(13) over one interval: the one definition, for the general and the fused path."""
         m = self._m
+        ax, ay, az = a
+        f0, f1, f2, m0, m1, m2 = avg
         # (11) in body axes first: R^T f_e = m a_b - f_b - f_drag_b; one rotation to NED.
-        bx = m * a[0] - avg[0]
-        by = m * a[1] - avg[1]
-        bz = m * a[2] - avg[2]
+        bx = m * ax - f0
+        by = m * ay - f1
+        bz = m * az - f2
         if drag_b is not None:
             bx -= drag_b[0]
             by -= drag_b[1]
             bz -= drag_b[2]
-        rx = R[0] * bx + R[1] * by + R[2] * bz
-        ry = R[3] * bx + R[4] * by + R[5] * bz
-        rz = R[6] * bx + R[7] * by + R[8] * bz
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = R  # one unpacking: cheaper than nine subscripts
+        rx = r0 * bx + r1 * by + r2 * bz
+        ry = r3 * bx + r4 * by + r5 * bz
+        rz = r6 * bx + r7 * by + r8 * bz
         if dt != self._al_dt:  # 1 - e^{-K dt} of force and torque for this sample period (usually the last one's)
             self._al_dt = dt
             self._al_fm = (-math.expm1(-self._kf * dt), -math.expm1(-self._km * dt))
@@ -112,21 +128,97 @@ class HybridEstimator(StreamingEstimator):
         fx, fy, fz = self._f
         self._f = (fx + al * (rx - fx), fy + al * (ry - fy), fz + al * (rz - fz))
         # (12): _momentum_update inlined (the hot path); test_estimation_* checks they agree.
-        I = self._I
+        i0, i1, i2, i3, i4, i5, i6, i7, i8 = self._I
         gx, gy, gz = g
-        px = I[0] * gx + I[1] * gy + I[2] * gz
-        py = I[3] * gx + I[4] * gy + I[5] * gz
-        pz = I[6] * gx + I[7] * gy + I[8] * gz
+        px = i0 * gx + i1 * gy + i2 * gz
+        py = i3 * gx + i4 * gy + i5 * gz
+        pz = i6 * gx + i7 * gy + i8 * gz
         cx = gy * pz - gz * py
         cy = gz * px - gx * pz
         cz = gx * py - gy * px
         ppx, ppy, ppz = self._p_prev
         cpx, cpy, cpz = self._c_prev
         inv = 1.0 / dt
-        ex = (px - ppx) * inv - avg[3] + 0.5 * (cx + cpx)
-        ey = (py - ppy) * inv - avg[4] + 0.5 * (cy + cpy)
-        ez = (pz - ppz) * inv - avg[5] + 0.5 * (cz + cpz)
+        ex = (px - ppx) * inv - m0 + 0.5 * (cx + cpx)
+        ey = (py - ppy) * inv - m1 + 0.5 * (cy + cpy)
+        ez = (pz - ppz) * inv - m2 + 0.5 * (cz + cpz)
         tx, ty, tz = self._tb
         self._tb = (tx + al_m * (ex - tx), ty + al_m * (ey - ty), tz + al_m * (ez - tz))
         self._p_prev = (px, py, pz)
         self._c_prev = (cx, cy, cz)
+
+    # ------------------------------------------------------------------ fused hot path
+    def step(
+        self,
+        imu: ImuSample,
+        attitude: AttitudeSample | None = None,
+        motors: MotorOutputs | None = None,
+        position: LocalPosition | None = None,
+        setpoint: ThrustSetpoint | None = None,
+    ) -> WrenchEstimate | None:
+        """:meth:`StreamingEstimator.step`, with the common case in one function: a run in progress, the
+        next IMU interval, motor outputs the only input, no lever arm, no shared streams. Same steps in the
+        same order (gate, hold, freshness, input mean, drag, :meth:`_update`, calibration, emit) as the
+        general path, which handles everything else (tests/unit/test_estimation_hybrid.py compares them)."""
+        if (not self._fused or not self._running or attitude is not None or motors is not None
+                or position is not None or setpoint is not None or self._follower is not None
+                or self._leader is not None):
+            return StreamingEstimator.step(self, imu, attitude, motors, position, setpoint)
+        t = imu.t_s
+        t_prev = self._t_prev
+        dt = t - t_prev
+        a = imu.accel_b
+        g = imu.gyro_b
+        ax, ay, az = a
+        gx, gy, gz = g
+        if not (0.0 < dt <= self._max_gap and ax * ax + ay * ay + az * az <= self._max_a2
+                and gx * gx + gy * gy + gz * gz <= self._max_g2):
+            return StreamingEstimator.step(self, imu)  # a rejection, a gap or a reset: the general path
+        self._steps += 1
+        att = self._att
+        pend = att.pending
+        while pend and pend[0][0] <= t:  # HeldStream.advance_to
+            att.held_t, att.held = pend.popleft()
+            att.seq += 1
+        if not 0.0 <= t - att.held_t <= self._age_att:
+            return self._reject(RejectReason.STALE_ATTITUDE)
+        q, R = att.held
+        ch = self._motors
+        assert ch is not None  # _fused
+        cp = ch.pending
+        ts = ch.held_t if not cp or cp[0][0] > t else ch.time_at(t)
+        if not 0.0 <= t - ts <= self._age_in:
+            return self._reject(RejectReason.STALE_INPUT)
+        pos = self._pos
+        ppend = pos.pending
+        while ppend and ppend[0][0] <= t:
+            pos.held_t, pos.held = ppend.popleft()
+            pos.seq += 1
+        vel_t = pos.held_t
+        vel = pos.held if 0.0 <= t - vel_t <= self._age_pos else None
+        w = ch.advance(t_prev, t)
+        drag_b: Vec3 | None = None
+        if vel is not None and self.drag:
+            vx, vy, vz = vel
+            dx, dy, dz = self._d_drag
+            r0, r1, r2, r3, r4, r5, r6, r7, r8 = R
+            drag_b = (
+                -dx * (r0 * vx + r3 * vy + r6 * vz),
+                -dy * (r1 * vx + r4 * vy + r7 * vz),
+                -dz * (r2 * vx + r5 * vy + r8 * vz),
+            )
+        self._drag_used = drag_b is not None
+        self._update(dt, R, a, g, w, drag_b)
+        if vel is not None and pos.seq != self._pos_seq:
+            self._pos_seq = pos.seq
+        self._t_prev = t
+        self._g_prev = g
+        self._R_prev = R
+        calib = self._calib
+        if calib is not None:
+            self._calib_dt += dt
+            if self._calib_dt >= _CALIB_PERIOD_S:
+                speed2 = None if vel is None else vel[0] * vel[0] + vel[1] * vel[1] + vel[2] * vel[2]
+                calib.update(t, self._calib_dt, a, g, R, -w[2], speed2)
+                self._calib_dt = 0.0
+        return self._emit(t, dt, q, R)

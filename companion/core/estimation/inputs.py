@@ -89,9 +89,7 @@ class MotorMap:
         if len(outputs) < self._need:
             return None
         vals = [outputs[j] for j in self._order] if self._order else outputs[: self._n]
-        f, om_min, om_max = self._fac, self._om_min, self._om_max
-        omega = rotor_map.omega_from_output
-        return tuple([omega(s, f, om_min, om_max) for s in vals])
+        return rotor_map.omegas_from_outputs(vals, self._fac, self._om_min, self._om_max)
 
 
 def setpoint_command(vehicle: VehicleParams, thrust_n: float) -> tuple[float]:
@@ -123,6 +121,9 @@ class InputChannel:
     __slots__ = (
         "_cols",
         "_n",
+        "_q_down",
+        "_q_h",
+        "_q_up",
         "_tau_down",
         "_tau_up",
         "dropped",
@@ -153,6 +154,8 @@ class InputChannel:
         self.held_cmd: tuple[float, ...] = (0.0,) * self._n
         self.held_w: Wrench6 = ZERO6
         self.omega: list[float] = [0.0] * self._n
+        self._q_h = math.nan  # the piece length _q_up / _q_down were computed for
+        self._q_up = self._q_down = 1.0  # 1 - e^{-h/tau} up and down (1 for tau = 0)
 
     def clear(self) -> None:
         self.pending.clear()
@@ -235,21 +238,30 @@ class InputChannel:
             if not self.lag:
                 return self.held_w
             return self._lag_single(t_s - t_prev)
-        else:
-            pieces = []
-            tt = t_prev
-            while pend and pend[0][0] <= t_s:
-                ts, cmd, w = pend.popleft()
-                if ts > tt:
-                    pieces.append((self.held_cmd, self.held_w, ts - tt))
-                    tt = ts
-                elif ts < t_prev:
-                    self.late += 1  # arrived after the step it belonged to: applies from t_prev on
-                self.held_t, self.held_cmd, self.held_w = ts, cmd, w
-            if t_s > tt:
-                pieces.append((self.held_cmd, self.held_w, t_s - tt))
-            if not self.lag and len(pieces) == 1:
-                return pieces[0][1]
+        if self.lag and (len(pend) == 1 or pend[1][0] > t_s):
+            # one new sample in the interval, stamped at either end of it (a stream at the IMU rate): one piece
+            ts = pend[0][0]
+            if ts == t_s:  # the held command throughout; the new one holds from t_s on
+                cmd = self.held_cmd
+                self.held_t, self.held_cmd, self.held_w = pend.popleft()
+                return self._lag_piece(t_s - t_prev, cmd)
+            if ts == t_prev:  # the new command throughout
+                self.held_t, self.held_cmd, self.held_w = pend.popleft()
+                return self._lag_piece(t_s - t_prev, self.held_cmd)
+        pieces = []
+        tt = t_prev
+        while pend and pend[0][0] <= t_s:
+            ts, cmd, w = pend.popleft()
+            if ts > tt:
+                pieces.append((self.held_cmd, self.held_w, ts - tt))
+                tt = ts
+            elif ts < t_prev:
+                self.late += 1  # arrived after the step it belonged to: applies from t_prev on
+            self.held_t, self.held_cmd, self.held_w = ts, cmd, w
+        if t_s > tt:
+            pieces.append((self.held_cmd, self.held_w, t_s - tt))
+        if not self.lag and len(pieces) == 1:
+            return pieces[0][1]
         inv = 1.0 / (t_s - t_prev)
 
         if not self.lag:
@@ -295,12 +307,49 @@ class InputChannel:
             mz += c[5] * u_int
         return (fx * inv, fy * inv, fz * inv, mx * inv, my * inv, mz * inv)
 
+    def _q(self, h: float) -> tuple[float, float]:
+        """``1 - e^{-h/tau}`` spinning up and down (1 for tau = 0), cached for the last ``h``."""
+        if h != self._q_h:
+            self._q_h = h
+            self._q_up = -math.expm1(-h / self._tau_up) if self._tau_up > 0.0 else 1.0
+            self._q_down = -math.expm1(-h / self._tau_down) if self._tau_down > 0.0 else 1.0
+        return self._q_up, self._q_down
+
+    def _lag_piece(self, h: float, cmd: tuple[float, ...]) -> Wrench6:
+        """The general lag integral of :meth:`advance` for a single piece (same arithmetic), ``h > 0``."""
+        tau_up = self._tau_up
+        tau_down = self._tau_down
+        q_up, q_down = self._q(h)
+        omega = self.omega
+        fx = fy = fz = mx = my = mz = 0.0
+        for i, (oc, c) in enumerate(zip(cmd, self._cols)):
+            om = omega[i]
+            d = om - oc
+            if d < 0.0:
+                q, tau = q_up, tau_up
+            else:
+                q, tau = q_down, tau_down
+            if d == 0.0 or tau <= 0.0:
+                u_int = oc * oc * h
+                omega[i] = oc
+            else:
+                e = 1.0 - q
+                u_int = oc * oc * h + 2.0 * oc * d * tau * q + 0.5 * d * d * tau * q * (1.0 + e)
+                omega[i] = oc + d * e
+            fx += c[0] * u_int
+            fy += c[1] * u_int
+            fz += c[2] * u_int
+            mx += c[3] * u_int
+            my += c[4] * u_int
+            mz += c[5] * u_int
+        inv = 1.0 / h
+        return (fx * inv, fy * inv, fz * inv, mx * inv, my * inv, mz * inv)
+
     def _lag_single(self, h: float) -> Wrench6:
         """:meth:`advance` for one piece of length ``h`` (the held command): the hot path."""
         tau_up = self._tau_up
         tau_down = self._tau_down
-        q_up = -math.expm1(-h / tau_up) if tau_up > 0.0 else 1.0  # 1 - e^{-h/tau}, per direction
-        q_down = -math.expm1(-h / tau_down) if tau_down > 0.0 else 1.0
+        q_up, q_down = self._q(h)
         omega = self.omega
         fx = fy = fz = mx = my = mz = 0.0
         for i, (oc, c) in enumerate(zip(self.held_cmd, self._cols)):

@@ -623,20 +623,23 @@ class StreamingEstimator:
         )
 
     def _emit(self, t: float, dt: float, q: Quat, R: Mat3) -> WrenchEstimate | None:
-        fx, fy, fz = self._f
-        tx, ty, tz = self._tb
+        f = self._f
+        tb = self._tb
+        fx, fy, fz = f
+        tx, ty, tz = tb
         if not math.isfinite(fx + fy + fz + tx + ty + tz):
             self._reset_run()
             return self._reject(RejectReason.NUMERIC)
         self._accepted += 1
         self.last_reject = None
         calib = self._calib
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = R  # one unpacking: cheaper than eighteen subscripts
         return make_wrench_estimate(
             t,
-            self._f,
-            (R[0] * tx + R[1] * ty + R[2] * tz, R[3] * tx + R[4] * ty + R[5] * tz, R[6] * tx + R[7] * ty + R[8] * tz),
-            self._tb,
-            (R[0] * fx + R[3] * fy + R[6] * fz, R[1] * fx + R[4] * fy + R[7] * fz, R[2] * fx + R[5] * fy + R[8] * fz),
+            f,
+            (r0 * tx + r1 * ty + r2 * tz, r3 * tx + r4 * ty + r5 * tz, r6 * tx + r7 * ty + r8 * tz),
+            tb,
+            (r0 * fx + r3 * fy + r6 * fz, r1 * fx + r4 * fy + r7 * fz, r2 * fx + r5 * fy + r8 * fz),
             q,
             dt,
             t - self._t_start >= self._warmup,

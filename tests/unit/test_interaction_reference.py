@@ -38,7 +38,7 @@ def at(t: float, pos: tuple[float, float, float] = (0.0, 0.0, -1.0), vel=(0.0, 0
 def fly(c: InteractionController, t0: float, seconds: float, f_hat=(0.0, 0.0, 0.0),  # type: ignore[no-untyped-def]
         pos=(0.0, 0.0, -1.0)) -> tuple[float, tuple[float, float, float], list[Reference]]:
     """Ticks at 100 Hz with a vehicle that tracks the reference perfectly (it is where the last one said)."""
-    refs = []
+    refs: list[Reference] = []
     t = t0
     for _ in range(round(seconds / DT)):
         t += DT

@@ -89,6 +89,8 @@ STATUS_LOG_PERIOD_S = 5.0
 RELEASE_ON_EXIT_TIMEOUT_S = 1.0  # hand-back at shutdown: exit within 2 s whatever the autopilot says
 TILT_ENCODER_MARGIN_DEG = 0.5  # the envelope clips to its limit exactly; the encoder's check must not trip on it
 MODE_REQUEST_RETRY_S = 0.2
+HANDBACK_POS_TOL_M = 0.01  # after a settled reflex, hand back once this close to its hold point
+HANDBACK_MAX_WAIT_S = 3.0  # or after this long (vehicle clock) in the companion's hold
 EVENTS_KEPT = 10_000  # Daemon.events keeps the latest this many (the journal keeps them all)
 IMU_GAP_PERIODS = 3  # an IMU sample this many periods late inhibits reflexes (and hands control back)
 # while the stream is silent, the wall-clock watchdog waits streams.stale_timeout_s (links and busy boards deliver
@@ -223,6 +225,7 @@ class Daemon:
         self._next_request_wall = 0.0
         self._return_custom_mode: int | None = None  # the autopilot's mode before the companion took over
         self._return_mode: AutopilotMode | None = None
+        self._hold_t0: float | None = None  # vehicle time the reflex's hold began (hand-back pending)
         self._requested: list[StreamRequest] = []
         self._rate_counts: dict[int, int] = {}
         self._rate_window: tuple[float, dict[int, int]] | None = None
@@ -545,6 +548,8 @@ class Daemon:
             self._send_setpoint(cmd)
         state = tick.output.state
         if flying_us and self.cl.mode is ControlMode.MONITOR and state in (ControlState.HOLD, ControlState.MONITOR):
+            if state is ControlState.HOLD and not self._hold_reached(tick):
+                return  # the companion flies its hold a little longer: the autopilot would hold where it is now
             self._release("reflex_end")
         elif tick.want_control and self.authority is Authority.AUTOPILOT and not self._inhibited:
             if self.cl.mode is not ControlMode.MONITOR:
@@ -553,6 +558,20 @@ class Daemon:
                 if not self._airborne():
                     return  # interaction starts in the air: a vehicle on the ground is the autopilot's to lift
             self._request_control()
+
+    def _hold_reached(self, tick: DriverTick) -> bool:
+        """The reflex's hold point reached (a stop holds the collision point, a bounce its target; the
+        autopilot's own hold keeps the position it is handed back at), or waited for long enough."""
+        t = tick.command.t_s
+        if self._hold_t0 is None:
+            self._hold_t0 = t
+        s = self.driver.state(t)
+        r = tick.output.reference.pos_ned
+        err = math.dist(r, s.pos_ned) if s is not None else 0.0
+        if err <= HANDBACK_POS_TOL_M or t - self._hold_t0 >= HANDBACK_MAX_WAIT_S:
+            self._hold_t0 = None
+            return True
+        return False
 
     def _airborne(self) -> bool:
         """In the air by the autopilot's land detector and by the supervisor's own phase."""
@@ -599,6 +618,7 @@ class Daemon:
         """Hand control back to the autopilot (the mode it was in, or its hold mode)."""
         if self.authority in (Authority.AUTOPILOT, Authority.RELEASING):
             return
+        self._hold_t0 = None
         self.driver.hand_back()
         self._last_cmd = None
         target = self._hold_mode()

@@ -20,7 +20,9 @@ from companion.evaluate.closed_loop import ClosedLoop
 from companion.evaluate.run import controller_params, pipeline_config
 from sim.scenario import load_scenario
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(240),
+              # one live flight at a time: sim + daemon in real time are timing-sensitive on a 2-core machine
+              pytest.mark.xdist_group("live-daemon")]
 
 NORMAL_TOL_DEG = 2.0  # the supervisor's straight-impact normal at a 250 Hz IMU: mean 0.06°, max 0.54° (SUPERVISION.md)
 POINT_TOL_M = 0.02

@@ -18,7 +18,9 @@ from companion.runtime.app import Daemon
 from tests.integration.daemon_support import CONFIG, Watcher, is_, start_daemon, stop_daemon
 from tests.integration.sim_mavlink_support import SimProcess, mav
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(180),
+              # one live flight at a time: sim + daemon in real time are timing-sensitive on a 2-core machine
+              pytest.mark.xdist_group("live-daemon")]
 
 class Injector(asyncio.DatagramProtocol):
     """A hostile peer on the daemon's UDP port."""

@@ -13,7 +13,9 @@ import pytest
 from tests.integration.daemon_support import Watcher, is_, start_daemon, stop_daemon
 from tests.integration.sim_mavlink_support import SimProcess
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(180),
+              # one live flight at a time: sim + daemon in real time are timing-sensitive on a 2-core machine
+              pytest.mark.xdist_group("live-daemon")]
 
 IMU_PERIOD_S = 0.004  # force-step-noisy: ICM-42688 at 250 Hz
 # (fault, start, duration, fault kind the daemon must report, latest report time after the start)

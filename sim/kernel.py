@@ -110,6 +110,16 @@ Y_LEN = 19
 
 
 @njit(cache=True)
+def _mat3_vec(M: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``M v`` for a 3x3 matrix, in plain loops: numba's ``@`` goes through scipy's BLAS, whose import alone
+    costs ~0.2 s of the simulator's start-up."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = M[i, 0] * v[0] + M[i, 1] * v[1] + M[i, 2] * v[2]
+    return out
+
+
+@njit(cache=True)
 def quat_to_rot(q: np.ndarray, R: np.ndarray) -> None:
     w, x, y, z = q[0], q[1], q[2], q[3]
     R[0, 0] = 1 - 2 * (y * y + z * z)
@@ -175,8 +185,8 @@ def _attitude_control(
     alpha = np.empty(3)
     for i in range(3):
         alpha[i] = -P[P_KW + i] * (w[i] - wref[i]) - c * e[i]
-    Iw = inertia @ w
-    Ia = inertia @ alpha
+    Iw = _mat3_vec(inertia, w)
+    Ia = _mat3_vec(inertia, alpha)
     m_out[0] = Ia[0] + (w[1] * Iw[2] - w[2] * Iw[1])
     m_out[1] = Ia[1] + (w[2] * Iw[0] - w[0] * Iw[2])
     m_out[2] = Ia[2] + (w[0] * Iw[1] - w[1] * Iw[0])
@@ -443,7 +453,7 @@ def _derivatives(
         acc_ned[a] = ftot / mass
     acc_ned[2] += P[P_G]
     w = X[X_W : X_W + 3]
-    Iw = inertia @ w
+    Iw = _mat3_vec(inertia, w)
     tau = np.empty(3)
     for a in range(3):
         mext_b[a] = mc[a] + m_app_b[a]
@@ -452,7 +462,7 @@ def _derivatives(
     tau[0] -= w[1] * Iw[2] - w[2] * Iw[1]
     tau[1] -= w[2] * Iw[0] - w[0] * Iw[2]
     tau[2] -= w[0] * Iw[1] - w[1] * Iw[0]
-    wd = inertia_inv @ tau
+    wd = _mat3_vec(inertia_inv, tau)
     for a in range(3):
         wdot_b[a] = wd[a]
 
@@ -631,14 +641,14 @@ def step(
         # second half kick of the rates: implicit in the gyroscopic term (w_e = w_h + h/2 I^-1 (tau - w_e x I w_e)),
         # which keeps the scheme second order (an explicit one would be first order in dt)
         wh = X[X_W : X_W + 3].copy()
-        Iwh = inertia @ wh
-        tau = inertia @ wdot
+        Iwh = _mat3_vec(inertia, wh)
+        tau = _mat3_vec(inertia, wdot)
         tau[0] += wh[1] * Iwh[2] - wh[2] * Iwh[1]
         tau[1] += wh[2] * Iwh[0] - wh[0] * Iwh[2]
         tau[2] += wh[0] * Iwh[1] - wh[1] * Iwh[0]
         we = wh + 0.5 * h * wdot
         for _it in range(3):
-            Iwe = inertia @ we
+            Iwe = _mat3_vec(inertia, we)
             g0 = tau[0] - (we[1] * Iwe[2] - we[2] * Iwe[1])
             g1 = tau[1] - (we[2] * Iwe[0] - we[0] * Iwe[2])
             g2 = tau[2] - (we[0] * Iwe[1] - we[1] * Iwe[0])

@@ -145,7 +145,7 @@ def _to_params(spec: VehicleFile, source: str) -> VehicleParams:
         raise ConfigError(f"{source}: inertia_products_kg_m2: inertia matrix is not positive definite")
     try:
         hull = hull_from_vertices(np.array(spec.hull.vertices_b_m))
-    except Exception as e:  # scipy's QhullError for degenerate (flat) vertex sets
+    except ValueError as e:  # a flat or degenerate vertex set
         raise ConfigError(f"{source}: hull.vertices_b_m: not a solid convex hull ({e})") from None
     if not hull.contains(np.zeros(3), tol_m=-1e-6):
         raise ConfigError(f"{source}: hull.vertices_b_m: the hull must enclose the centre of mass")

@@ -19,7 +19,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import ConvexHull
 
 from companion.core import rotor_map
 from companion.core.frames import G_M_S2, FloatArray
@@ -42,19 +41,47 @@ class ConvexHullModel:
 
 
 def hull_from_vertices(vertices_b: FloatArray, coplanar_tol: float = 1e-7) -> ConvexHullModel:
-    """Faces of the convex hull of ``vertices_b``, coplanar triangles merged into one face."""
+    """Faces of the convex hull of ``vertices_b``, coplanar triangles merged into one face.
+
+    Every plane through three of the points that has all points on one side is a face (a vehicle's hull
+    has a handful of vertices, so the O(n^4) enumeration costs well under a millisecond, and the
+    simulator starts without scipy.spatial); the vertices are the points on three faces of independent
+    normals, in input order (as Qhull reports them). ``ValueError`` for a flat or degenerate set.
+    """
     v = np.asarray(vertices_b, dtype=float)
     if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] < 4:
         raise ValueError("a hull needs at least 4 vertices of 3 coordinates")
-    hull = ConvexHull(v)
-    faces: list[np.ndarray] = []
-    for eq in hull.equations:  # eq = [n, d] with n.x + d <= 0 inside
-        if not any(np.allclose(eq, f, atol=coplanar_tol) for f in faces):
-            faces.append(eq)
-    eqs = np.array(faces)
+    if not np.all(np.isfinite(v)):
+        raise ValueError("hull vertices must be finite")
+    n = v.shape[0]
+    scale = max(1.0, float(np.max(np.abs(v))))
+    tol = 1e-9 * scale  # a point this close to a plane is on it (m)
+    faces: list[FloatArray] = []  # [n, d] with n.x + d <= 0 inside
+    for i in range(n):
+        for j in range(i + 1, n):
+            for k in range(j + 1, n):
+                nrm = np.cross(v[j] - v[i], v[k] - v[i])
+                length = float(np.linalg.norm(nrm))
+                if length < 1e-12 * scale * scale:
+                    continue  # collinear
+                nrm = nrm / length
+                dist = v @ nrm - float(nrm @ v[i])
+                if np.all(dist <= tol):
+                    eq = np.append(nrm, -float(nrm @ v[i]))
+                elif np.all(dist >= -tol):
+                    eq = np.append(-nrm, float(nrm @ v[i]))
+                else:
+                    continue
+                if not any(np.allclose(eq, f, atol=coplanar_tol) for f in faces):
+                    faces.append(eq)
+    eqs = np.array(faces) if faces else np.zeros((0, 4))
+    if eqs.shape[0] < 4:
+        raise ValueError("the vertices do not span a solid (flat or degenerate set)")
     A = eqs[:, :3]
     b = -eqs[:, 3]
-    return ConvexHullModel(A=A, b=b, vertices_b=v[hull.vertices])
+    on = np.abs(v @ A.T - b) <= tol  # (n, F): point i lies on face f
+    vertex = [i for i in range(n) if np.linalg.matrix_rank(A[on[i]], tol=1e-9) == 3]
+    return ConvexHullModel(A=A, b=b, vertices_b=v[vertex])
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,16 +1,25 @@
-"""Where the shipped configuration lives (``configs/`` beside the packages, or $COMPANION_CONFIG_DIR)."""
+"""Where the shipped configuration lives: $COMPANION_CONFIG_DIR, else ``configs/`` beside the packages (a
+checkout or an editable install), else the copy a wheel installs under ``<prefix>/share/companion-touch``
+(the same files, listed as data files in pyproject.toml)."""
 
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 
 def config_root() -> Path:
-    env = os.environ.get("COMPANION_CONFIG_DIR")
+    return _config_root(os.environ.get("COMPANION_CONFIG_DIR"), Path(__file__).resolve().parents[2] / "configs",
+                        Path(sys.prefix) / "share" / "companion-touch" / "configs")
+
+
+def _config_root(env: str | None, beside: Path, installed: Path) -> Path:
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[2] / "configs"
+    if beside.is_dir():
+        return beside
+    return installed if installed.is_dir() else beside
 
 
 def resolve_named(kind: str, name_or_path: str | os.PathLike[str]) -> Path:

@@ -89,6 +89,7 @@ STATUS_LOG_PERIOD_S = 5.0
 RELEASE_ON_EXIT_TIMEOUT_S = 1.0  # hand-back at shutdown: exit within 2 s whatever the autopilot says
 TILT_ENCODER_MARGIN_DEG = 0.5  # the envelope clips to its limit exactly; the encoder's check must not trip on it
 MODE_REQUEST_RETRY_S = 0.2
+JUST_BOOTED_S = 5.0  # an autopilot first heard this soon after its boot was not flying for someone else
 HANDBACK_POS_TOL_M = 0.01  # after a settled reflex, hand back once this close to its hold point
 HANDBACK_MAX_WAIT_S = 3.0  # or after this long (vehicle clock) in the companion's hold
 EVENTS_KEPT = 10_000  # Daemon.events keeps the latest this many (the journal keeps them all)
@@ -218,6 +219,7 @@ class Daemon:
         self._imu_dt_n = 0
         self._imu_period_s = 1.0 / self.ss.imu_hz if self.ss.imu_hz > 0 else 0.02  # vehicle clock, running mean
         self._override = False  # the operator took control away: interaction mode does not grab it back
+        self._check_already_flying = False
         self._last_cmd: SetpointCommand | None = None
         self._last_sp_wall = -math.inf
         self._mode_task: asyncio.Task[None] | None = None
@@ -418,7 +420,19 @@ class Daemon:
         if fut is not None and not fut.done():
             fut.set_result((float(msg.param_value), int(msg.param_type)))
 
+    def _already_flying(self, t_s: float) -> None:
+        self._check_already_flying = False
+        st = self.ap_state
+        if st is not None and st.armed and t_s > JUST_BOOTED_S and self.cl.mode is not ControlMode.MONITOR:
+            # the daemon (re)started beside a vehicle already flying: it is the autopilot's (perhaps after a
+            # failsafe that took it from a companion that died); interaction waits for cmd/mode or a new flight
+            self._override = True
+            log.warning("t=%.1f the vehicle is already flying: interaction waits for cmd/mode or the next flight",
+                        t_s)
+
     def _on_imu(self, s: ImuSample) -> None:
+        if self._check_already_flying:
+            self._already_flying(s.t_s)
         now = time.monotonic()
         if self._last_imu_wall > 0.0:
             gap = now - self._last_imu_wall
@@ -553,10 +567,11 @@ class Daemon:
             self._release("reflex_end")
         elif tick.want_control and self.authority is Authority.AUTOPILOT and not self._inhibited:
             if self.cl.mode is not ControlMode.MONITOR:
+                if not self._airborne():
+                    self._override = False  # on the ground: the next flight's interaction is the companion's
+                    return  # interaction starts in the air: a vehicle on the ground is the autopilot's to lift
                 if self._override:
                     return  # the operator took interaction control away: not grabbed back unasked
-                if not self._airborne():
-                    return  # interaction starts in the air: a vehicle on the ground is the autopilot's to lift
             self._request_control()
 
     def _hold_reached(self, tick: DriverTick) -> bool:
@@ -651,6 +666,8 @@ class Daemon:
     def _on_autopilot_state(self, st: AutopilotStateSample) -> None:
         old = self.ap_state
         self.ap_state = st
+        if old is None:
+            self._check_already_flying = True  # on the next IMU sample, which carries the vehicle's time
         if old is not None and old.mode is st.mode and old.armed == st.armed and old.custom_mode == st.custom_mode:
             return
         by_us = self.authority in (Authority.REQUESTING, Authority.RELEASING)

@@ -133,3 +133,39 @@ def test_companion_lost_during_a_reflex_the_autopilot_fails_safe(tmp_path: Path,
         assert -0.5 < last["pos_ned_x"] < 1.0 and abs(last["pos_ned_y"]) < 0.3 and -1.5 < last["pos_ned_z"] < -0.5
 
     asyncio.run(body())
+
+
+def test_companion_lost_in_interaction_mode_and_restarted(tmp_path: Path) -> None:
+    async def body() -> None:
+        d1 = DaemonProc(tmp_path / "d1.log", "--link", "udpin:127.0.0.1:0", "--mode", "admittance")
+        await d1.start()
+        up = await d1.wait_event(lambda e: e.get("what") == "link_up", 60.0)
+        port = int(str(up["detail"]).rsplit(":", 1)[1])
+        sim = SimProcess(tmp_path / "sim.log", mavlink=f"udpout:127.0.0.1:{port}", scenario="push",
+                         extra=["--duration", "9", "--truth", str(tmp_path / "truth")])
+        async with sim:
+            # GIVEN the companion flying admittance interaction (OFFBOARD)
+            await d1.wait_event(lambda e: e.get("type") == "mode_change" and e.get("new_mode") == "offboard", 60.0)
+            await asyncio.sleep(0.5)
+            t_lost = float((d1.last_status or {}).get("t_s", 0.0))
+            # WHEN it is killed
+            d1.signal(signal.SIGKILL)
+            await d1.end()
+            await asyncio.sleep(2.0)
+            # THEN a daemon restarted in admittance mode beside the flying vehicle leaves it to the autopilot
+            d2 = DaemonProc(tmp_path / "d2.log", "--link", f"udpin:127.0.0.1:{port}", "--mode", "admittance")
+            await d2.start()
+            await d2.wait_event(lambda e: e.get("what") == "autopilot_found", 30.0)
+            assert await sim.wait(60.0) == 0
+            await d2.end()
+        changes = [(float(m.group(1)), m.group(2), m.group(3)) for m in MODE_LINE.finditer((tmp_path / "sim.log")
+                                                                                              .read_text())]
+        failsafe = [c for c in changes if c[1] == "offboard" and c[0] > t_lost - 0.05]
+        assert failsafe and failsafe[0][0] - t_lost <= COM_OF_LOSS_T_S + 0.5, (t_lost, changes)
+        assert [c for c in changes if c[2] == "offboard" and c[0] > failsafe[0][0]] == [], changes
+        assert "already flying" in (tmp_path / "d2.log").read_text()
+        rows = (tmp_path / "truth" / "truth.csv").read_text().splitlines()
+        last = dict(zip(rows[0].split(","), map(float, rows[-1].split(","))))
+        assert abs(last["pos_ned_x"]) < 2.0 and abs(last["pos_ned_y"]) < 0.5 and -1.5 < last["pos_ned_z"] < -0.5
+
+    asyncio.run(body())

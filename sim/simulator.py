@@ -306,9 +306,7 @@ class Simulator:
         rate = em.rate_noise_block(n)
         truth = self.truth
         if truth is not None:
-            if truth.n + n > truth._data.shape[0]:
-                truth.reserve(n)
-            rows, row0 = truth._data, truth.n
+            rows, row0 = truth.block(n)
         else:
             rows, row0 = self._scratch_rows(n), 0
         imu = self.imu
@@ -321,7 +319,7 @@ class Simulator:
                               self.omega_cmd, self.m_cmd_b, rows, row0, imu.acc6, cmd)
         self.step_index += n
         if truth is not None:
-            truth.n += n
+            truth.commit(n)
         if max_sub > self.max_substeps_used:
             self.max_substeps_used = max_sub
         if self.step_listeners:

@@ -46,6 +46,16 @@ class TruthRecorder:
         while self.n + n > self._data.shape[0]:
             self._data = np.concatenate([self._data, np.zeros_like(self._data)])
 
+    def block(self, n: int) -> tuple[np.ndarray, int]:
+        """The buffer the compiled kernel writes the next ``n`` rows into, and the index of the first of them;
+        :meth:`commit` them once written."""
+        self.reserve(n)
+        return self._data, self.n
+
+    def commit(self, n: int) -> None:
+        """``n`` rows written after the last committed one (by the kernel, through :meth:`block`)."""
+        self.n += n
+
     @property
     def data(self) -> np.ndarray:
         return self._data[: self.n]

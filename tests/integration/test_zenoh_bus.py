@@ -21,14 +21,13 @@ from companion.config.service import load_service_config
 from companion.io.journal import read_journal
 from companion.runtime.app import Daemon
 from sim.harness import SimOptions
+from tests.integration.daemon_support import Watcher, is_
 from tests.integration.sim_mavlink_support import SimProcess
 from tests.integration.zenoh_support import (
     LivelinessWatch,
     Recorder,
-    Watcher,
     endpoint,
     free_port,
-    is_,
     open_session,
     query,
 )

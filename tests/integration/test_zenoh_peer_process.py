@@ -20,9 +20,10 @@ import pytest
 
 from companion.io.journal import read_journal
 from companion.runtime.app import Daemon
+from tests.integration.daemon_support import Watcher, is_
 from tests.integration.sim_mavlink_support import SimProcess
 from tests.integration.test_zenoh_bus import ROOT, daemon_config, stop, timed
-from tests.integration.zenoh_support import Watcher, endpoint, free_port, is_
+from tests.integration.zenoh_support import endpoint, free_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
 

@@ -3,7 +3,6 @@ subscriber that records what it hears (Zenoh threads) and lets the test wait on 
 
 from __future__ import annotations
 
-import asyncio
 import json
 import socket
 import threading
@@ -106,34 +105,3 @@ def query(session: zenoh.Session, key: str, *, payload: Any = None, parameters: 
             out.append((False, json.loads(r.err.payload.to_bytes())))
     return out
 
-
-Pred = Callable[[dict[str, Any]], bool]
-
-
-class Watcher:
-    """The in-process daemon's events (its ``on_event``), awaited with timeouts."""
-
-    def __init__(self) -> None:
-        self.events: list[dict[str, Any]] = []
-        self._waiters: list[tuple[Pred, asyncio.Future[dict[str, Any]]]] = []
-
-    def on_event(self, e: dict[str, Any]) -> None:
-        self.events.append(e)
-        for w in list(self._waiters):
-            pred, fut = w
-            if not fut.done() and pred(e):
-                fut.set_result(e)
-                self._waiters.remove(w)
-
-    async def wait(self, pred: Pred, timeout_s: float) -> dict[str, Any]:
-        for e in self.events:
-            if pred(e):
-                return e
-        fut: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
-        self._waiters.append((pred, fut))
-        async with asyncio.timeout(timeout_s):
-            return await fut
-
-
-def is_(t: str, **kw: Any) -> Pred:
-    return lambda e: e.get("type") == t and all(e.get(k) == v for k, v in kw.items())

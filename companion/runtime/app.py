@@ -34,7 +34,6 @@ import contextlib
 import json
 import logging
 import math
-import signal
 import time
 from collections import deque
 from collections.abc import Callable
@@ -71,6 +70,7 @@ from companion.io.journal import Journal
 from companion.link._mav import Message, mav
 from companion.link.codec import LinkCounters, MavCodec
 from companion.link.modes import GUID_OPTIONS_THRUST_AS_THRUST, AutopilotKind, CopterMode
+from companion.link.signals import stop_on_signals
 from companion.link.signing import SigningTimestampStore, load_signing_key
 from companion.link.transport import Backoff, Link, LinkKeeper, Peer
 from companion.link.urls import parse_url
@@ -941,33 +941,12 @@ class Daemon:
         self._loop = loop
         self._stop = asyncio.Event()
         self._done = asyncio.Event()
-        signals: list[signal.Signals] = []
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            try:
-                loop.add_signal_handler(sig, self.request_stop)
-                signals.append(sig)
-            except (NotImplementedError, RuntimeError, ValueError):
-                break  # not the main thread: stopped by request_stop_threadsafe()
         log.info("companion daemon: link %s, mode %s, reaction %s, vehicle %s", self.url, self.cl.mode.value,
                  self.params.reaction.value, self.vs.vehicle_id)
         try:
-            async with asyncio.TaskGroup() as tg:
-                tg.create_task(self._link_task(), name="link")
-                tg.create_task(self._heartbeat_task(), name="heartbeat")
-                tg.create_task(self._setpoint_task(), name="setpoints")
-                tg.create_task(self._watchdog_task(), name="watchdog")
-                tg.create_task(self._loop_lag_task(), name="loop-lag")
-                tg.create_task(self._status_task(), name="status")
-                for coro, name in service_tasks(self, self._done):  # bus, systemd notify
-                    tg.create_task(coro, name=name)
-                await self._stop.wait()
-                try:
-                    await self._shutdown()
-                finally:
-                    self._done.set()
+            with stop_on_signals(loop, self.request_stop):
+                await self._run_tasks()
         finally:
-            for sig in signals:
-                loop.remove_signal_handler(sig)
             for t in list(self._tasks):
                 t.cancel()
             if self.link is not None:
@@ -978,6 +957,22 @@ class Daemon:
                 self._ts_store.close()
         log.info("companion daemon stopped: %s", self.stats.as_dict())
         return 0
+
+    async def _run_tasks(self) -> None:
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(self._link_task(), name="link")
+            tg.create_task(self._heartbeat_task(), name="heartbeat")
+            tg.create_task(self._setpoint_task(), name="setpoints")
+            tg.create_task(self._watchdog_task(), name="watchdog")
+            tg.create_task(self._loop_lag_task(), name="loop-lag")
+            tg.create_task(self._status_task(), name="status")
+            for coro, name in service_tasks(self, self._done):  # bus, systemd notify
+                tg.create_task(coro, name=name)
+            await self._stop.wait()
+            try:
+                await self._shutdown()
+            finally:
+                self._done.set()
 
     async def _shutdown(self) -> None:
         """Control handed back (bounded wait), then the tasks end."""

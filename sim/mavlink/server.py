@@ -21,7 +21,6 @@ import asyncio
 import contextlib
 import logging
 import math
-import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -31,6 +30,7 @@ from pathlib import Path
 from companion.link._mav import Message, mav
 from companion.link.codec import LinkCounters, MavCodec
 from companion.link.modes import AutopilotKind
+from companion.link.signals import stop_on_signals
 from companion.link.tlog import TlogWriter
 from companion.link.transport import Link, Peer, open_link
 from companion.link.urls import LinkUrl
@@ -239,13 +239,8 @@ class MavlinkSimServer:
         loop = asyncio.get_running_loop()
         self._loop = loop
         self._stop = asyncio.Event()
-        signals: list[signal.Signals] = []
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            try:
-                loop.add_signal_handler(sig, self.request_stop, StopReason.SIGNAL)
-                signals.append(sig)
-            except (NotImplementedError, RuntimeError, ValueError):
-                break  # not the main thread: the owner stops us with request_stop_threadsafe()
+        on_exit = contextlib.ExitStack()
+        on_exit.enter_context(stop_on_signals(loop, self.request_stop, StopReason.SIGNAL))
         if self.cfg.tlog_path is not None:
             self.tlog = TlogWriter(self.cfg.tlog_path)
         wall0 = time.monotonic()
@@ -261,8 +256,7 @@ class MavlinkSimServer:
                 tg.create_task(self._sim_loop(), name="mavlink-sim-loop")
                 tg.create_task(self._status_loop(), name="mavlink-status")
         finally:
-            for sig in signals:
-                loop.remove_signal_handler(sig)
+            on_exit.close()
             with contextlib.suppress(Exception):
                 self._flush()
             if self.link is not None:

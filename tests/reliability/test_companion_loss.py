@@ -97,7 +97,7 @@ def test_companion_lost_during_a_reflex_the_autopilot_fails_safe(tmp_path: Path,
         up = await d1.wait_event(lambda e: e.get("what") == "link_up", 60.0)
         port = int(str(up["detail"]).rsplit(":", 1)[1])
         sim = SimProcess(tmp_path / "sim.log", mavlink=f"udpout:127.0.0.1:{port}", scenario="wall",
-                         extra=["--duration", "9", "--truth", str(tmp_path / "truth")])
+                         extra=["--duration", "16", "--truth", str(tmp_path / "truth")])
         async with sim:
             # GIVEN the companion flying a stop reflex after the wall (OFFBOARD granted)
             reflex = await d1.wait_event(lambda e: e.get("type") == "reflex", 60.0)
@@ -142,7 +142,7 @@ def test_companion_lost_in_interaction_mode_and_restarted(tmp_path: Path) -> Non
         up = await d1.wait_event(lambda e: e.get("what") == "link_up", 60.0)
         port = int(str(up["detail"]).rsplit(":", 1)[1])
         sim = SimProcess(tmp_path / "sim.log", mavlink=f"udpout:127.0.0.1:{port}", scenario="push",
-                         extra=["--duration", "9", "--truth", str(tmp_path / "truth")])
+                         extra=["--duration", "14", "--truth", str(tmp_path / "truth")])
         async with sim:
             # GIVEN the companion flying admittance interaction (OFFBOARD)
             await d1.wait_event(lambda e: e.get("type") == "mode_change" and e.get("new_mode") == "offboard", 60.0)

@@ -14,7 +14,7 @@ from companion.core.control.command import SetpointCommand
 from companion.runtime.app import Daemon
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "companion" / "sim.toml"
-STALE_S = 0.1
+STALE_S = 0.1 + 0.01  # streams.stale_timeout_s, and the microseconds between the check and the send
 
 
 class Watcher:

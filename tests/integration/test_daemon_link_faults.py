@@ -174,7 +174,8 @@ def test_tcp_link_reconnects_after_the_autopilot_restarts(tmp_path: Path) -> Non
                 async with sim_b:
                     # THEN the daemon reconnects by itself and follows the autopilot again
                     await w.wait(lambda e: len(w.of("link", what="link_up")) >= 2, 60.0)
-                    await w.wait(is_("fault", fault="autopilot_reboot"), 60.0)
+                    # found again (its clock may or may not be behind the first one's: a reboot is not asserted)
+                    await w.wait(lambda e: len(w.of("link", what="autopilot_found")) >= 2, 60.0)
                     imu0 = d.stats.imu_samples
                     await asyncio.sleep(2.0)  # data keeps flowing on the new connection
                     assert d.stats.imu_samples - imu0 >= 250

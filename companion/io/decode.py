@@ -173,10 +173,11 @@ class DecodeCounters:
     ignored: int = 0  # message types the decoder does not read
     reboots: int = 0
     time_wraps: int = 0  # SERVO_OUTPUT_RAW's uint32 time_usec carried into the next 2^32 us window
+    rejected_n: int = 0  # sum of ``rejected``, kept as it grows: read per message by the daemon
 
     @property
     def rejected_total(self) -> int:
-        return sum(self.rejected.values())
+        return self.rejected_n
 
     def as_dict(self) -> dict[str, int]:
         """Flat ``name -> count`` (``decoded.HIGHRES_IMU``, ``rejected.HIGHRES_IMU.non_finite``, ...)."""
@@ -372,8 +373,9 @@ class MavlinkDecoder:
 
     def _reject(self, msg_id: int, reason: RejectReason) -> None:
         key = (_NAMES.get(msg_id, str(msg_id)), reason)
-        r = self.counters.rejected
-        r[key] = r.get(key, 0) + 1
+        c = self.counters
+        c.rejected[key] = c.rejected.get(key, 0) + 1
+        c.rejected_n += 1
 
     def _supersede(self, msg_id: int) -> None:
         name = _NAMES[msg_id]

@@ -38,7 +38,7 @@ from companion.core.estimation.enums import EstimatorKind, RejectReason
 from companion.core.estimation.inputs import Wrench6
 from companion.core.estimation.outputs import WrenchEstimate
 from companion.core.estimation.params import EstimatorParams
-from companion.core.estimation.streaming import _CALIB_PERIOD_S, StepContext, StreamingEstimator
+from companion.core.estimation.streaming import StepContext, StreamingEstimator
 from companion.core.frames import Mat3, Vec3
 from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs, ThrustSetpoint
 from companion.core.vehicle import VehicleParams
@@ -211,14 +211,4 @@ class HybridEstimator(StreamingEstimator):
         self._update(dt, R, a, g, w, drag_b)
         if vel is not None and pos.seq != self._pos_seq:
             self._pos_seq = pos.seq
-        self._t_prev = t
-        self._g_prev = g
-        self._R_prev = R
-        calib = self._calib
-        if calib is not None:
-            self._calib_dt += dt
-            if self._calib_dt >= _CALIB_PERIOD_S:
-                speed2 = None if vel is None else vel[0] * vel[0] + vel[1] * vel[1] + vel[2] * vel[2]
-                calib.update(t, self._calib_dt, a, g, R, -w[2], speed2)
-                self._calib_dt = 0.0
-        return self._emit(t, dt, q, R)
+        return self._finish(t, dt, q, R, a, g, w, vel)

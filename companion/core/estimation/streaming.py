@@ -595,6 +595,12 @@ class StreamingEstimator:
                                                      vel_t, vel_new)))
         if vel_new:
             self._pos_seq = seq
+        return self._finish(t, dt, q, R, a_cm, g, w, vel)
+
+    def _finish(self, t: float, dt: float, q: Quat, R: Mat3, a: Vec3, g: Vec3, w: Wrench6, vel: Vec3 | None
+                ) -> WrenchEstimate | None:
+        """After an accepted update (the general and the fused path alike): the previous-sample state, the
+        calibrator, the estimate."""
         self._t_prev = t
         self._g_prev = g
         self._R_prev = R
@@ -605,7 +611,7 @@ class StreamingEstimator:
             self._calib_dt += dt
             if self._calib_dt >= _CALIB_PERIOD_S:
                 speed2 = None if vel is None else vel[0] * vel[0] + vel[1] * vel[1] + vel[2] * vel[2]
-                calib.update(t, self._calib_dt, a_cm, g, R, -w[2], speed2)
+                calib.update(t, self._calib_dt, a, g, R, -w[2], speed2)
                 self._calib_dt = 0.0
         return self._emit(t, dt, q, R)
 

@@ -80,12 +80,18 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
+    if args.only and args.which != "supervision":
+        raise ValueError("--only applies to report supervision")
     if args.which == "supervision":
-        from companion.evaluate.report_supervision import build
-    elif args.which == "control":
-        from companion.evaluate.report_control import build  # type: ignore[no-redef]
+        from companion.evaluate.report_supervision import build as build_supervision
+
+        path = build_supervision(Path(args.out), seeds=args.seeds, workers=args.workers, only=args.only)
+        print(f"wrote {path}")
+        return 0
+    if args.which == "control":
+        from companion.evaluate.report_control import build
     else:
-        from companion.evaluate.report_estimation import build  # type: ignore[no-redef]
+        from companion.evaluate.report_estimation import build
     path = build(Path(args.out), seeds=args.seeds, workers=args.workers)
     print(f"wrote {path}")
     return 0
@@ -198,6 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="docs", metavar="DIR")
     r.add_argument("--seeds", type=int, default=10, help="seeds per cell of the sweeps")
     r.add_argument("--workers", type=int, default=2)
+    r.add_argument("--only", action="append", metavar="SECTION",
+                   help="supervision: build only this section (repeatable; fig7, sweep, ...), keep the others")
     r.set_defaults(func=_cmd_report)
     add_replay_parser(sub)
     add_events_parser(sub)

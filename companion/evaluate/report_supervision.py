@@ -5,6 +5,8 @@ from __future__ import annotations
 import datetime as _dt
 import math
 import platform
+import re
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -20,6 +22,15 @@ MATERIALS = ("steel", "polycarbonate", "wood", "foam", "human")
 TRUE_CLASS = {"steel": "rigid", "polycarbonate": "rigid", "wood": "rigid", "foam": "compliant", "human": "soft"}
 CLASSES = ("rigid", "compliant", "soft", "unknown")
 IMUS = (("ideal", 1000.0), ("icm42688", 250.0))
+
+# A section builder writes its figures under ``out_dir/figures`` and returns its markdown (a "## ..."
+# heading first). Each is run by ``companion report supervision`` after the Fig. 7 part, in this order,
+# and alone by ``--only NAME``; its text sits between markers in docs/SUPERVISION.md so that a run of
+# one section replaces only that section. Register one with a line ``("name", builder),`` here.
+SectionBuilder = Callable[[Path, int], str]
+SECTIONS: list[tuple[str, SectionBuilder]] = [
+]
+CORE_SECTION = "fig7"  # the Fig. 7 / scenarios / classification part built by this module itself
 
 
 def _fig7_job(args: tuple[str, float, int, str, float]) -> Fig7Run:
@@ -48,7 +59,60 @@ def _scenario_job(args: tuple[str, Any]) -> tuple[str, dict[str, Any]]:
     return name, m
 
 
-def build(out_dir: Path, seeds: int = 10, workers: int = 2) -> Path:
+def section_names() -> list[str]:
+    return [CORE_SECTION, *(name for name, _ in SECTIONS)]
+
+
+def _marked(name: str, text: str) -> str:
+    return f"<!-- section:{name} -->\n{text.rstrip()}\n<!-- /section:{name} -->"
+
+
+_SECTION_RE = re.compile(r"<!-- section:(?P<name>[\w.-]+) -->\n.*?\n<!-- /section:(?P=name) -->", re.S)
+
+
+def merge_sections(old: str, new: dict[str, str]) -> str:
+    """``old`` (a SUPERVISION.md) with the marked sections in ``new`` replaced, or appended in
+    :func:`section_names` order when absent; every other section of ``old`` is kept as it is."""
+    seen: set[str] = set()
+
+    def sub(m: re.Match[str]) -> str:
+        name = m.group("name")
+        if name in new:
+            seen.add(name)
+            return _marked(name, new[name])
+        return m.group(0)
+
+    out = _SECTION_RE.sub(sub, old) if old else ""
+    order = section_names()
+    for name in sorted((n for n in new if n not in seen), key=lambda n: order.index(n) if n in order else 99):
+        out = (out.rstrip() + "\n\n" if out.strip() else "") + _marked(name, new[name])
+    return out.rstrip() + "\n"
+
+
+def build(out_dir: Path, seeds: int = 10, workers: int = 2, only: list[str] | None = None) -> Path:
+    """docs/SUPERVISION.md: every section, or only the sections named in ``only`` (the others kept)."""
+    names = section_names()
+    wanted = names if not only else list(only)
+    unknown = [n for n in wanted if n not in names]
+    if unknown:
+        raise ValueError(f"report supervision: unknown section(s) {unknown}; known: {names}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "figures").mkdir(exist_ok=True)
+    new: dict[str, str] = {}
+    if CORE_SECTION in wanted:
+        new[CORE_SECTION] = _build_core(out_dir, seeds, workers)
+    for name, builder in SECTIONS:
+        if name in wanted:
+            new[name] = builder(out_dir, workers)
+    path = out_dir / "SUPERVISION.md"
+    old = path.read_text() if path.exists() else ""
+    if old.strip() and not _SECTION_RE.search(old):
+        old = _marked(CORE_SECTION, old)  # a page from before the sections: all of it was the core's
+    path.write_text(merge_sections(old, new))
+    return path
+
+
+def _build_core(out_dir: Path, seeds: int, workers: int) -> str:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -98,10 +162,7 @@ def build(out_dir: Path, seeds: int = 10, workers: int = 2) -> Path:
     for imu, mat, _v, got in classes:
         conf.setdefault(imu, {}).setdefault(mat, {c: 0 for c in CLASSES})[got] += 1
 
-    lines = _markdown(rows, runs, conf, scen, seeds)
-    path = out_dir / "SUPERVISION.md"
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return "\n".join(_markdown(rows, runs, conf, scen, seeds)) + "\n"
 
 
 def _fmt(x: float, scale: float = 1.0, nd: int = 3) -> str:

@@ -99,6 +99,9 @@ class Physics(_Strict):
     rate_hz: float = Field(1000.0, ge=200, le=10000)
     motor_lag: bool = True
     thrust_scale: float = Field(1.0, gt=0.5, lt=1.5, description="real / modelled rotor thrust")
+    # the simulated rotors' output curve (PX4 THR_MDL_FAC): the outputs the autopilot reports follow it, while the
+    # companion maps them with the vehicle file's; None: the vehicle file's
+    thrust_model_factor: float | None = Field(None, ge=0, le=1, description="real rotors' THR_MDL_FAC")
     gravity: bool = True
     max_substeps: int = Field(400, ge=1, le=5000)
 

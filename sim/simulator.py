@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from companion.config.vehicle import load_vehicle
+from companion.core import rotor_map
 from companion.core.frames import G_M_S2, euler_to_quat, quat_to_rot
 from companion.core.vehicle import VehicleParams
 from sim import kernel as K
@@ -397,4 +398,12 @@ class Simulator:
         """The normalised outputs (0..1) the autopilot commands, in output order."""
         if not self.autopilot.armed:
             return np.zeros(self.vehicle.n_rotors)
-        return np.array([self.vehicle.output_from_omega(w) for w in self.omega_cmd])
+        return np.array([self.output_from_omega(w) for w in self.omega_cmd])
+
+    def output_from_omega(self, omega_rad_s: float) -> float:
+        """The normalised output that holds a simulated rotor at ``omega_rad_s``: the vehicle file's curve, or
+        ``physics.thrust_model_factor`` when the scenario gives the real rotors another one."""
+        fac = self.scenario.physics.thrust_model_factor
+        if fac is None:
+            return self.vehicle.output_from_omega(omega_rad_s)
+        return rotor_map.output_from_omega(omega_rad_s, fac, self.vehicle.omega_max_rad_s)

@@ -75,8 +75,7 @@ class Harness:
         self.sim.step_listeners.append(self._on_step)
         self.sim.autopilot.mode_listeners.append(self._on_mode)
         self._on_mode(self.sim.autopilot.mode, self.sim.autopilot.armed)
-        v = self.sim.vehicle
-        self._out_of = v.output_from_omega
+        self._out_of = self.sim.output_from_omega  # the simulated rotors' curve (a scenario may differ from the file)
 
     def _on_mode(self, mode: FlightMode, armed: bool) -> None:
         """The autopilot's HEARTBEAT: armed state and mode, as the daemon decodes them."""

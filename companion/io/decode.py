@@ -97,6 +97,8 @@ _ANGLE_MAX_RAD = 2.0 * math.pi + 1e-3  # Euler angles: some senders use 0..2pi f
 
 REBOOT_CONFIRM = 3  # consecutive samples on a restarted clock before a reboot is declared
 REBOOT_SPAN_S = 1.0  # and they lie this close together
+REBOOT_LOG_FIRST = 10  # declared reboots logged one by one; after them every REBOOT_LOG_EVERY-th (all are counted)
+REBOOT_LOG_EVERY = 1000
 
 
 class RejectReason(Enum):
@@ -407,7 +409,10 @@ class MavlinkDecoder:
                 raise _Reject(_STALE)
             back.clear()
             self.counters.reboots += 1
-            log.warning("autopilot time went back from %.3f s to %.3f s: reboot", self._t_max_s, t_s)
+            n = self.counters.reboots
+            if n <= REBOOT_LOG_FIRST or n % REBOOT_LOG_EVERY == 0:  # a hostile link must not fill the log
+                log.warning("autopilot time went back from %.3f s to %.3f s: reboot (%d so far; after %d, "
+                            "one in %d is logged)", self._t_max_s, t_s, n, REBOOT_LOG_FIRST, REBOOT_LOG_EVERY)
             self._clear_time_state()
             self._reboot_pending = True
         elif self._back:

@@ -89,8 +89,9 @@ class MavCodec:
         self._stamps: list[int] = []
         # the last signing timestamp accepted per (link id, system, component), shared by every peer's
         # parser: a signed frame replayed from another address (a new UDP peer, a new TCP connection) is
-        # as old as it was on the first
-        self._rx_streams: dict[tuple[int, int, int], int] = {}
+        # as old as it was on the first; with a timestamp store, persisted (a replay after a restart too)
+        self._rx_streams: dict[tuple[int, int, int], int] = (
+            signing_timestamps.rx_streams if signing_timestamps is not None else {})
 
     # --------------------------------------------------------------------- tx
     @property

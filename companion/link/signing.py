@@ -19,6 +19,9 @@ log = logging.getLogger(__name__)
 _SIGNING_EPOCH_UNIX_S = 1420070400
 TICKS_PER_S = 100_000
 MAX_TIMESTAMP = (1 << 48) - 1  # the field is 48 bits wide
+MAX_RX_STREAMS = 1024  # inbound streams persisted at most (each one needs the key to create)
+
+RxStreamKey = tuple[int, int, int]  # (link id, system id, component id), as pymavlink keys its streams
 
 
 def load_signing_key(path: Path) -> bytes:
@@ -56,7 +59,13 @@ class SigningTimestampStore:
     hours in the past. So the timestamp starts at ``max(stored + 1, wall clock)`` and only
     ever grows.
 
-    The file holds one decimal integer. It is written ahead of use: each save stores the
+    It also keeps the last signing timestamp accepted on each inbound stream (``rx_streams``,
+    the dict the codec's parsers share): persisted with the outgoing mark, so a frame captured
+    before a restart and replayed after it is as old as it was, and refused. The saved values are
+    those of the last save (exact after ``close()``; after a crash, up to ``save_period_s`` behind).
+
+    The file holds one decimal integer (the outgoing mark), then one line
+    ``rx LINK SYSID COMPID TIMESTAMP`` per inbound stream. It is written ahead of use: each save stores the
     current timestamp plus ``reserve_s`` worth of ticks, and a new save is due well before
     that reserve runs out (every ``save_period_s`` wall seconds), so a power cut between two
     saves still leaves a value above every timestamp already sent. Saves go through a writer
@@ -74,6 +83,7 @@ class SigningTimestampStore:
         self.reserve_ticks = int(reserve_s * TICKS_PER_S)
         self._wall_clock_s = wall_clock_s
         self._monotonic_s = monotonic_s
+        self.rx_streams: dict[RxStreamKey, int] = {}  # filled by _load, then updated in place by the parsers
         self.stored = self._load()  # what the file said at start (0: no file)
         self.latest = self.stored  # highest timestamp handed out (or the stored mark before any)
         self.saved = self.stored  # the value last written
@@ -81,7 +91,7 @@ class SigningTimestampStore:
         self.save_errors = 0
         self._last_save_mono_s = -float("inf")
         self._requested = self.stored
-        self._pending: int | None = None
+        self._pending: tuple[int, dict[RxStreamKey, int]] | None = None
         self._cond = threading.Condition()
         self._stop = False
         self._closed = False
@@ -90,10 +100,12 @@ class SigningTimestampStore:
 
     def _load(self) -> int:
         try:
-            text = self.path.read_text(encoding="ascii").strip()
+            lines = self.path.read_text(encoding="ascii").strip().splitlines() or [""]
         except FileNotFoundError:
             log.info("signing timestamp file %s does not exist yet: starting from the wall clock", self.path)
             return 0
+        text = lines[0].strip()
+        self._load_rx(lines[1:])
         try:
             value = int(text)
         except ValueError:
@@ -105,6 +117,24 @@ class SigningTimestampStore:
             log.warning("signing timestamp file %s holds %d, outside 0..2^48-1: ignored", self.path, value)
             return 0
         return value
+
+    def _load_rx(self, lines: list[str]) -> None:
+        bad = 0
+        for line in lines:
+            f = line.split()
+            try:
+                if len(f) != 5 or f[0] != "rx":
+                    raise ValueError(line)
+                link, sysid, compid, ts = (int(x) for x in f[1:])
+                if not (0 <= link <= 255 and 0 <= sysid <= 255 and 0 <= compid <= 255 and 0 <= ts <= MAX_TIMESTAMP):
+                    raise ValueError(line)
+            except ValueError:
+                bad += 1
+                continue
+            if len(self.rx_streams) < MAX_RX_STREAMS:
+                self.rx_streams[(link, sysid, compid)] = ts
+        if bad:
+            log.warning("signing timestamp file %s: %d inbound stream lines not understood, ignored", self.path, bad)
 
     def wall_timestamp(self) -> int:
         return signing_timestamp_at(self._wall_clock_s())
@@ -130,8 +160,9 @@ class SigningTimestampStore:
             return
         self._last_save_mono_s = now
         self._requested = min(MAX_TIMESTAMP, self.latest + self.reserve_ticks)
+        rx = dict(self.rx_streams)  # a snapshot here: the parsers update the dict on this thread
         with self._cond:
-            self._pending = self._requested
+            self._pending = (self._requested, rx)
             self._cond.notify()
 
     def flush(self, timeout_s: float = 5.0) -> bool:
@@ -157,7 +188,7 @@ class SigningTimestampStore:
             self._cond.notify()
         self._thread.join(timeout=5.0)
         if self.latest > 0:
-            self._write(min(MAX_TIMESTAMP, self.latest + 1))
+            self._write(min(MAX_TIMESTAMP, self.latest + 1), dict(self.rx_streams))
 
     def _run(self) -> None:
         while True:
@@ -167,13 +198,13 @@ class SigningTimestampStore:
                 if self._pending is None:
                     return
                 value = self._pending
-            self._write(value)
+            self._write(*value)
             with self._cond:
                 if self._pending == value:
                     self._pending = None
                 self._cond.notify_all()
 
-    def _write(self, value: int) -> None:
+    def _write(self, value: int, rx: dict[RxStreamKey, int]) -> None:
         directory = self.path.parent
         try:
             directory.mkdir(parents=True, exist_ok=True)
@@ -181,6 +212,8 @@ class SigningTimestampStore:
             try:
                 with os.fdopen(fd, "w", encoding="ascii") as f:
                     f.write(f"{value}\n")
+                    for (link, sysid, compid), ts in list(rx.items())[:MAX_RX_STREAMS]:
+                        f.write(f"rx {link} {sysid} {compid} {ts}\n")
                     f.flush()
                     os.fsync(f.fileno())
                 os.replace(tmp, self.path)

@@ -140,6 +140,9 @@ def test_outgoing_signing_timestamp_never_goes_back_across_daemon_restarts(tmp_p
     async def one_run(i: int) -> tuple[list[int], Any]:
         d = make_daemon(*_cfg(tmp_path))
         ap = Autopilot(signing_key=key)
+        # the autopilot's own signing clock does not follow the companion's: it keeps the real time (its
+        # inbound stream is persisted by the daemon (D3), so a stream an hour behind would be a replay)
+        ap.mav.signing.timestamp = signing_mod.signing_timestamp_at(real()) + i
         peer = udp_peer(d, 14550)
         link = await attach(d, ap, peer)
         frames: list[bytes] = []

@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from sim import kernel as K
+from sim.kernel import integrator
 from sim.runner import run_headless
 from sim.scenario import Scenario, load_scenario, parse_scenario
 from sim.simulator import Simulator
@@ -212,7 +212,7 @@ def step_costs(scenario: Scenario) -> dict[str, Any]:
     n_total = round((scenario.duration_s - sim.dt_s) / sim.dt_s)
     rec: list[tuple[int, float, float, int, bool]] = []  # steps, block ns, kernel ns, max sub-steps, contact
     last = [0, 0]
-    real_block = K.run_block
+    real_block = integrator.run_block
 
     def timed_block(*args: Any) -> int:
         t0 = time.perf_counter_ns()
@@ -221,8 +221,8 @@ def step_costs(scenario: Scenario) -> dict[str, Any]:
         last[1] = r
         return r
 
-    # the Simulator looks K.run_block up on the module at every call; swap it for the timer, then restore
-    K.run_block = timed_block
+    # the Simulator looks integrator.run_block up on the module at every call; swap it for the timer, then restore
+    integrator.run_block = timed_block
     try:
         done = 0
         truth = sim.truth
@@ -237,7 +237,7 @@ def step_costs(scenario: Scenario) -> dict[str, Any]:
             done += k
         sim.finish()
     finally:
-        K.run_block = real_block
+        integrator.run_block = real_block
 
     steps = np.array([r[0] for r in rec], dtype=float)
     step_us = np.array([r[1] for r in rec]) / 1e3 / steps

@@ -22,7 +22,19 @@ import numpy as np
 
 from companion.core.frames import G_M_S2, quat_to_rot
 from companion.core.vehicle import VehicleParams
-from sim import kernel as K
+from sim.kernel.autopilot import (
+    C_EST_Q,
+    C_EST_W,
+    C_MODE,
+    C_QD,
+    C_THRUST,
+    C_WD,
+    MODE_ATTITUDE,
+    MODE_IDLE,
+    MODE_OFF,
+    MODE_RATES,
+    position_control,
+)
 from sim.scenario import AutopilotGains
 from sim.trajectory import WaypointTrajectory
 
@@ -257,11 +269,11 @@ class Autopilot:
         t = est.t_s
         dt = t - self._last_t
         self._last_t = t
-        C[K.C_EST_Q : K.C_EST_Q + 4] = est.q_ned_b
-        C[K.C_EST_W : K.C_EST_W + 3] = est.rates_b
+        C[C_EST_Q : C_EST_Q + 4] = est.q_ned_b
+        C[C_EST_W : C_EST_W + 3] = est.rates_b
         self._update_land_detector(est, dt)
         if not self.armed:
-            C[K.C_MODE] = K.MODE_OFF
+            C[C_MODE] = MODE_OFF
             return
         if self.mode is FlightMode.OFFBOARD and t - self.offboard.t_s > self.offboard_loss_timeout_s:
             self.offboard_losses += 1
@@ -270,29 +282,29 @@ class Autopilot:
             self._hold_here(est)
             self._set_mode(self.offboard_loss_mode, t)
         if self.mode is FlightMode.MANUAL or (self.landed and self.mode in (FlightMode.HOLD, FlightMode.POSITION)):
-            C[K.C_MODE] = K.MODE_IDLE
+            C[C_MODE] = MODE_IDLE
             return
         if self.mode is FlightMode.OFFBOARD and self.offboard.kind in (SetpointKind.ATTITUDE, SetpointKind.RATES):
             sp = self.offboard
             if sp.kind is SetpointKind.ATTITUDE:
-                C[K.C_MODE] = K.MODE_ATTITUDE
-                C[K.C_QD : K.C_QD + 4] = sp.q_ned_b
+                C[C_MODE] = MODE_ATTITUDE
+                C[C_QD : C_QD + 4] = sp.q_ned_b
             else:
-                C[K.C_MODE] = K.MODE_RATES
-                C[K.C_WD : K.C_WD + 3] = sp.rates_b
+                C[C_MODE] = MODE_RATES
+                C[C_WD : C_WD + 3] = sp.rates_b
             thrust_n = sp.thrust_n
             if sp.climb_rate_m_s is not None:  # ArduPilot GUIDED climb-rate semantics (addition)
                 if self.landed and sp.climb_rate_m_s <= 0.0:
-                    C[K.C_MODE] = K.MODE_IDLE  # stays on the ground, motors at idle
+                    C[C_MODE] = MODE_IDLE  # stays on the ground, motors at idle
                     return
                 thrust_n = self._climb_rate_thrust(est, dt, sp.climb_rate_m_s)
-            C[K.C_THRUST] = min(max(thrust_n, 0.0), self.vehicle.thrust_max_n)
+            C[C_THRUST] = min(max(thrust_n, 0.0), self.vehicle.thrust_max_n)
             if self.landed and thrust_n > 0.6 * self.vehicle.weight_n:
                 self.landed = False
             return
         if (self.mode is FlightMode.TAKEOFF and self.takeoff_profile is not None and self.landed
                 and t - self._takeoff_t0 < self.takeoff_profile.spool_s):
-            C[K.C_MODE] = K.MODE_IDLE  # spooling up: the climb starts when the motors are at speed
+            C[C_MODE] = MODE_IDLE  # spooling up: the climb starts when the motors are at speed
             return
         if t + 1e-12 >= self._next_pos_t:
             # keep the loop's rate exact when its period is not a whole number of physics steps
@@ -301,9 +313,9 @@ class Autopilot:
                 self._next_pos_t = t + self.pos_period_s
             self._update_reference(est)
             self._position_control(est)
-        C[K.C_MODE] = K.MODE_ATTITUDE
-        C[K.C_QD : K.C_QD + 4] = self._q_d
-        C[K.C_THRUST] = self._thrust_n
+        C[C_MODE] = MODE_ATTITUDE
+        C[C_QD : C_QD + 4] = self._q_d
+        C[C_THRUST] = self._thrust_n
 
     def _update_reference(self, est: EstimatedState) -> None:
         t = est.t_s
@@ -366,7 +378,7 @@ class Autopilot:
 
     def _position_control(self, est: EstimatedState) -> None:
         """Paper (5) and the attitude/thrust extraction (compiled: ``sim.kernel.position_control``)."""
-        T = K.position_control(self.vehicle.mass_kg, G_M_S2, self.kp, self.kd, self.tilt_max_rad, self.yaw_d,
+        T = position_control(self.vehicle.mass_kg, G_M_S2, self.kp, self.kd, self.tilt_max_rad, self.yaw_d,
                                self.r_d, self.v_d, self.a_d, est.pos_ned, est.vel_ned, est.q_ned_b, self._q_d)
         if self.mode is FlightMode.LAND and self.landed:
             T = 0.0

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-# the first start after a change to sim/kernel.py recompiles the physics kernel (numba): be patient
+# the first start after a change to sim/kernel/ recompiles the physics kernel (numba): be patient
 READY_TIMEOUT_S = 120.0
 STOP_TIMEOUT_S = 10.0  # SIGINT -> exit; the simulator writes its truth in this time (then SIGKILL)
 POLL_S = 0.01  # async waits poll the child (no asyncio child watcher: works from any loop)

@@ -20,9 +20,10 @@ from companion.config.vehicle import load_vehicle
 from companion.core import rotor_map
 from companion.core.frames import G_M_S2, euler_to_quat, quat_to_rot
 from companion.core.vehicle import VehicleParams
-from sim import kernel as K
 from sim.autopilot import Autopilot, EstimatedState, FlightMode
-from sim.materials import material
+from sim.kernel import autopilot as autopilot_kernel
+from sim.kernel import contacts, integrator, layout
+from sim.materials import Material, material
 from sim.scenario import ActionKind, InitialState, Scenario
 from sim.sensors import IMU_PROFILES, EstimateModel, ImuModel
 from sim.trajectory import WaypointTrajectory
@@ -56,24 +57,24 @@ class Simulator:
         rng_imu, rng_est, rng_wind = (np.random.default_rng(s) for s in np.random.SeedSequence(self.seed).spawn(3))
 
         # ---- kernel parameters
-        P = np.zeros(K.P_LEN)
-        P[K.P_MASS] = v.mass_kg
-        P[K.P_G] = G_M_S2 if ph.gravity else 0.0
-        P[K.P_KF] = v.k_f
-        P[K.P_KM] = v.k_m
-        P[K.P_TAU_UP] = v.tau_up_s
-        P[K.P_TAU_DN] = v.tau_down_s
-        P[K.P_MOTOR_LAG] = 1.0 if ph.motor_lag else 0.0
-        P[K.P_THRUST_SCALE] = ph.thrust_scale
-        P[K.P_DRAG : K.P_DRAG + 3] = v.drag_lin_b
-        P[K.P_ROTOR_DRAG] = v.rotor_drag_coeff
-        P[K.P_OMEGA_MIN] = v.omega_min_rad_s
-        P[K.P_OMEGA_MAX] = v.omega_max_rad_s
+        P = np.zeros(layout.P_LEN)
+        P[layout.P_MASS] = v.mass_kg
+        P[layout.P_G] = G_M_S2 if ph.gravity else 0.0
+        P[layout.P_KF] = v.k_f
+        P[layout.P_KM] = v.k_m
+        P[layout.P_TAU_UP] = v.tau_up_s
+        P[layout.P_TAU_DN] = v.tau_down_s
+        P[layout.P_MOTOR_LAG] = 1.0 if ph.motor_lag else 0.0
+        P[layout.P_THRUST_SCALE] = ph.thrust_scale
+        P[layout.P_DRAG : layout.P_DRAG + 3] = v.drag_lin_b
+        P[layout.P_ROTOR_DRAG] = v.rotor_drag_coeff
+        P[layout.P_OMEGA_MIN] = v.omega_min_rad_s
+        P[layout.P_OMEGA_MAX] = v.omega_max_rad_s
         g = scenario.autopilot
-        P[K.P_ATT_C] = g.att_c
-        P[K.P_KW : K.P_KW + 3] = g.att_kw
-        P[K.P_IMU : K.P_IMU + 3] = v.imu_pos_b
-        P[K.P_MAX_SUB] = ph.max_substeps
+        P[layout.P_ATT_C] = g.att_c
+        P[layout.P_KW : layout.P_KW + 3] = g.att_kw
+        P[layout.P_IMU : layout.P_IMU + 3] = v.imu_pos_b
+        P[layout.P_MAX_SUB] = ph.max_substeps
         self.P = P
         self.inertia = np.ascontiguousarray(v.inertia_kg_m2, dtype=float)
         self.inertia_inv = np.linalg.inv(self.inertia)
@@ -96,26 +97,26 @@ class Simulator:
                 assert ob.center_ned_m is not None and ob.size_m is not None
                 rows.append(self._box_row(ob.center_ned_m, ob.size_m, ob.yaw_deg, ob.material))
             if ob.friction is not None:
-                rows[-1][K.O_MU] = ob.friction
+                rows[-1][contacts.O_MU] = ob.friction
         self.O = np.ascontiguousarray(np.array(rows))
         self.CS = np.zeros((self.pts.shape[0], self.O.shape[0], 4))
-        self.E = np.zeros((self.O.shape[0], K.E_LEN))
+        self.E = np.zeros((self.O.shape[0], contacts.E_LEN))
 
         # ---- state
         n = v.n_rotors
-        self.X = np.zeros(K.X_ROT + n)
+        self.X = np.zeros(layout.X_ROT + n)
         ini = scenario.initial
         q0 = euler_to_quat(0.0, 0.0, math.radians(ini.yaw_deg))
-        self.X[K.X_Q : K.X_Q + 4] = q0
-        self.X[K.X_VEL : K.X_VEL + 3] = ini.vel_ned_m_s
+        self.X[layout.X_Q : layout.X_Q + 4] = q0
+        self.X[layout.X_VEL : layout.X_VEL + 3] = ini.vel_ned_m_s
         pos = np.array(ini.pos_ned_m, dtype=float)
         if ini.state is InitialState.LANDED:
             pos[2] = self._resting_z(scenario.ground_material)
-            self.X[K.X_VEL : K.X_VEL + 3] = 0.0
-        self.X[K.X_POS : K.X_POS + 3] = pos
-        self.C = np.zeros(K.C_LEN)
-        self.C[K.C_QD] = 1.0
-        self.Y = np.zeros(K.Y_LEN)
+            self.X[layout.X_VEL : layout.X_VEL + 3] = 0.0
+        self.X[layout.X_POS : layout.X_POS + 3] = pos
+        self.C = np.zeros(autopilot_kernel.C_LEN)
+        self.C[autopilot_kernel.C_QD] = 1.0
+        self.Y = np.zeros(integrator.Y_LEN)
         self.omega_cmd = np.zeros(n)
         self.m_cmd_b = np.zeros(3)
         self.f_app_ned = np.zeros(3)
@@ -134,7 +135,7 @@ class Simulator:
         if ini.state is InitialState.HOVER:
             self.autopilot.set_hover_state(self.est)
             w_h = v.omega_hover_rad_s / math.sqrt(ph.thrust_scale)
-            self.X[K.X_ROT : K.X_ROT + n] = w_h
+            self.X[layout.X_ROT : layout.X_ROT + n] = w_h
             if not self.trajectory.empty and scenario.autostart:
                 self.autopilot.mode = FlightMode.MISSION
         self._actions = sorted(scenario.reference.actions, key=lambda a: a.t_s) if scenario.autostart else []
@@ -153,27 +154,33 @@ class Simulator:
 
     # ----------------------------------------------------------------- world rows
     @staticmethod
+    def _material_into(r: np.ndarray, m: Material) -> None:
+        """The contact law's constants of material ``m`` into obstacle row ``r``."""
+        r[contacts.O_K], r[contacts.O_ALPHA], r[contacts.O_MU] = m.k, m.alpha_s_m, m.mu
+        r[contacts.O_NEXP], r[contacts.O_KT] = m.n, m.tangential_ratio
+
+    @staticmethod
     def _plane_row(point: list[float], normal: list[float], mat_name: str) -> np.ndarray:
         m = material(mat_name)
-        r = np.zeros(K.O_LEN)
+        r = np.zeros(contacts.O_LEN)
         n = np.array(normal, dtype=float)
-        r[K.O_TYPE] = 0
-        r[K.O_P0 : K.O_P0 + 3] = point
-        r[K.O_N : K.O_N + 3] = n / np.linalg.norm(n)
-        r[K.O_K], r[K.O_ALPHA], r[K.O_MU], r[K.O_NEXP], r[K.O_KT] = m.k, m.alpha_s_m, m.mu, m.n, m.tangential_ratio
+        r[contacts.O_TYPE] = 0
+        r[contacts.O_P0 : contacts.O_P0 + 3] = point
+        r[contacts.O_N : contacts.O_N + 3] = n / np.linalg.norm(n)
+        Simulator._material_into(r, m)
         return r
 
     @staticmethod
     def _box_row(center: list[float], size: list[float], yaw_deg: float, mat_name: str) -> np.ndarray:
         m = material(mat_name)
-        r = np.zeros(K.O_LEN)
+        r = np.zeros(contacts.O_LEN)
         c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
         R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        r[K.O_TYPE] = 1
-        r[K.O_P0 : K.O_P0 + 3] = center
-        r[K.O_R : K.O_R + 9] = R.ravel()
-        r[K.O_HALF : K.O_HALF + 3] = np.array(size) / 2.0
-        r[K.O_K], r[K.O_ALPHA], r[K.O_MU], r[K.O_NEXP], r[K.O_KT] = m.k, m.alpha_s_m, m.mu, m.n, m.tangential_ratio
+        r[contacts.O_TYPE] = 1
+        r[contacts.O_P0 : contacts.O_P0 + 3] = center
+        r[contacts.O_R : contacts.O_R + 9] = R.ravel()
+        r[contacts.O_HALF : contacts.O_HALF + 3] = np.array(size) / 2.0
+        Simulator._material_into(r, m)
         return r
 
     def _resting_z(self, mat_name: str) -> float:
@@ -197,10 +204,10 @@ class Simulator:
             return EstimatedState(self.t_s, x[0:3], x[3:6], x[6:10], x[10:13])
         return EstimatedState(
             t_s=self.t_s,
-            pos_ned=em.position(X[K.X_POS : K.X_POS + 3]),
-            vel_ned=em.velocity(X[K.X_VEL : K.X_VEL + 3]),
-            q_ned_b=em.attitude(X[K.X_Q : K.X_Q + 4]),
-            rates_b=em.rates(X[K.X_W : K.X_W + 3], self.imu.gyro_bias),
+            pos_ned=em.position(X[layout.X_POS : layout.X_POS + 3]),
+            vel_ned=em.velocity(X[layout.X_VEL : layout.X_VEL + 3]),
+            q_ned_b=em.attitude(X[layout.X_Q : layout.X_Q + 4]),
+            rates_b=em.rates(X[layout.X_W : layout.X_W + 3], self.imu.gyro_bias),
         )
 
     def _run_actions(self) -> None:
@@ -230,7 +237,7 @@ class Simulator:
             return  # the arrays stay zero
         self.f_app_ned[:] = 0.0
         self.m_app_b[:] = 0.0
-        R = quat_to_rot(self.X[K.X_Q : K.X_Q + 4])
+        R = quat_to_rot(self.X[layout.X_Q : layout.X_Q + 4])
         for a in self.scenario.applied:
             if t < a.t_start_s or t >= a.t_end_s:
                 continue
@@ -314,7 +321,7 @@ class Simulator:
         cmd = self._cmd_hist if self._cmd_hist.shape[0] >= n else np.zeros((n, self.vehicle.n_rotors))
         self._cmd_hist = cmd
         # the kernel adds this block's IMU integrals straight into the IMU model's accumulator
-        max_sub = K.run_block(self.P, self.inertia, self.inertia_inv, self.rotor_pos, self.spin, self.Minv,
+        max_sub = integrator.run_block(self.P, self.inertia, self.inertia_inv, self.rotor_pos, self.spin, self.Minv,
                               self.pts, self.O, self.X, self.CS, self.E, self.C, self.f_app_ned, self.m_app_b,
                               self.wind_ned, t0, self.dt_s, n, att, rate, imu.gyro_bias, self.Y,
                               self.omega_cmd, self.m_cmd_b, rows, row0, imu.acc6, cmd)
@@ -330,7 +337,7 @@ class Simulator:
         t1 = self.t_s
         self._close_episodes(t1)
         if imu.add_steps(n):
-            spinning = bool(self.X[K.X_ROT] > 1.0)
+            spinning = bool(self.X[layout.X_ROT] > 1.0)
             accel, gyro = imu.take(spinning)
             sample = SimImuSample(t1, accel, gyro)
             self.last_imu = sample
@@ -347,9 +354,9 @@ class Simulator:
     def _close_episodes(self, t: float) -> None:
         E = self.E
         for j in range(E.shape[0]):
-            if E[j, K.E_ACTIVE] > 0.0 and t - E[j, K.E_T_LAST] > EPISODE_MERGE_GAP_S:
+            if E[j, contacts.E_ACTIVE] > 0.0 and t - E[j, contacts.E_T_LAST] > EPISODE_MERGE_GAP_S:
                 ep = ContactEpisode.from_row(self.obstacle_names[j], E[j])
-                E[j, K.E_ACTIVE] = 0.0
+                E[j, contacts.E_ACTIVE] = 0.0
                 self.episodes.append(ep)
                 for f in self.episode_listeners:
                     f(ep)
@@ -358,9 +365,9 @@ class Simulator:
         """Close any contact episode still open (e.g. resting on the ground at the end)."""
         E = self.E
         for j in range(E.shape[0]):
-            if E[j, K.E_ACTIVE] > 0.0:
+            if E[j, contacts.E_ACTIVE] > 0.0:
                 ep = ContactEpisode.from_row(self.obstacle_names[j], E[j], open_at_end=True)
-                E[j, K.E_ACTIVE] = 0.0
+                E[j, contacts.E_ACTIVE] = 0.0
                 self.episodes.append(ep)
                 for f in self.episode_listeners:
                     f(ep)
@@ -376,23 +383,23 @@ class Simulator:
     # ------------------------------------------------------------- conveniences
     @property
     def pos_ned(self) -> np.ndarray:
-        return self.X[K.X_POS : K.X_POS + 3].copy()
+        return self.X[layout.X_POS : layout.X_POS + 3].copy()
 
     @property
     def vel_ned(self) -> np.ndarray:
-        return self.X[K.X_VEL : K.X_VEL + 3].copy()
+        return self.X[layout.X_VEL : layout.X_VEL + 3].copy()
 
     @property
     def q_ned_b(self) -> np.ndarray:
-        return self.X[K.X_Q : K.X_Q + 4].copy()
+        return self.X[layout.X_Q : layout.X_Q + 4].copy()
 
     @property
     def omega_b(self) -> np.ndarray:
-        return self.X[K.X_W : K.X_W + 3].copy()
+        return self.X[layout.X_W : layout.X_W + 3].copy()
 
     @property
     def rotor_speeds(self) -> np.ndarray:
-        return self.X[K.X_ROT :].copy()
+        return self.X[layout.X_ROT :].copy()
 
     def motor_outputs(self) -> np.ndarray:
         """The normalised outputs (0..1) the autopilot commands, in output order."""

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim import kernel as K
+from sim.kernel.contacts import E_IMPULSE, E_PB, E_PEAK, E_PN, E_SN, E_SP, E_T_LAST, E_T_START, E_VIMP
 
 TRUTH_COLUMNS = [
     "t_s",
@@ -90,15 +90,15 @@ class ContactEpisode:
 
         return ContactEpisode(
             obstacle=name,
-            t_start_s=float(e[K.E_T_START]),
-            t_end_s=float(e[K.E_T_LAST]),
-            point_b=v3(K.E_PB),
-            point_ned=v3(K.E_PN),
-            surface_point_ned=v3(K.E_SP),
-            surface_normal_ned=v3(K.E_SN),
-            impact_speed_m_s=float(e[K.E_VIMP]),
-            peak_force_n=float(e[K.E_PEAK]),
-            impulse_n_s=float(e[K.E_IMPULSE]),
+            t_start_s=float(e[E_T_START]),
+            t_end_s=float(e[E_T_LAST]),
+            point_b=v3(E_PB),
+            point_ned=v3(E_PN),
+            surface_point_ned=v3(E_SP),
+            surface_normal_ned=v3(E_SN),
+            impact_speed_m_s=float(e[E_VIMP]),
+            peak_force_n=float(e[E_PEAK]),
+            impulse_n_s=float(e[E_IMPULSE]),
             open_at_end=open_at_end,
         )
 

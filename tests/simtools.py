@@ -41,6 +41,6 @@ def point_mass(**changes: Any) -> VehicleParams:
 def motors_off(sim: Simulator) -> None:
     """Disarm in the air and stop the rotors (free fall / ballistic tests)."""
     sim.autopilot.disarm(sim.t_s, force=True)
-    from sim import kernel as K
+    from sim.kernel.layout import X_ROT
 
-    sim.X[K.X_ROT:] = 0.0
+    sim.X[X_ROT:] = 0.0

@@ -19,8 +19,8 @@ import numpy as np
 from companion.core.frames import quat_to_euler, quat_to_rot
 from companion.link._mav import MAVLink, Message, mav
 from companion.link.msgids import MsgId
-from sim import kernel as K
 from sim.autopilot import FlightMode
+from sim.kernel.autopilot import C_MODE, C_QD, C_THRUST, C_WD, MODE_ATTITUDE, MODE_RATES
 from sim.mavlink.faults import FaultInjector
 from sim.simulator import SimImuSample
 
@@ -197,19 +197,19 @@ class MessageFactory:
     def attitude_target(self) -> Message:
         sim = self.sim
         C = sim.C
-        mode = int(C[K.C_MODE])
+        mode = int(C[C_MODE])
         ignore_rates = 0b0000_0111
-        if mode == K.MODE_ATTITUDE:
-            q = C[K.C_QD : K.C_QD + 4]
+        if mode == MODE_ATTITUDE:
+            q = C[C_QD : C_QD + 4]
             mask, rates = ignore_rates, (0.0, 0.0, 0.0)
-        elif mode == K.MODE_RATES:
+        elif mode == MODE_RATES:
             q = np.array([1.0, 0.0, 0.0, 0.0])
-            w = C[K.C_WD : K.C_WD + 3]
+            w = C[C_WD : C_WD + 3]
             mask, rates = 0b1000_0000, (float(w[0]), float(w[1]), float(w[2]))
         else:  # off / idle on the ground: no attitude demand
             q = sim.est.q_ned_b
             mask, rates = ignore_rates, (0.0, 0.0, 0.0)
-        thrust_n = float(C[K.C_THRUST]) if mode in (K.MODE_ATTITUDE, K.MODE_RATES) else 0.0
+        thrust_n = float(C[C_THRUST]) if mode in (MODE_ATTITUDE, MODE_RATES) else 0.0
         thrust = sim.vehicle.thrust_norm_from_n(thrust_n)
         return self.m.attitude_target_encode(self.t_boot_ms, mask, [q[0], q[1], q[2], q[3]], *rates, thrust)
 

@@ -1,10 +1,10 @@
 """The position controller (5) is written twice: compiled in the simulated autopilot
-(``sim.kernel.position_control``) and in plain floats in the companion
+(``sim.kernel.autopilot.position_control``) and in plain floats in the companion
 (``companion.core.control.laws`` + the safety envelope). They must agree where they should:
 with the same minimum thrust and tilt limit, the same force, attitude and thrust.
 
 They differ on purpose only in their defaults: the autopilot's floor is
-``sim.kernel.POS_THRUST_MIN_FRAC`` (0.1 of the weight), the companion's
+``sim.kernel.autopilot.POS_THRUST_MIN_FRAC`` (0.1 of the weight), the companion's
 ``EnvelopeParams.thrust_min_frac`` (0.15); the envelope's rate limits have no counterpart
 in the autopilot (switched off here).
 """
@@ -20,7 +20,7 @@ from companion.config.vehicle import load_vehicle
 from companion.core.control.envelope import Envelope, EnvelopeParams
 from companion.core.control.laws import Reference, attitude_thrust_from_force, position_control
 from companion.core.frames import G_M_S2, euler_to_quat
-from sim import kernel as K
+from sim.kernel import autopilot as autopilot_kernel
 
 VEH = load_vehicle("paper-quad")
 KP = (2.25, 2.25, 5.06)
@@ -31,9 +31,10 @@ TILT_DEG = 35.0
 def _kernel(ref: Reference, pos: tuple[float, float, float], vel: tuple[float, float, float],
             q: np.ndarray) -> tuple[np.ndarray, float]:
     q_d = np.zeros(4)
-    thrust = K.position_control(VEH.mass_kg, G_M_S2, np.array(KP), np.array(KD), math.radians(TILT_DEG), ref.yaw_rad,
-                                np.array(ref.pos_ned), np.array(ref.vel_ned), np.array(ref.acc_ned), np.array(pos),
-                                np.array(vel), q, q_d)
+    thrust = autopilot_kernel.position_control(VEH.mass_kg, G_M_S2, np.array(KP), np.array(KD),
+                                               math.radians(TILT_DEG), ref.yaw_rad, np.array(ref.pos_ned),
+                                               np.array(ref.vel_ned), np.array(ref.acc_ned), np.array(pos),
+                                               np.array(vel), q, q_d)
     return q_d, float(thrust)
 
 
@@ -68,8 +69,8 @@ def test_inside_the_limits_the_two_laws_are_one() -> None:
 
 def test_with_the_same_limits_the_autopilot_and_the_envelope_clip_alike() -> None:
     # GIVEN the envelope with the autopilot's floor and tilt limit, and no rate limits
-    env_p = EnvelopeParams(tilt_max_deg=TILT_DEG, thrust_min_frac=K.POS_THRUST_MIN_FRAC, thrust_max_frac=1.0,
-                           tilt_rate_max_deg_s=1e9, thrust_rate_max_frac_s=1e9)
+    env_p = EnvelopeParams(tilt_max_deg=TILT_DEG, thrust_min_frac=autopilot_kernel.POS_THRUST_MIN_FRAC,
+                           thrust_max_frac=1.0, tilt_rate_max_deg_s=1e9, thrust_rate_max_frac_s=1e9)
     rng = np.random.default_rng(6)
     clipped = 0
     for k in range(300):
@@ -92,5 +93,5 @@ def test_with_the_same_limits_the_autopilot_and_the_envelope_clip_alike() -> Non
 
 
 def test_the_floors_differ_as_documented() -> None:
-    assert K.POS_THRUST_MIN_FRAC == 0.1
+    assert autopilot_kernel.POS_THRUST_MIN_FRAC == 0.1
     assert EnvelopeParams().thrust_min_frac == 0.15

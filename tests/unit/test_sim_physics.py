@@ -10,8 +10,8 @@ from scipy.optimize import brentq
 from scipy.signal import lsim
 
 from companion.core.frames import G_M_S2, euler_to_quat, quat_to_euler
-from sim import kernel as K
 from sim.autopilot import FlightMode, OffboardSetpoint, SetpointKind
+from sim.kernel.layout import X_W
 from sim.materials import material
 from sim.simulator import Simulator
 from tests.simtools import motors_off, point_mass, scenario, vehicle
@@ -201,7 +201,7 @@ def _tumble(rate_hz: float) -> tuple[float, float]:
     v = vehicle(drag_lin_b=np.zeros(3), inertia_kg_m2=np.diag([3e-3, 4e-3, 6e-3]))
     sim = Simulator(scenario(physics={"gravity": False, "rate_hz": rate_hz}), vehicle=v)
     motors_off(sim)
-    sim.X[K.X_W : K.X_W + 3] = [2.0, 0.05, 0.3]  # near the intermediate axis: it tumbles
+    sim.X[X_W : X_W + 3] = [2.0, 0.05, 0.3]  # near the intermediate axis: it tumbles
     inertia = v.inertia_kg_m2
 
     def ke() -> float:

@@ -1,0 +1,173 @@
+"""The simulated autopilot's compiled controllers: the attitude controller (paper (6)) that runs at
+every physics step on the autopilot's *estimated* attitude and rates, the mixer (allocation inverse
+with yaw given up first when a motor saturates), and the position controller (5) with its tilt limit
+and attitude extraction that ``sim.autopilot.Autopilot`` calls at its position-loop rate.
+
+The control vector C is what the Python autopilot hands the physics for a block of steps.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from sim.kernel.layout import P_ATT_C, P_KW, P_OMEGA_MAX, P_OMEGA_MIN
+from sim.kernel.rotation import mat3_vec, quat_to_rot, rot_to_quat
+
+# ---- control vector C
+C_MODE = 0  # see MODE_*
+C_QD = 1  # 1..4 desired attitude
+C_WD = 5  # 5..7 desired body rates (rate mode) / feed-forward
+C_THRUST = 8  # collective thrust, N
+C_EST_Q = 9  # 9..12 autopilot's attitude estimate
+C_EST_W = 13  # 13..15 autopilot's rate estimate (gyro)
+C_LEN = 16
+
+MODE_OFF = 0  # disarmed: motors stopped
+MODE_ATTITUDE = 1
+MODE_RATES = 2
+MODE_IDLE = 3  # armed on the ground: motors at idle
+
+# ---- the simulated autopilot's position controller (5)
+# Lowest upward force it asks for, a fraction of the weight (PX4's MPC_THR_MIN is of this order): it keeps
+# attitude authority in a fast descent. The companion's envelope uses its own, higher floor
+# (EnvelopeParams.thrust_min_frac 0.15); tests/unit/test_position_law_agreement.py checks that the two laws
+# agree with the floors and the tilt limits set alike.
+POS_THRUST_MIN_FRAC = 0.1
+
+
+@njit(cache=True)
+def attitude_control(
+    P: np.ndarray, inertia: np.ndarray, C: np.ndarray, m_out: np.ndarray
+) -> None:
+    """Paper (6): m_b = I(-K_w w - c e) + w x (I w), e = 1/2 vee(R_d^T R - R^T R_d)."""
+    R = np.empty((3, 3))
+    Rd = np.empty((3, 3))
+    quat_to_rot(C[C_EST_Q : C_EST_Q + 4], R)
+    w = C[C_EST_W : C_EST_W + 3]
+    e = np.zeros(3)
+    mode = int(C[C_MODE])
+    wref = np.zeros(3)
+    if mode == MODE_ATTITUDE:
+        quat_to_rot(C[C_QD : C_QD + 4], Rd)
+        E = np.empty((3, 3))
+        for i in range(3):
+            for j in range(3):
+                a = 0.0
+                b = 0.0
+                for k in range(3):
+                    a += Rd[k, i] * R[k, j]
+                    b += R[k, i] * Rd[k, j]
+                E[i, j] = a - b
+        e[0] = 0.5 * E[2, 1]
+        e[1] = 0.5 * E[0, 2]
+        e[2] = 0.5 * E[1, 0]
+    else:
+        for i in range(3):
+            wref[i] = C[C_WD + i]
+    c = P[P_ATT_C] if mode == MODE_ATTITUDE else 0.0
+    alpha = np.empty(3)
+    for i in range(3):
+        alpha[i] = -P[P_KW + i] * (w[i] - wref[i]) - c * e[i]
+    Iw = mat3_vec(inertia, w)
+    Ia = mat3_vec(inertia, alpha)
+    m_out[0] = Ia[0] + (w[1] * Iw[2] - w[2] * Iw[1])
+    m_out[1] = Ia[1] + (w[2] * Iw[0] - w[0] * Iw[2])
+    m_out[2] = Ia[2] + (w[0] * Iw[1] - w[1] * Iw[0])
+
+
+@njit(cache=True)
+def mix(P: np.ndarray, Minv: np.ndarray, thrust_n: float, m_b: np.ndarray, omega_cmd: np.ndarray) -> None:
+    """u = Minv [T, m_x, m_y, m_z], yaw given up first when a motor saturates, then clamped."""
+    n = Minv.shape[0]
+    umin = P[P_OMEGA_MIN] ** 2
+    umax = P[P_OMEGA_MAX] ** 2
+    base = np.empty(n)
+    yaw = np.empty(n)
+    for i in range(n):
+        base[i] = Minv[i, 0] * thrust_n + Minv[i, 1] * m_b[0] + Minv[i, 2] * m_b[1]
+        yaw[i] = Minv[i, 3] * m_b[2]
+    k = 1.0
+    for _ in range(8):
+        ok = True
+        for i in range(n):
+            u = base[i] + k * yaw[i]
+            if u > umax * 1.000001 or u < umin * 0.999999:
+                ok = False
+                break
+        if ok:
+            break
+        k *= 0.5
+    if k < 0.004:
+        k = 0.0
+    for i in range(n):
+        u = base[i] + k * yaw[i]
+        if u < umin:
+            u = umin
+        if u > umax:
+            u = umax
+        omega_cmd[i] = math.sqrt(u)
+
+
+@njit(cache=True)
+def position_control(
+    mass: float,
+    g: float,
+    kp: np.ndarray,
+    kd: np.ndarray,
+    tilt_max_rad: float,
+    yaw_d: float,
+    r_d: np.ndarray,
+    v_d: np.ndarray,
+    a_d: np.ndarray,
+    pos: np.ndarray,
+    vel: np.ndarray,
+    q: np.ndarray,
+    q_d_out: np.ndarray,
+) -> float:
+    """Paper (5) with a tilt limit, then R_d from the force direction and yaw (Lee et al. 2010).
+
+    f_i = m (a_d - K_d (v - v_d) - K_p (r - r_d)) - m g e3;  b3_d = -f_i/|f_i|;
+    returns the thrust T = -f_i . (R e3) (projection on the current thrust axis).
+    """
+    f = np.empty(3)
+    for a in range(3):
+        f[a] = mass * (a_d[a] - kd[a] * (vel[a] - v_d[a]) - kp[a] * (pos[a] - r_d[a]))
+    f[2] -= mass * g
+    up = -f[2]
+    if up < POS_THRUST_MIN_FRAC * mass * g:
+        up = POS_THRUST_MIN_FRAC * mass * g
+        f[2] = -up
+    horiz = math.sqrt(f[0] * f[0] + f[1] * f[1])
+    max_h = up * math.tan(tilt_max_rad)
+    if horiz > max_h:
+        f[0] *= max_h / horiz
+        f[1] *= max_h / horiz
+    nf = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+    b3 = np.empty(3)
+    for a in range(3):
+        b3[a] = -f[a] / nf
+    c1 = math.cos(yaw_d)
+    s1 = math.sin(yaw_d)
+    # b2 = b3 x b1c / |.|
+    b2x = b3[1] * 0.0 - b3[2] * s1
+    b2y = b3[2] * c1 - b3[0] * 0.0
+    b2z = b3[0] * s1 - b3[1] * c1
+    nb2 = math.sqrt(b2x * b2x + b2y * b2y + b2z * b2z)
+    b2x /= nb2
+    b2y /= nb2
+    b2z /= nb2
+    # b1 = b2 x b3
+    b1x = b2y * b3[2] - b2z * b3[1]
+    b1y = b2z * b3[0] - b2x * b3[2]
+    b1z = b2x * b3[1] - b2y * b3[0]
+    Rd = np.empty((3, 3))
+    Rd[0, 0], Rd[1, 0], Rd[2, 0] = b1x, b1y, b1z
+    Rd[0, 1], Rd[1, 1], Rd[2, 1] = b2x, b2y, b2z
+    Rd[0, 2], Rd[1, 2], Rd[2, 2] = b3[0], b3[1], b3[2]
+    rot_to_quat(Rd, q_d_out)
+    R = np.empty((3, 3))
+    quat_to_rot(q, R)
+    return -(f[0] * R[0, 2] + f[1] * R[1, 2] + f[2] * R[2, 2])

@@ -1,0 +1,225 @@
+"""One physics step, and a block of them: the order of the kernel's parts and the integration.
+
+``step`` runs the simulated autopilot's attitude controller and mixer (``sim.kernel.autopilot``), the
+motors (exact first-order lag, saturation) and the rigid body (``sim.kernel.vehicle``) with its
+contacts (``sim.kernel.contacts``), integrated by velocity-Verlet (leapfrog) sub-steps: symplectic
+for the position-dependent contact forces, so a stiff impact gains no energy; the rates' second half
+kick is implicit in the gyroscopic term. ``run_block`` runs ``nsteps`` of them with the control vector
+held and writes the truth rows and the IMU integrals.
+
+The per-step outputs Y (``Y_*``) are the step's integrals (trapezoid over the sub-steps).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from sim.kernel.autopilot import C_EST_Q, C_EST_W, C_MODE, C_THRUST, MODE_IDLE, MODE_OFF, attitude_control, mix
+from sim.kernel.contacts import substeps_needed
+from sim.kernel.layout import P_MOTOR_LAG, P_OMEGA_MIN, P_TAU_DN, P_TAU_UP, X_POS, X_Q, X_ROT, X_VEL, X_W
+from sim.kernel.rotation import mat3_vec, noisy_quat, quat_integrate
+from sim.kernel.vehicle import rigid_body_derivatives, specific_force_at_imu
+
+# ---- per-step outputs Y
+Y_DV_B = 0  # integral of specific force at the IMU, body, over the step (m/s)
+Y_DTHETA_B = 3  # integral of body rates over the step (rad)
+Y_FEXT_NED = 6  # integral of the true external force, NED (N s)
+Y_MEXT_B = 9  # integral of the true external torque, body (N m s)
+Y_FDRAG_NED = 12  # integral of the modelled (linear body) drag force, NED (N s)
+Y_NSUB = 15  # sub-steps used
+Y_FCONTACT = 16  # integral of the contact force (all obstacles), NED (N s)
+Y_LEN = 19
+
+
+@njit(cache=True)
+def step(
+    P: np.ndarray,
+    inertia: np.ndarray,
+    inertia_inv: np.ndarray,
+    rotor_pos: np.ndarray,
+    spin: np.ndarray,
+    Minv: np.ndarray,
+    pts: np.ndarray,
+    O: np.ndarray,
+    X: np.ndarray,
+    CS: np.ndarray,
+    E: np.ndarray,
+    C: np.ndarray,
+    f_app_ned: np.ndarray,
+    m_app_b: np.ndarray,
+    wind_ned: np.ndarray,
+    t0: float,
+    dt: float,
+    Y: np.ndarray,
+    omega_cmd: np.ndarray,
+    m_cmd_b: np.ndarray,
+) -> None:
+    """Advance the world by ``dt``: attitude control, mixing, motors, dynamics, contacts."""
+    n = rotor_pos.shape[0]
+    mode = int(C[C_MODE])
+    if mode == MODE_OFF:
+        for i in range(n):
+            omega_cmd[i] = 0.0
+        m_cmd_b[:] = 0.0
+    elif mode == MODE_IDLE:
+        for i in range(n):
+            omega_cmd[i] = P[P_OMEGA_MIN]
+        m_cmd_b[:] = 0.0
+    else:
+        attitude_control(P, inertia, C, m_cmd_b)
+        mix(P, Minv, C[C_THRUST], m_cmd_b, omega_cmd)
+
+    for a in range(Y_LEN):
+        Y[a] = 0.0
+    nsub = substeps_needed(P, X, pts, O, dt)
+    h = dt / nsub
+    Y[Y_NSUB] = nsub
+
+    acc = np.empty(3)
+    wdot = np.empty(3)
+    fext = np.empty(3)
+    mext = np.empty(3)
+    fdrag = np.empty(3)
+    fcon = np.empty(3)
+    sf = np.empty(3)
+    rigid_body_derivatives(P, inertia, inertia_inv, rotor_pos, spin, X, pts, O, CS, E, f_app_ned, m_app_b, wind_ned,
+                 t0, 0.0, False, acc, wdot, fext, mext, fdrag, fcon)
+    specific_force_at_imu(P, X, acc, wdot, sf)
+    lag = P[P_MOTOR_LAG] > 0.5
+    t = t0
+    for _s in range(nsub):
+        # trapezoid accumulation, first half
+        for a in range(3):
+            Y[Y_DV_B + a] += 0.5 * h * sf[a]
+            Y[Y_DTHETA_B + a] += 0.5 * h * X[X_W + a]
+            Y[Y_FEXT_NED + a] += 0.5 * h * fext[a]
+            Y[Y_MEXT_B + a] += 0.5 * h * mext[a]
+            Y[Y_FDRAG_NED + a] += 0.5 * h * fdrag[a]
+            Y[Y_FCONTACT + a] += 0.5 * h * fcon[a]
+        # leapfrog: half kick, drift
+        for a in range(3):
+            X[X_VEL + a] += 0.5 * h * acc[a]
+            X[X_W + a] += 0.5 * h * wdot[a]
+        for a in range(3):
+            X[X_POS + a] += h * X[X_VEL + a]
+        quat_integrate(X[X_Q : X_Q + 4], X[X_W : X_W + 3], h)
+        # motors: exact first-order lag over the sub-step
+        for i in range(n):
+            om = X[X_ROT + i]
+            tgt = omega_cmd[i]
+            if lag:
+                tau = P[P_TAU_UP] if tgt > om else P[P_TAU_DN]
+                if tau > 0.0:
+                    X[X_ROT + i] = tgt + (om - tgt) * math.exp(-h / tau)
+                else:
+                    X[X_ROT + i] = tgt
+            else:
+                X[X_ROT + i] = tgt
+        t = t0 + (_s + 1) * h
+        # forces at the new configuration, then the second half kick
+        rigid_body_derivatives(P, inertia, inertia_inv, rotor_pos, spin, X, pts, O, CS, E, f_app_ned, m_app_b,
+                     wind_ned, t, h, True, acc, wdot, fext, mext, fdrag, fcon)
+        for a in range(3):
+            X[X_VEL + a] += 0.5 * h * acc[a]
+        # second half kick of the rates: implicit in the gyroscopic term (w_e = w_h + h/2 I^-1 (tau - w_e x I w_e)),
+        # which keeps the scheme second order (an explicit one would be first order in dt)
+        wh = X[X_W : X_W + 3].copy()
+        Iwh = mat3_vec(inertia, wh)
+        tau = mat3_vec(inertia, wdot)
+        tau[0] += wh[1] * Iwh[2] - wh[2] * Iwh[1]
+        tau[1] += wh[2] * Iwh[0] - wh[0] * Iwh[2]
+        tau[2] += wh[0] * Iwh[1] - wh[1] * Iwh[0]
+        we = wh + 0.5 * h * wdot
+        for _it in range(3):
+            Iwe = mat3_vec(inertia, we)
+            g0 = tau[0] - (we[1] * Iwe[2] - we[2] * Iwe[1])
+            g1 = tau[1] - (we[2] * Iwe[0] - we[0] * Iwe[2])
+            g2 = tau[2] - (we[0] * Iwe[1] - we[1] * Iwe[0])
+            for a in range(3):
+                wdot[a] = inertia_inv[a, 0] * g0 + inertia_inv[a, 1] * g1 + inertia_inv[a, 2] * g2
+            for a in range(3):
+                we[a] = wh[a] + 0.5 * h * wdot[a]
+        for a in range(3):
+            X[X_W + a] = we[a]
+        specific_force_at_imu(P, X, acc, wdot, sf)
+        for a in range(3):
+            Y[Y_DV_B + a] += 0.5 * h * sf[a]
+            Y[Y_DTHETA_B + a] += 0.5 * h * X[X_W + a]
+            Y[Y_FEXT_NED + a] += 0.5 * h * fext[a]
+            Y[Y_MEXT_B + a] += 0.5 * h * mext[a]
+            Y[Y_FDRAG_NED + a] += 0.5 * h * fdrag[a]
+            Y[Y_FCONTACT + a] += 0.5 * h * fcon[a]
+
+
+@njit(cache=True)
+def run_block(
+    P: np.ndarray,
+    inertia: np.ndarray,
+    inertia_inv: np.ndarray,
+    rotor_pos: np.ndarray,
+    spin: np.ndarray,
+    Minv: np.ndarray,
+    pts: np.ndarray,
+    O: np.ndarray,
+    X: np.ndarray,
+    CS: np.ndarray,
+    E: np.ndarray,
+    C: np.ndarray,
+    f_app_ned: np.ndarray,
+    m_app_b: np.ndarray,
+    wind_ned: np.ndarray,
+    t0: float,
+    dt: float,
+    nsteps: int,
+    att_noise: np.ndarray,
+    rate_noise: np.ndarray,
+    gyro_bias: np.ndarray,
+    Y: np.ndarray,
+    omega_cmd: np.ndarray,
+    m_cmd_b: np.ndarray,
+    truth: np.ndarray,
+    row0: int,
+    imu_acc: np.ndarray,
+    cmd_hist: np.ndarray,
+) -> int:
+    """``nsteps`` physics steps with the control vector held, except the attitude loop's inputs: the
+    autopilot's attitude and rate estimates are the truth plus the given noise at every step.
+
+    Writes one truth row per step (``truth[row0 + k]``), adds the IMU integrals to ``imu_acc`` and the
+    commanded rotor speeds to ``cmd_hist``; returns the largest sub-step count used.
+    """
+    n = rotor_pos.shape[0]
+    qe = np.empty(4)
+    inv = 1.0 / dt
+    max_sub = 1
+    for k in range(nsteps):
+        noisy_quat(X[X_Q : X_Q + 4], att_noise[k], qe)
+        for i in range(4):
+            C[C_EST_Q + i] = qe[i]
+        for i in range(3):
+            C[C_EST_W + i] = X[X_W + i] + gyro_bias[i] + rate_noise[k, i]
+        t = t0 + k * dt
+        step(P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, X, CS, E, C, f_app_ned, m_app_b, wind_ned,
+             t, dt, Y, omega_cmd, m_cmd_b)
+        row = truth[row0 + k]
+        row[0] = t + dt
+        for i in range(13):
+            row[1 + i] = X[i]
+        for i in range(3):
+            row[14 + i] = Y[Y_FEXT_NED + i] * inv
+            row[17 + i] = Y[Y_MEXT_B + i] * inv
+            row[20 + i] = Y[Y_FDRAG_NED + i] * inv
+        for i in range(n):
+            row[23 + i] = X[X_ROT + i]
+            row[23 + n + i] = omega_cmd[i]
+            cmd_hist[k, i] = omega_cmd[i]
+        for i in range(3):
+            imu_acc[i] += Y[Y_DV_B + i]
+            imu_acc[3 + i] += Y[Y_DTHETA_B + i]
+        ns = int(Y[Y_NSUB])
+        if ns > max_sub:
+            max_sub = ns
+    return max_sub

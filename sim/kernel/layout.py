@@ -1,0 +1,32 @@
+"""The layout of the kernel's parameter vector P and state vector X, shared by all its parts.
+
+P holds the vehicle's constants, the scenario's physics switches and the simulated autopilot's
+attitude gains; X the vehicle's state: position and velocity (NED), the body-to-NED quaternion, the
+body rates and the rotor speeds.
+"""
+
+# ---- layout of the parameter vector P
+P_MASS = 0
+P_G = 1
+P_KF = 2
+P_KM = 3
+P_TAU_UP = 4
+P_TAU_DN = 5
+P_MOTOR_LAG = 6
+P_THRUST_SCALE = 7
+P_DRAG = 8  # 8, 9, 10
+P_ROTOR_DRAG = 11
+P_OMEGA_MIN = 12
+P_OMEGA_MAX = 13
+P_ATT_C = 14
+P_KW = 15  # 15, 16, 17
+P_IMU = 18  # 18, 19, 20
+P_MAX_SUB = 21
+P_LEN = 22
+
+# ---- state vector X: position, velocity (NED), quaternion body->NED, body rates, rotor speeds
+X_POS = 0
+X_VEL = 3
+X_Q = 6
+X_W = 10
+X_ROT = 13

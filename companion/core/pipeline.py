@@ -105,6 +105,8 @@ class Pipeline:
             # slow forces (drag among them) are the supervisor's baseline; a stale velocity right after an
             # impact would only add error to the impulse
             lever_arm=ep.lever_arm, drag=False, warmup_s=0.0,
+            # the thrust-scale check is the user estimator's (its events are the ones drained): none here
+            calibration=replace(ep.calibration, enabled=False),
             # a rigid impact at 2 m/s averages ~4000 m/s^2 over a 1 ms IMU sample: plausible here
             gating=replace(ep.gating, max_accel_m_s2=max(ep.gating.max_accel_m_s2, IMPACT_ACCEL_LIMIT_M_S2)),
         )

@@ -102,6 +102,14 @@ BAD_SAMPLES = 3  # consecutive IMU samples the estimator rejects (stale attitude
 RECOVER_SAMPLES = 25  # good consecutive samples before reflexes are enabled again
 IMU_PERIOD_WARMUP = 100  # samples before the stream's period is trusted for the gap check
 STUCK_MOTION = 1e-3  # quaternion components / metres: the autopilot's own estimate moved while the IMU froze
+# input lag: how late each IMU sample arrives against the stream's own pace (wall seconds per vehicle second,
+# measured over the rate checks' windows); a loop that stalled finds a queue of old samples that arrive back to
+# back with fresh wall times: more than streams.stale_timeout_s late inhibits (and hands control back) on the
+# first of them, and they count as good for the recovery only once this close to the pace again
+INPUT_LAG_SLACK = 0.1  # the lag pays back 10 % faster than the pace, so arrival jitter never adds up
+INPUT_FRESH_S = 0.05
+PACE_LIMITS = (0.02, 50.0)  # wall s per vehicle s the pace is clamped to (a simulator at 1/50x .. 50x)
+LOOP_STALL_MS = 50.0  # a loop wake-up this late is a fault event (the first 10, then every 100th; all counted)
 
 
 # streams whose refused samples inhibit reflexes at once (BAD_SAMPLES in a row), by quantity
@@ -143,6 +151,9 @@ class DaemonStats:
     events: int = 0
     loop_lag_max_ms: float = 0.0
     loop_lag_recent_ms: deque[float] = field(default_factory=lambda: deque(maxlen=500))
+    loop_stalls: int = 0  # loop wake-ups LOOP_STALL_MS late or more
+    input_lag_max_ms: float = 0.0  # the latest any IMU sample arrived against the stream's pace
+    setpoint_gap_max_ms: float = 0.0  # longest wall time between setpoints sent (or the hand-back) while flying
 
     def as_dict(self) -> dict[str, Any]:
         lag = sorted(self.loop_lag_recent_ms)
@@ -153,7 +164,9 @@ class DaemonStats:
                 "command_failures": self.command_failures, "reboots": self.reboots, "link_opens": self.link_opens,
                 "link_losses": self.link_losses, "autopilot_losses": self.autopilot_losses,
                 "handler_errors": self.handler_errors, "events": self.events,
-                "loop_lag_max_ms": round(self.loop_lag_max_ms, 3), "loop_lag_p99_ms": round(p99, 3)}
+                "loop_lag_max_ms": round(self.loop_lag_max_ms, 3), "loop_lag_p99_ms": round(p99, 3),
+                "loop_stalls": self.loop_stalls, "input_lag_max_ms": round(self.input_lag_max_ms, 3),
+                "setpoint_gap_max_ms": round(self.setpoint_gap_max_ms, 3)}
 
 
 class Daemon:
@@ -222,6 +235,11 @@ class Daemon:
         self._check_already_flying = False
         self._last_cmd: SetpointCommand | None = None
         self._last_sp_wall = -math.inf
+        self._gap_ref = -math.inf  # the last setpoint sent while the companion flies (send-gap measurement)
+        self._lag_ref: tuple[float, float] | None = None  # (wall, vehicle time) of the previous IMU sample
+        self._input_lag_s = 0.0
+        self._pace = 1.0  # wall seconds per vehicle second (1 in real time)
+        self._pace_ref: tuple[float, float] | None = None
         self._mode_task: asyncio.Task[None] | None = None
         self._config_task: asyncio.Task[None] | None = None
         self._next_request_wall = 0.0
@@ -300,7 +318,11 @@ class Daemon:
             return False
         self._send(msg)
         now = time.perf_counter()
-        self._last_sp_wall = time.monotonic()
+        self._last_sp_wall = mono = time.monotonic()
+        flying = self.authority in (Authority.COMPANION, Authority.REQUESTING)
+        if flying:
+            self._note_send_gap(mono)
+        self._gap_ref = mono if flying else -math.inf
         if resend:
             self.stats.setpoints_resent += 1
         else:
@@ -308,6 +330,12 @@ class Daemon:
         if self._on_setpoint is not None:
             self._on_setpoint(cmd, now)
         return True
+
+    def _note_send_gap(self, now: float) -> None:
+        if self._gap_ref > -math.inf:
+            gap_ms = (now - self._gap_ref) * 1e3
+            if gap_ms > self.stats.setpoint_gap_max_ms:
+                self.stats.setpoint_gap_max_ms = gap_ms
 
     async def _command(self, msg: Message, command: int, what: str) -> bool:
         """Send a COMMAND_LONG and wait for its COMMAND_ACK (retried); a refusal is a fault event."""
@@ -434,6 +462,7 @@ class Daemon:
         if self._check_already_flying:
             self._already_flying(s.t_s)
         now = time.monotonic()
+        lag_s = self._input_lag(now, s.t_s)
         if self._last_imu_wall > 0.0:
             gap = now - self._last_imu_wall
             if gap < 1.0:  # the expected arrival interval (wall), for the gap watchdog
@@ -441,6 +470,9 @@ class Daemon:
         self._last_imu_wall = now
         self.stats.imu_samples += 1
         self._arm_imu_watchdog()
+        if lag_s > self.ss.stale_timeout_s and self._autopilot_present:
+            self._inhibit(FaultKind.STALE_INPUT, f"IMU sample {lag_s * 1e3:.0f} ms late (queued behind a stalled "
+                                                 "loop or link): reflexes inhibited")
         if self._prev_imu_t is not None:
             dt = s.t_s - self._prev_imu_t
             self._imu_dt_n += 1
@@ -464,7 +496,8 @@ class Daemon:
             self._bad_n = 0
             self._had_estimate = self._had_estimate or out.per_sample is not None
         if self._inhibited:
-            unhealthy = self._bad_n or (self._stuck_declared and self._stuck_n > 0) or any(self._rejects.values())
+            unhealthy = (self._bad_n or (self._stuck_declared and self._stuck_n > 0) or any(self._rejects.values())
+                         or lag_s > INPUT_FRESH_S)
             self._healthy_n = 0 if unhealthy else self._healthy_n + 1
             if self._healthy_n >= RECOVER_SAMPLES:
                 self._recover(s.t_s)
@@ -476,6 +509,31 @@ class Daemon:
         self._on_output(out)
 
     # ------------------------------------------------------------ input health
+    def _input_lag(self, now: float, t_s: float) -> float:
+        """How late this IMU sample arrives (wall s) against the stream's pace: a later arrival adds to the
+        lag, an earlier one (a queue draining) pays it back; never below 0."""
+        ref = self._lag_ref
+        self._lag_ref = (now, t_s)
+        if ref is None or not 0.0 < t_s - ref[1] < 1.0:  # first, reordered, or across a dropout: no pace to judge
+            return self._input_lag_s
+        lag = self._input_lag_s + (now - ref[0]) - (1.0 + INPUT_LAG_SLACK) * self._pace * (t_s - ref[1])
+        self._input_lag_s = lag = lag if lag > 0.0 else 0.0
+        if lag * 1e3 > self.stats.input_lag_max_ms:
+            self.stats.input_lag_max_ms = lag * 1e3
+        return lag
+
+    def _update_pace(self) -> None:
+        """Wall seconds per vehicle second over at least RATE_CHECK_MIN_VEHICLE_S of the vehicle's clock."""
+        t, now = self.decoder.t_latest_s, time.monotonic()
+        ref = self._pace_ref
+        if not math.isfinite(t):
+            return
+        if ref is None or t < ref[1]:
+            self._pace_ref = (now, t)
+        elif t - ref[1] >= RATE_CHECK_MIN_VEHICLE_S:
+            self._pace = min(PACE_LIMITS[1], max(PACE_LIMITS[0], (now - ref[0]) / (t - ref[1])))
+            self._pace_ref = (now, t)
+
     def _check_stuck(self, s: ImuSample) -> None:
         """A frozen IMU repeats its values exactly; a real sensor's noise never does, but an ideal simulated
         one at rest may: frozen means equal samples while the autopilot's attitude or position moves."""
@@ -642,6 +700,8 @@ class Daemon:
                 and self._return_mode not in (None, AutopilotMode.OFFBOARD, AutopilotMode.OTHER)):
             target = prev
         log.info("t=%.3f handing control back (%s)", self._t(), reason)
+        self._note_send_gap(time.monotonic())  # the autopilot went this long without a setpoint of ours
+        self._gap_ref = -math.inf
         self.authority = Authority.RELEASING
         if self._mode_task is not None and not self._mode_task.done():
             self._mode_task.cancel()
@@ -849,6 +909,7 @@ class Daemon:
             if self._autopilot_present and now - self._last_hb_wall > self.ls.autopilot_timeout_s:
                 self._lose_autopilot(f"no HEARTBEAT for {self.ls.autopilot_timeout_s:g} s")
             self._check_rates()
+            self._update_pace()
 
     def _lose_autopilot(self, why: str) -> None:
         if not self._autopilot_present:
@@ -856,6 +917,7 @@ class Daemon:
         self._autopilot_present = False
         self.stats.autopilot_losses += 1
         self.authority = Authority.AUTOPILOT
+        self._gap_ref = -math.inf
         self.driver.hand_back()
         self._last_cmd = None
         self._emit(LinkEvent(self._t(), "autopilot_lost", why))
@@ -893,8 +955,14 @@ class Daemon:
             self.stats.loop_lag_recent_ms.append(lag_ms)
             if lag_ms > self.stats.loop_lag_max_ms:
                 self.stats.loop_lag_max_ms = lag_ms
-                if lag_ms > 50.0:
-                    log.warning("event loop stalled for %.0f ms", lag_ms)
+            if lag_ms >= LOOP_STALL_MS:
+                self.stats.loop_stalls += 1
+                n = self.stats.loop_stalls
+                if n <= 10 or n % 100 == 0:
+                    self._emit(FaultEvent(self._t(), FaultKind.LOOP_STALL,
+                                          f"the event loop woke {lag_ms:.0f} ms late (stall {n}; longest setpoint gap "
+                                          f"so far {self.stats.setpoint_gap_max_ms:.0f} ms); queued input is judged "
+                                          "by its lag"))
 
     def status(self) -> dict[str, Any]:
         st = self.ap_state

@@ -50,6 +50,7 @@ class FaultKind(Enum):
     UNSAFE_SETPOINT = "unsafe_setpoint"  # a setpoint failed the encoder's checks and was not sent
     STUCK_INPUT = "stuck_input"  # the IMU repeats the same values (a frozen sensor or driver)
     INPUT_RECOVERED = "input_recovered"  # good input again after a stale / stuck / bad-input fault
+    LOOP_STALL = "loop_stall"  # the daemon's event loop woke late (a blocking call, CPU starvation)
 
 
 @dataclass(frozen=True, slots=True)

@@ -4,8 +4,9 @@ compare with pymavlink decoding one HIGHRES_IMU frame, all in the same run.
 Streaming: every IMU sample comes with an attitude and a motor-output sample (the worst
 case: all streams at the IMU rate), a LocalPosition every 20th; the IMU ``step()`` and the
 ``push()`` calls are timed one by one (median and p99 over all samples; of ``--rounds``
-interleaved rounds the one with the lowest median is kept). Batch: ``estimate_batch`` over
-``--batch-samples`` samples at 1 kHz (floor for the hybrid: 1 M samples/s).
+interleaved rounds the one with the lowest median is kept). The samples hold plain Python floats,
+as every driver hands them over (until 2026-12-16 they held numpy scalars, which cost ~1.7x).
+Batch: ``estimate_batch`` over ``--batch-samples`` samples at 1 kHz (floor for the hybrid: 1 M samples/s).
 The data are synthetic hover-like samples with noise (seeded); the cost does not depend
 on the values. CPU time (process_time) is reported beside wall time for the batch: the
 machines are shared, and wall time suffers most from it.
@@ -79,10 +80,14 @@ def pct(xs: list[float], p: float) -> float:
 def bench_streaming(
     vehicle: VehicleParams, kind: EstimatorKind, params: EstimatorParams, s: Streams, n: int
 ) -> dict[str, float]:
-    imu = [ImuSample(float(s.t[k]), tuple(s.accel[k]), tuple(s.gyro[k])) for k in range(n)]  # type: ignore[arg-type]
-    att = [AttitudeSample(float(s.t[k]), tuple(s.q[k])) for k in range(n)]  # type: ignore[arg-type]
-    mot = [MotorOutputs(float(s.t[k]), tuple(float(x) for x in s.outputs[k])) for k in range(n)]
-    pos = [LocalPosition(float(s.t[k]), (0.0, 0.0, 0.0), tuple(s.vel[k])) for k in range(n)]  # type: ignore[arg-type]
+    # plain Python floats, as every driver hands them over (the MAVLink decoder's struct fields, replay's
+    # tolist(), the harness's float()): arithmetic on numpy scalars costs several times more per operation
+    t_l, acc_l, gyr_l, q_l = s.t.tolist(), s.accel.tolist(), s.gyro.tolist(), s.q.tolist()
+    out_l, vel_l = s.outputs.tolist(), s.vel.tolist()
+    imu = [ImuSample(t_l[k], tuple(acc_l[k]), tuple(gyr_l[k])) for k in range(n)]  # type: ignore[arg-type]
+    att = [AttitudeSample(t_l[k], tuple(q_l[k])) for k in range(n)]  # type: ignore[arg-type]
+    mot = [MotorOutputs(t_l[k], tuple(out_l[k])) for k in range(n)]
+    pos = [LocalPosition(t_l[k], (0.0, 0.0, 0.0), tuple(vel_l[k])) for k in range(n)]  # type: ignore[arg-type]
     est = make_estimator(kind, vehicle, params)
     clock = time.perf_counter_ns
     t_step: list[float] = []

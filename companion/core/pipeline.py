@@ -18,6 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 
 from companion.core.estimation import (
+    CalibrationApply,
     CalibrationEvent,
     EstimatorKind,
     EstimatorParams,
@@ -35,11 +36,15 @@ from companion.core.samples import (
     MotorOutputs,
     ThrustSetpoint,
 )
-from companion.core.supervision.events import Event
+from companion.core.supervision.events import Event, EventType
+from companion.core.supervision.phase import FlightPhase
 from companion.core.supervision.supervisor import Detection, Supervisor, SupervisorParams
 from companion.core.vehicle import VehicleParams
 
 PER_SAMPLE_GAIN_RAD_S = 1.0e6  # 1 - exp(-K dt) == 1 for any dt above 40 us
+# after a learned thrust model is applied, the supervisor's slow states restart this much later: five time
+# constants of its detection filter (SupervisorParams.k_detect_rad_s), which has then settled on the new force
+MODEL_CHANGE_SETTLE_TAU = 5.0
 IMPACT_ACCEL_LIMIT_M_S2 = 5.0e4
 
 
@@ -122,6 +127,40 @@ class Pipeline:
         self.autopilot: AutopilotStateSample | None = None  # latest armed state and mode (None: not heard yet)
         self.landed_state = LandedState.UNDEFINED  # the autopilot's own land detector
         self.resets = 0
+        self._calib = self.estimator.calibrator
+        self._apply = self.config.estimator_params.calibration.apply is CalibrationApply.AUTO
+        self._standing_s = self.config.estimator_params.calibration.learning.standing_s
+        self._model_settle_s = MODEL_CHANGE_SETTLE_TAU / self.config.supervisor.k_detect_rad_s
+        self._model_restart_t = math.inf  # when the supervisor's slow states restart on the applied model
+        self._reset_learning_gate()
+
+    def _reset_learning_gate(self) -> None:
+        self._phase_seen = FlightPhase.UNKNOWN
+        self._flight_t = -math.inf  # take-off (or the first airborne sample): the start of a flight
+        self._contact_own = False  # a contact of the flight's own (not a bias present from its start)
+        self._model_restart_t = math.inf
+        if self._calib is not None:
+            self._calib.learning_gate = False
+
+    def _update_learning_gate(self, t_s: float, events: list[Event]) -> None:
+        """The thrust-model learner learns airborne, outside contacts; a contact that opened within
+        ``standing_s`` of the flight's start is a bias present from the start (a thrust-model error, a payload):
+        a calibration matter, learned through (docs/ESTIMATION.md)."""
+        sup = self.supervisor
+        phase = sup.phase
+        if phase is not self._phase_seen:
+            if phase is FlightPhase.AIRBORNE:
+                self._flight_t = t_s
+            self._phase_seen = phase
+        for ev in events:
+            if ev.type is EventType.TAKEOFF:
+                self._flight_t = ev.t_s
+            elif ev.type is EventType.CONTACT_START:
+                self._contact_own = ev.t_s - self._flight_t > self._standing_s
+        if not sup.in_contact:
+            self._contact_own = False
+        assert self._calib is not None
+        self._calib.learning_gate = phase is FlightPhase.AIRBORNE and not self._contact_own
 
     def reset(self) -> None:
         """Forget everything (an autopilot reboot: its clock starts again); the configuration stays."""
@@ -133,6 +172,7 @@ class Pipeline:
         self.autopilot = None
         self.landed_state = LandedState.UNDEFINED
         self.resets += 1
+        self._reset_learning_gate()
 
     @property
     def position(self) -> LocalPosition | None:
@@ -187,6 +227,19 @@ class Pipeline:
                                   pos.pos_ned, pos.vel_ned, pos.t_s)
             else:
                 events = sup.step(raw.t_s, raw.dt_s, raw.force_ned, raw.torque_b, raw.q_ned_b, None, None, None)
+        calib = self._calib
+        if calib is not None:
+            if events or sup.phase is not self._phase_seen:
+                self._update_learning_gate(imu.t_s, events)
+            fit = calib.due
+            if fit is not None and self._apply:
+                # the learned rotor model, applied to both estimators (logged and reported by the calibrator)
+                self.estimator.set_thrust_model(fit.scale, fit.fac, imu.t_s)
+                self.raw.set_thrust_model(fit.scale, fit.fac)
+                self._model_restart_t = imu.t_s + self._model_settle_s
+            elif imu.t_s >= self._model_restart_t:
+                self._model_restart_t = math.inf
+                sup.thrust_model_changed()
         detections = sup.drain_detections()
         ap = self.autopilot
         armed = None if ap is None else ap.armed

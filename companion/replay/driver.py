@@ -19,6 +19,7 @@ import numpy as np
 
 from companion.config.vehicle import load_vehicle
 from companion.core.estimation import (
+    CalibrationApply,
     CalibrationEvent,
     CalibrationKind,
     CalibrationParams,
@@ -254,7 +255,9 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
     gating = GatingParams() if stream is not None else REPLAY_GATING
     if cfg is not None and any(k.startswith("estimator.gating.") for k in cfg.set_keys):
         gating = live.estimator_params.gating
-    base_params = replace(live.estimator_params, gating=gating, thrust_scale=1.0)
+    # the replay calibrates the thrust scale its own way (below): the in-flight learner's fit is reported only
+    base_params = replace(live.estimator_params, gating=gating, thrust_scale=1.0,
+                          calibration=replace(live.estimator_params.calibration, apply=CalibrationApply.REPORT))
 
     def samples() -> Iterable[object]:
         if stream is not None:

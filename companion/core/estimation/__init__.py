@@ -27,11 +27,20 @@ from companion.core.estimation.hybrid import HybridEstimator
 from companion.core.estimation.kalman import KalmanEstimator
 from companion.core.estimation.momentum import MomentumEstimator
 from companion.core.estimation.outputs import CalibrationEvent, EstimatorStats, WrenchEstimate
-from companion.core.estimation.params import CalibrationParams, EstimatorParams, GatingParams, KalmanParams
+from companion.core.estimation.params import (
+    CalibrationApply,
+    CalibrationParams,
+    EstimatorParams,
+    GatingParams,
+    KalmanParams,
+    ThrustLearningParams,
+)
 from companion.core.estimation.streaming import StreamingEstimator
+from companion.core.estimation.thrust_learning import ThrustModelFit, ThrustModelLearner
 
 __all__ = [
     "AccelerationEstimator",
+    "CalibrationApply",
     "CalibrationEvent",
     "CalibrationKind",
     "CalibrationParams",
@@ -47,6 +56,9 @@ __all__ = [
     "MomentumEstimator",
     "RejectReason",
     "StreamingEstimator",
+    "ThrustLearningParams",
+    "ThrustModelFit",
+    "ThrustModelLearner",
     "ThrustScaleCalibrator",
     "WrenchEstimate",
     "WrenchEstimator",

@@ -13,18 +13,33 @@ offset ``b_z``. At rest on the ground the accelerometer reads
 well below the weight) measures ``c = m (a_b + g R^T e3)_z``. Without a landed
 window ``c = 0``. A steady external force in hover (a payload, a push) looks
 exactly like a scale error; that is why this only reports.
+
+The calibrator also runs the in-flight learner of the rotor curve
+(:mod:`companion.core.estimation.thrust_learning`) on the same sub-sampled stream, while its
+gate (:attr:`ThrustScaleCalibrator.learning_gate`, kept by the pipeline: airborne, no contact of
+the flight's own) is open. It reports (THRUST_MODEL events) and offers a confident fit as
+:attr:`ThrustScaleCalibrator.due`; applying it is the owner's explicit act
+(``StreamingEstimator.set_thrust_model``, by the pipeline under ``CalibrationParams.apply``),
+which this calibrator then reports as THRUST_MODEL_APPLIED and logs.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import deque
+from collections.abc import Sequence
 from enum import Enum
 
+from companion.core import rotor_map
 from companion.core.estimation.enums import CalibrationKind, CalibrationStatus
 from companion.core.estimation.outputs import CalibrationEvent
 from companion.core.estimation.params import CalibrationParams
+from companion.core.estimation.thrust_learning import ThrustModelFit, ThrustModelLearner, curve_mismatch
 from companion.core.frames import G_M_S2, Mat3, Vec3
+
+log = logging.getLogger(__name__)
+OPERATING_RANGE = (0.7, 1.3)  # of the recent mean output: where a learned curve must agree with the applied one
 
 
 class _Phase(Enum):
@@ -36,8 +51,27 @@ class _Phase(Enum):
 class ThrustScaleCalibrator:
     """Phase detector and window accumulator; time is an argument, events queue up until drained."""
 
-    def __init__(self, params: CalibrationParams, mass_kg: float, applied_scale: float) -> None:
+    def __init__(self, params: CalibrationParams, mass_kg: float, applied_scale: float,
+                 thrust_max_per_rotor_n: float | None = None, omega_max_rad_s: float | None = None,
+                 fac: float = 0.0) -> None:
+        """``thrust_max_per_rotor_n`` / ``omega_max_rad_s`` (the vehicle file's) enable the thrust-model learner
+        (motor outputs known); ``fac`` is the file's THR_MDL_FAC."""
         self.params = params
+        lp = params.learning
+        self.learner: ThrustModelLearner | None = None
+        if lp.enabled and thrust_max_per_rotor_n is not None and omega_max_rad_s is not None:
+            self.learner = ThrustModelLearner(lp, mass_kg, thrust_max_per_rotor_n, applied_scale, fac)
+        self._om_max = omega_max_rad_s if omega_max_rad_s is not None else 1.0
+        self.applied_fac = fac
+        self.learning_gate = False  # the owner (the pipeline) opens it while the force cannot be a contact
+        self.due: ThrustModelFit | None = None  # a confident fit that differs from the applied model
+        self._gate_t = -math.inf  # when the gate (and the sample checks) last opened
+        self._gated = False
+        self._last_apply_t = -math.inf
+        self._last_report_t = -math.inf
+        self._found = False  # a confident fit has been reported
+        self._cos_learn = math.cos(lp.max_tilt_rad)
+        self._s_mean = 0.0  # low-passed mean output
         self._m = mass_kg
         self._weight = mass_kg * G_M_S2
         self._applied = applied_scale
@@ -67,6 +101,83 @@ class ThrustScaleCalibrator:
     def _clear(self) -> None:
         self._sum_dt = self._sum_thrust = self._sum_meas = 0.0
         self._n = 0
+
+    @property
+    def applied_scale(self) -> float:
+        return self._applied
+
+    def learn(self, t_s: float, dt_s: float, a_b_z: float, drag_b_z: float, thrust_n: float, r22: float,
+              omegas: Sequence[float]) -> None:
+        """One sub-sampled step of the thrust-model learner: body-z specific force at the centre of mass,
+        modelled body-z drag (N), modelled thrust (N, the applied model), ``r22 = R[2, 2]``, the modelled
+        (lagged) rotor speeds."""
+        learner = self.learner
+        if learner is None:
+            return
+        lp = self.params.learning
+        ratio = thrust_n / self._weight
+        ok = self.learning_gate and lp.min_thrust_ratio <= ratio <= lp.max_thrust_ratio and r22 > self._cos_learn
+        if not ok:
+            self.due = None
+            if self._gated:
+                self._gated = False
+                learner.restart_filter()
+            return
+        if not self._gated:
+            self._gated = True
+            self._gate_t = t_s
+        if t_s - self._gate_t < lp.settle_s:
+            return
+        # the outputs behind the modelled speeds, through the curve now applied (rotor_map, inverted)
+        om_max = self._om_max
+        fac = self.applied_fac
+        outs = [rotor_map.output_from_omega(om, fac, om_max) for om in omegas]
+        # T = -m a_z + f_drag_z + c  (c: m x the landed body-z accelerometer offset)
+        learner.update(dt_s, -self._m * a_b_z + drag_b_z + self.accel_offset_n, outs)
+        al = -math.expm1(-dt_s / lp.lowpass_s)
+        self._s_mean += al * (sum(outs) / len(outs) - self._s_mean) if outs else 0.0
+        fit = learner.fit()
+        if fit is None or fit.data_s < lp.apply_min_data_s or not fit.hover_sigma <= lp.apply_max_sigma:
+            return
+        s_hi = min(1.0, OPERATING_RANGE[1] * self._s_mean)
+        s_lo = min(s_hi, OPERATING_RANGE[0] * self._s_mean)
+        change = curve_mismatch(fit.scale, fit.fac, self._applied, self.applied_fac, s_lo, s_hi)
+        first = not self._found
+        if first or t_s - self._last_report_t >= lp.report_period_s:
+            self._found = True
+            self._last_report_t = t_s
+            ok_fit = change <= self.params.scale_tolerance
+            self.status = CalibrationStatus.OK if ok_fit else CalibrationStatus.THRUST_SCALE_ERROR
+            self.thrust_scale = fit.scale
+            self.events.append(self._model_event(t_s, CalibrationKind.THRUST_MODEL, fit, thrust_n))
+        if change > lp.apply_min_change and t_s - self._last_apply_t >= lp.apply_period_s:
+            self.due = fit
+        else:
+            self.due = None
+
+    def model_applied(self, t_s: float, scale: float, fac: float, thrust_n: float) -> None:
+        """The owner now models the rotors with ``(scale, fac)``: report (and log) it."""
+        fit = self.due
+        self._applied = scale
+        self.applied_fac = fac
+        self.due = None
+        self._last_apply_t = t_s
+        self.status = CalibrationStatus.OK
+        self._phase = _Phase.NONE  # a hover window spanning the change would mix two models
+        self._clear()
+        if fit is None:
+            return
+        log.info("thrust model applied at t=%.3f s: scale %.4f (+-%.4f), THR_MDL_FAC %.3f (+-%.3f), residual %.3f N",
+                 t_s, scale, fit.scale_sigma, fac, fit.fac_sigma, fit.residual_frac * self._weight)
+        self.events.append(self._model_event(t_s, CalibrationKind.THRUST_MODEL_APPLIED, fit, thrust_n))
+
+    def _model_event(self, t_s: float, kind: CalibrationKind, fit: ThrustModelFit, thrust_n: float) -> CalibrationEvent:
+        return CalibrationEvent(
+            t_s=t_s, kind=kind, status=self.status, duration_s=fit.data_s, n_samples=fit.n_samples,
+            thrust_scale=fit.scale, relative_scale=fit.scale / self._applied, applied_scale=self._applied,
+            mean_thrust_n=thrust_n, force_offset_b_z_n=math.nan, accel_offset_n=self.accel_offset_n,
+            landed_reference=self.landed_reference, thrust_model_factor=fit.fac, scale_sigma=fit.scale_sigma,
+            fac_sigma=fit.fac_sigma, residual_n=fit.residual_frac * self._weight)
 
     def update(
         self, t_s: float, dt_s: float, a_b: Vec3, gyro_b: Vec3, R: Mat3, thrust_n: float, speed2: float | None

@@ -50,3 +50,5 @@ class CalibrationStatus(Enum):
 class CalibrationKind(Enum):
     THRUST_SCALE = "thrust_scale"  # from a hover window
     ACCEL_OFFSET = "accel_offset"  # from a landed (at rest, low thrust) window
+    THRUST_MODEL = "thrust_model"  # the in-flight learner's fit of the rotor curve (scale and THR_MDL_FAC)
+    THRUST_MODEL_APPLIED = "thrust_model_applied"  # that fit, now the model both estimators use

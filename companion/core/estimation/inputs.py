@@ -85,6 +85,17 @@ class MotorMap:
         self._order = tuple(vehicle.motor_order) if vehicle.motor_order else None
         self._need = (max(self._order) + 1) if self._order else self._n
 
+    @property
+    def fac(self) -> float:
+        """The output curve in use (PX4 THR_MDL_FAC)."""
+        return self._fac
+
+    def set_fac(self, fac: float) -> None:
+        """Map outputs with another curve from now on (a learned thrust model)."""
+        if not 0.0 <= fac <= 1.0:
+            raise ValueError(f"thrust model factor must be within [0, 1], got {fac!r}")
+        self._fac = float(fac)
+
     def commands(self, outputs: tuple[float, ...]) -> tuple[float, ...] | None:
         if len(outputs) < self._need:
             return None
@@ -135,6 +146,7 @@ class InputChannel:
         "max_pending",
         "omega",
         "pending",
+        "scale",
     )
 
     def __init__(self, B: FloatArray, tau_up_s: float, tau_down_s: float, lag: bool, max_pending: int) -> None:
@@ -156,6 +168,20 @@ class InputChannel:
         self.omega: list[float] = [0.0] * self._n
         self._q_h = math.nan  # the piece length _q_up / _q_down were computed for
         self._q_up = self._q_down = 1.0  # 1 - e^{-h/tau} up and down (1 for tau = 0)
+        self.scale = 1.0  # a thrust-model scale applied on top of B (set_scale)
+
+    def set_scale(self, scale: float) -> None:
+        """Multiply the allocation (and the held and queued wrenches) so that it is ``scale`` x the ``B`` it was
+        built with: a learned thrust model applied in flight (idempotent; a shared channel is set once)."""
+        if not (math.isfinite(scale) and scale > 0.0):
+            raise ValueError(f"InputChannel scale must be a finite number > 0, got {scale!r}")
+        k = scale / self.scale
+        if k == 1.0:
+            return
+        self.scale = scale
+        self._cols = tuple(tuple(x * k for x in c) for c in self._cols)  # type: ignore[misc]
+        self.held_w = tuple(x * k for x in self.held_w)  # type: ignore[assignment]
+        self.pending = deque((t, cmd, tuple(x * k for x in w)) for t, cmd, w in self.pending)  # type: ignore[misc]
 
     def clear(self) -> None:
         self.pending.clear()

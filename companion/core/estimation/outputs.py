@@ -111,6 +111,12 @@ class CalibrationEvent:
     force_offset_b_z_n: float  # mean body-z force residual during the window, N
     accel_offset_n: float  # landed reference offset in use, N (0 if none yet)
     landed_reference: bool  # a landed window has supplied accel_offset_n
+    # THRUST_MODEL / THRUST_MODEL_APPLIED (the learner, docs/ESTIMATION.md): the learned THR_MDL_FAC, the
+    # 1-sigma of scale and fac, the fit's residual (N, RMS of the low-passed thrust); None otherwise
+    thrust_model_factor: float | None = None
+    scale_sigma: float | None = None
+    fac_sigma: float | None = None
+    residual_n: float | None = None
 
 
 @dataclass(frozen=True, slots=True)

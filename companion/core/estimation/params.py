@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
+from enum import Enum
 
 from companion.core.estimation.enums import InputModel
 
@@ -95,9 +96,49 @@ class KalmanParams:
                 _positive(self, f.name)
 
 
+class CalibrationApply(Enum):
+    """What becomes of a learned thrust model (docs/ESTIMATION.md, "Thrust model learned in flight")."""
+
+    AUTO = "auto"  # reported, and applied (logged) once the fit is confident: both estimators of the pipeline
+    REPORT = "report"  # reported only; the model of the vehicle file and EstimatorParams.thrust_scale stay
+
+
+@dataclass(frozen=True, slots=True)
+class ThrustLearningParams:
+    """The in-flight learner of the rotor curve (scale and THR_MDL_FAC) and when its fit is applied."""
+
+    enabled: bool = True
+    lowpass_s: float = 0.1  # the same first-order low-pass on both sides of the regression
+    forget_s: float = 60.0  # exponential forgetting time constant of the data
+    prior_scale_sigma: float = 0.2  # 1-sigma of the vehicle file's scale, a prior never forgotten
+    prior_fac_sigma: float = 0.1  # 1-sigma of its THR_MDL_FAC (the shape)
+    fit_noise_frac: float = 0.01  # nominal 1-sigma of the low-passed thrust, fraction of the weight
+    min_thrust_ratio: float = 0.5  # modelled thrust / weight: outside, no sample (ground, free fall)
+    max_thrust_ratio: float = 2.5
+    max_tilt_rad: float = 0.8
+    settle_s: float = 0.5  # after the gate opens (a take-off, a contact's end), wait this long
+    standing_s: float = 1.5  # a contact opening within this of the flight's start is a standing bias: learned
+    apply_min_data_s: float = 1.0  # data fitted before a first application
+    apply_max_sigma: float = 0.01  # 1-sigma of the predicted thrust at the operating point, fraction
+    apply_min_change: float = 0.01  # the learned curve must differ by this fraction somewhere in use
+    apply_period_s: float = 2.0  # at most one application per this time
+    report_period_s: float = 10.0  # a THRUST_MODEL event at least this often while learning
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            if f.name == "enabled":
+                _boolean(self, f.name)
+            else:
+                _positive(self, f.name)
+        if self.min_thrust_ratio >= self.max_thrust_ratio:
+            raise _bad(self, "min_thrust_ratio", "below max_thrust_ratio", self.min_thrust_ratio)
+        if self.forget_s <= self.lowpass_s:
+            raise _bad(self, "forget_s", "above lowpass_s", self.forget_s)
+
+
 @dataclass(frozen=True, slots=True)
 class CalibrationParams:
-    """Hover / landed phase detection for the thrust-scale check."""
+    """Hover / landed phase detection for the thrust-scale check; the thrust-model learner and its policy."""
 
     enabled: bool = True
     hover_window_s: float = 2.0  # continuous hover time per thrust-scale estimate
@@ -111,11 +152,19 @@ class CalibrationParams:
     max_hover_thrust_ratio: float = 2.0
     max_landed_thrust_ratio: float = 0.3  # below: can only be resting on something
     scale_tolerance: float = 0.03  # |relative scale - 1| above: THRUST_SCALE_ERROR
+    apply: CalibrationApply = CalibrationApply.AUTO  # the pipeline applies a confident learned model
+    learning: ThrustLearningParams = field(default_factory=ThrustLearningParams)
 
     def __post_init__(self) -> None:
         for f in fields(self):
             if f.name == "enabled":
                 _boolean(self, f.name)
+            elif f.name == "apply":
+                if not isinstance(self.apply, CalibrationApply):
+                    raise _bad(self, "apply", "a CalibrationApply", self.apply)
+            elif f.name == "learning":
+                if not isinstance(self.learning, ThrustLearningParams):
+                    raise _bad(self, "learning", "a ThrustLearningParams", self.learning)
             else:
                 _positive(self, f.name)
         if self.min_hover_thrust_ratio >= self.max_hover_thrust_ratio:

@@ -152,11 +152,18 @@ class StreamingEstimator:
         self._motors = InputChannel(B_m, tau_up, tau_down, p.motor_lag, g.max_pending) if B_m is not None else None
         self._setpoint = InputChannel(B_s, tau_up, tau_down, p.motor_lag, g.max_pending) if B_s is not None else None
         self._motor_map = MotorMap(vehicle)
+        self._model_ratio = 1.0  # a learned thrust model's scale / params.thrust_scale (set_thrust_model)
         self.torque_known = p.input_model is not InputModel.SETPOINT
         _identity: Quat = (1.0, 0.0, 0.0, 0.0)
         self._att: HeldStream[tuple[Quat, Mat3]] = HeldStream(g.max_pending, (_identity, rot_f(_identity)))
         self._pos: HeldStream[Vec3] = HeldStream(g.max_pending, (0.0, 0.0, 0.0))
-        self._calib = ThrustScaleCalibrator(p.calibration, self._m, p.thrust_scale) if p.calibration.enabled else None
+        self._calib: ThrustScaleCalibrator | None = None
+        if p.calibration.enabled:
+            rotors = p.input_model is InputModel.MOTOR_OUTPUTS  # the learner needs each rotor's output
+            self._calib = ThrustScaleCalibrator(
+                p.calibration, self._m, p.thrust_scale,
+                thrust_max_per_rotor_n=vehicle.thrust_max_per_rotor_n if rotors else None,
+                omega_max_rad_s=vehicle.omega_max_rad_s if rotors else None, fac=vehicle.thrust_model_factor)
 
         self._steps = 0
         self._accepted = 0
@@ -612,6 +619,12 @@ class StreamingEstimator:
             if self._calib_dt >= _CALIB_PERIOD_S:
                 speed2 = None if vel is None else vel[0] * vel[0] + vel[1] * vel[1] + vel[2] * vel[2]
                 calib.update(t, self._calib_dt, a, g, R, -w[2], speed2)
+                ch = self._motors
+                if calib.learner is not None and ch is not None:
+                    drag_z = 0.0
+                    if vel is not None and self.drag:
+                        drag_z = -self._d_drag[2] * (R[2] * vel[0] + R[5] * vel[1] + R[8] * vel[2])
+                    calib.learn(t, self._calib_dt, a[2], drag_z, -w[2], R[8], ch.omega if ch.lag else ch.held_cmd)
                 self._calib_dt = 0.0
         return self._emit(t, dt, q, R)
 
@@ -675,6 +688,34 @@ class StreamingEstimator:
             late_inputs=late,
             dropped_inputs=dropped,
         )
+
+    @property
+    def calibrator(self) -> ThrustScaleCalibrator | None:
+        """The thrust-scale check and thrust-model learner (None: calibration disabled)."""
+        return self._calib
+
+    @property
+    def thrust_model(self) -> tuple[float, float]:
+        """The rotor model in use: (scale x the file's k_f omega_max^2, THR_MDL_FAC)."""
+        return (self.params.thrust_scale * self._model_ratio, self._motor_map.fac)
+
+    def set_thrust_model(self, scale: float, fac: float, t_s: float | None = None) -> None:
+        """Model the rotors as ``scale`` x the vehicle file's thrust on the curve ``fac`` from now on (a learned
+        model applied in flight). Channels shared with a leader or follower are set once; the calibrator
+        reports the change when ``t_s`` is given."""
+        if not (math.isfinite(scale) and 0.1 <= scale <= 10.0):
+            raise ValueError(f"thrust model scale must be within [0.1, 10], got {scale!r}")
+        self._motor_map.set_fac(fac)
+        self._model_ratio = scale / self.params.thrust_scale
+        for ch in (self._motors, self._setpoint):
+            if ch is not None:
+                ch.set_scale(self._model_ratio)
+        if self._calib is not None and t_s is not None:
+            self._calib.model_applied(t_s, scale, fac, -self._last_thrust_n())
+
+    def _last_thrust_n(self) -> float:
+        ch = self._motors if self._motors is not None else self._setpoint
+        return ch.held_w[2] if ch is not None else 0.0
 
     @property
     def calibration_status(self) -> CalibrationStatus:

@@ -123,6 +123,12 @@ class Supervisor:
     def drain_detections(self) -> list[Detection]:
         return self.impacts.drain_detections()
 
+    def thrust_model_changed(self) -> None:
+        """The per-sample force's thrust model changed (a learned model applied, docs/ESTIMATION.md): the slow
+        states restart from the detection filter's force, as after a take-off, so the disappearance of the
+        bias it removed is not taken for a force (call once the detection filter has settled on the new one)."""
+        self.filters.restart_from_detection()
+
     # --------------------------------------------------------------- main step
     def step(self, t_s: float, dt_s: float, force_ned: Vec3, torque_b: Vec3, q_ned_b: Quat,
              pos_ned: Vec3 | None = None, vel_ned: Vec3 | None = None, pos_t_s: float | None = None) -> list[Event]:

@@ -1,8 +1,11 @@
 """One log through the one Pipeline: read, pick the vehicle, calibrate the thrust scale from the
 log's own hover / landed windows, replay, collect what summary.json reports.
 
-Two passes over the same samples: (1) the user estimator with the prior thrust scale, only
-to collect the calibrator's hover windows; (2) the Pipeline with the calibrated scale.
+The replay at the prior thrust scale is also the calibration pass (its estimator's calibrator
+finds the hover windows); a second replay runs only if they move the scale. Each replay is the
+batch engine (:mod:`companion.replay.batchrun`: both estimators over whole arrays, the supervisor
+per sample) or, for a .tlog whose arrival order the batch form cannot reproduce and with
+``engine="streaming"``, the streaming Pipeline sample by sample, as the daemon runs it.
 Everything is a function of the file's bytes and the options: no clocks, no randomness.
 """
 
@@ -28,6 +31,8 @@ from companion.core.estimation import (
     GatingParams,
     make_estimator,
 )
+from companion.core.estimation.batch import estimate_batch
+from companion.core.estimation.calibration import ThrustScaleCalibrator
 from companion.core.pipeline import Pipeline, PipelineConfig
 from companion.core.samples import (
     AttitudeSample,
@@ -42,6 +47,14 @@ from companion.core.samples import (
 from companion.core.supervision.events import CollisionEvent, Event, LandingEvent, TakeoffEvent
 from companion.core.supervision.supervisor import FlightPhase, Supervisor, SupervisorParams
 from companion.core.vehicle import VehicleParams
+from companion.replay.batchrun import (
+    RunResult,
+    Segment,
+    run_batch,
+    segments_from_aligned,
+    segments_from_tlog,
+    streaming_only,
+)
 from companion.replay.config import ReplayConfig
 from companion.replay.logdata import (
     LOG_SUFFIXES,
@@ -75,10 +88,20 @@ WIDE_CALIBRATION = replace(RELAXED_CALIBRATION, min_hover_thrust_ratio=0.2, max_
                            max_landed_thrust_ratio=0.1)
 
 
+ENGINES = ("batch", "streaming")
+
+
 @dataclass(frozen=True, slots=True)
 class ReplayOptions:
     vehicle: str | None = None
     config: ReplayConfig | None = None  # the daemon's configuration file, if given
+    # "batch": whole arrays where the batch form reproduces the streaming one (the default); "streaming": the
+    # Pipeline sample by sample, as the daemon runs it (the reference the batch engine is tested against)
+    engine: str = "batch"
+
+    def __post_init__(self) -> None:
+        if self.engine not in ENGINES:
+            raise ValueError(f"ReplayOptions.engine must be one of {ENGINES}, got {self.engine!r}")
 
     @property
     def vehicle_spec(self) -> str | None:
@@ -265,6 +288,19 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
         return iter_samples(al)
 
     al = align(data, motors) if stream is None else None
+    segments: list[Segment] | None = None
+    engine = "streaming (requested)"
+    why_not = streaming_only(base_params)
+    if opts.engine == "batch" and why_not is not None:
+        engine = f"streaming ({why_not})"
+    elif opts.engine == "batch":
+        if al is not None:
+            segments = segments_from_aligned(al)
+        else:
+            assert stream is not None
+            segments = segments_from_tlog(stream, base_params)
+        engine = "batch" if segments is not None else \
+            "streaming (a .tlog with inputs that arrived late: the batch form would not reproduce it)"
 
     # ---- thrust scale: the prior from the autopilot's hover thrust, then the log's hover windows
     prior = 1.0
@@ -276,9 +312,11 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
     calib: dict[str, Any] = {"prior_thrust_scale": _r(prior), "prior_source": prior_src}
     n_total = len(data.imu)
 
-    def run(scale: float) -> _Run:
-        return _run_pipeline(vehicle, PipelineConfig(est_kind, replace(base_params, thrust_scale=scale), sup),
-                             samples, progress, n_total)
+    def run(scale: float) -> RunResult:
+        pc = PipelineConfig(est_kind, replace(base_params, thrust_scale=scale), sup)
+        if segments is not None:
+            return run_batch(vehicle, pc, segments, progress, n_total)
+        return _run_pipeline(vehicle, pc, samples, progress, n_total)
 
     if cfg is not None and cfg.sets("estimator.thrust_scale"):
         scale = live.estimator_params.thrust_scale
@@ -294,9 +332,13 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
         # the replay at the prior is also the first calibration pass: its estimator's calibrator finds the
         # hover windows; a second replay only if they move the scale by more than PRIOR_CONFIRMED_TOL
         scale = prior
-        result = run(prior)
-        hover = [c for c in result.calibration if c.kind is CalibrationKind.THRUST_SCALE]
-        landed = [c for c in result.calibration if c.kind is CalibrationKind.ACCEL_OFFSET]
+        # streaming: the whole replay at the prior. Batch: only its user estimator (the same calibrator events:
+        # they do not depend on the supervisor), and the pipeline once the scale is settled
+        first = run(prior) if segments is None else None
+        evs = first.calibration if first is not None else _calibration_pass(
+            vehicle, replace(base_params, thrust_scale=prior), samples, segments, est_kind)
+        hover = [c for c in evs if c.kind is CalibrationKind.THRUST_SCALE]
+        landed = [c for c in evs if c.kind is CalibrationKind.ACCEL_OFFSET]
         calib["landed_windows"] = len(landed)
         if landed:
             calib["accel_offset_n"] = _r(landed[-1].accel_offset_n, 4)
@@ -309,19 +351,20 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
         elif _max_thrust_ratio(vehicle, motors, prior) < WIDE_CALIBRATION.min_hover_thrust_ratio:
             calib.update(method="prior only (the motors never came near hover thrust)", hover_windows=0)
         else:
-            found, info = _calibrate(vehicle, base_params, prior, samples, data)
+            found, info = _calibrate(vehicle, base_params, prior, samples, data, segments)
             calib.update(info)
         calib["calibrated_thrust_scale"] = _r(found) if found is not None else None
         if found is not None and abs(found / prior - 1.0) > PRIOR_CONFIRMED_TOL:
             scale = found
-            result = run(found)
         elif found is not None:
             calib["method"] += f" (within {PRIOR_CONFIRMED_TOL:.0%} of the prior: the prior stands)"
+        result = first if first is not None and scale == prior else run(scale)
         calib["thrust_scale"] = _r(scale)
     summary["vehicle"] = {"name": vdesc, "mass_kg": vehicle.mass_kg, "n_rotors": vehicle.n_rotors,
                           "thrust_model_factor": vehicle.thrust_model_factor, "default": is_default}
     params = replace(base_params, thrust_scale=scale)
     events, rows, stats = result.events, result.rows, result.stats
+    summary["engine"] = engine
     if progress is not None:
         progress(1.0)
     thrust_final = [c for c in result.calibration if c.kind is CalibrationKind.THRUST_SCALE]
@@ -338,7 +381,7 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
                           "imu_rate_hz": _r(1.0 / float(np.median(np.diff(data.imu.t_s))), 2)}
     for k, v in rej.items():
         summary["skipped"].append(f"estimator: {v} IMU samples rejected ({k})")
-    if not rows:
+    if not len(rows):
         return _failed(p, summary, "no valid estimate: every IMU sample was rejected "
                                    f"({', '.join(rej) or 'warm-up only'})", events=events)
     summary.update(_event_summary(events, data))
@@ -356,23 +399,14 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
         "signal_max_airborne_n": _r(float(det[air, 1].max()), 4) if air.any() else None,
         "airborne_s": _r(float(np.diff(det[:, 0])[air[1:]].sum()) if len(det) > 1 else 0.0, 2),
         "threshold_n": _r(min(sup.f_c_n), 4)}
-    res = ReplayResult(str(p), True, "", summary, events, np.array(rows), det, data.position)
+    res = ReplayResult(str(p), True, "", summary, events, rows, det, data.position)
     summary["ok"] = True
     return res
 
 
-@dataclass(slots=True)
-class _Run:
-    events: list[Event]
-    rows: list[tuple[float, ...]]
-    detection: np.ndarray
-    calibration: list[CalibrationEvent]
-    stats: Any
-    calibration_status: str
-
-
 def _run_pipeline(vehicle: VehicleParams, config: PipelineConfig, samples: Callable[[], Iterable[object]],
-                  progress: Callable[[float], None] | None, n_total: int) -> _Run:
+                  progress: Callable[[float], None] | None, n_total: int) -> RunResult:
+    """The streaming engine: the Pipeline sample by sample, exactly as the daemon steps it."""
     pipe = Pipeline(vehicle, config)
     events: list[Event] = []
     rows: list[tuple[float, ...]] = []
@@ -399,8 +433,8 @@ def _run_pipeline(vehicle: VehicleParams, config: PipelineConfig, samples: Calla
             progress(min(0.99, n_seen / max(1, n_total)))
 
     _feed(samples(), pipe.push, step, lambda: _reset_pipeline(pipe))
-    return _Run(events, rows, np.array(det_rows).reshape(-1, 3), cal, pipe.estimator.stats,
-                pipe.estimator.calibration_status.value)
+    return RunResult(events, np.array(rows, dtype=float).reshape(-1, 7), np.array(det_rows).reshape(-1, 3), cal,
+                     pipe.estimator.stats, pipe.estimator.calibration_status.value)
 
 
 def _clamp_scale(s: float) -> float:
@@ -418,8 +452,18 @@ def _max_thrust_ratio(vehicle: VehicleParams, motors: Stream, scale: float) -> f
 
 
 def _calibration_pass(vehicle: VehicleParams, params: EstimatorParams,
-                      samples: Callable[[], Iterable[object]]) -> list[CalibrationEvent]:
-    est = make_estimator(EstimatorKind.HYBRID, vehicle, params)
+                      samples: Callable[[], Iterable[object]], segments: list[Segment] | None,
+                      kind: EstimatorKind = EstimatorKind.HYBRID) -> list[CalibrationEvent]:
+    """The calibrator's events of an estimator over the log (batch form when the log allows it)."""
+    if segments is not None:
+        cal = ThrustScaleCalibrator(params.calibration, vehicle.mass_kg, params.thrust_scale)
+        out: list[CalibrationEvent] = []
+        for i, seg in enumerate(segments):
+            if i:
+                cal.reset_phase()
+            out.extend(estimate_batch(kind, vehicle, params, seg.inputs, calibrator=cal).calibration)
+        return out
+    est = make_estimator(kind, vehicle, params)
     evs: list[CalibrationEvent] = []
     n = 0
 
@@ -458,7 +502,8 @@ def _in_air(t0: float, t1: float, landed: Stream | None, position: Stream | None
 
 
 def _calibrate(vehicle: VehicleParams, base: EstimatorParams, prior: float,
-               samples: Callable[[], Iterable[object]], data: LogData) -> tuple[float | None, dict[str, Any]]:
+               samples: Callable[[], Iterable[object]], data: LogData,
+               segments: list[Segment] | None) -> tuple[float | None, dict[str, Any]]:
     """When the replay at the prior found no 2 s hover window: 0.5 s windows, then, if the prior is so far off
     that no window passes the calibrator's thrust-ratio gate, a wide gate with the windows checked against
     the autopilot's land detector (or the height), so a vehicle resting on idle motors is not taken for
@@ -466,7 +511,7 @@ def _calibrate(vehicle: VehicleParams, base: EstimatorParams, prior: float,
     info: dict[str, Any] = {}
     for label, cp, check in (("short hover windows", RELAXED_CALIBRATION, False),
                              ("wide thrust gate, in-air windows", WIDE_CALIBRATION, True)):
-        evs = _calibration_pass(vehicle, replace(base, thrust_scale=prior, calibration=cp), samples)
+        evs = _calibration_pass(vehicle, replace(base, thrust_scale=prior, calibration=cp), samples, segments)
         hover = [e for e in evs if e.kind is CalibrationKind.THRUST_SCALE]
         if check:
             hover = [e for e in hover if _in_air(e.t_s - e.duration_s, e.t_s, data.landed, data.position)]

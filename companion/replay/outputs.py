@@ -8,6 +8,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from companion.core.supervision.events import event_to_dict
 from companion.replay.driver import ReplayResult
 
@@ -24,16 +26,28 @@ def _clean(v: Any) -> Any:
     return v
 
 
+_ROW_FORMAT = "%.6f" + ",%.6g" * (len(WRENCH_COLUMNS) - 1) + "\n"  # t_s to the µs, the wrench to 6 digits
+_CHUNK_ROWS = 20000  # rows per format call (bounded temporaries)
+
+
+def format_wrench_rows(wrench: np.ndarray) -> str:
+    """wrench.csv's rows: one printf-style format over whole blocks of rows (not a call per value)."""
+    n = int(wrench.shape[0])
+    flat = np.ascontiguousarray(wrench, dtype=float).reshape(n, len(WRENCH_COLUMNS))
+    parts = []
+    for i in range(0, n, _CHUNK_ROWS):
+        blk = flat[i : i + _CHUNK_ROWS]
+        parts.append((_ROW_FORMAT * blk.shape[0]) % tuple(blk.ravel().tolist()))
+    return "".join(parts)
+
+
 def write_outputs(res: ReplayResult, out_dir: Path, plot: bool = False) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [out_dir / "events.jsonl", out_dir / "wrench.csv", out_dir / "summary.json"]
     with paths[0].open("w") as f:
         for ev in res.events:
             f.write(json.dumps(event_to_dict(ev)) + "\n")
-    with paths[1].open("w") as f:
-        f.write(",".join(WRENCH_COLUMNS) + "\n")
-        for row in res.wrench.tolist():
-            f.write(f"{row[0]:.6f}," + ",".join(f"{x:.6g}" for x in row[1:]) + "\n")
+    paths[1].write_text(",".join(WRENCH_COLUMNS) + "\n" + format_wrench_rows(res.wrench))
     paths[2].write_text(json.dumps(_clean(res.summary), indent=2, sort_keys=True, allow_nan=False) + "\n")
     if plot and res.ok:
         from companion.replay.plot import plot_replay

@@ -11,8 +11,10 @@ rounding (~1e-12 relative).
 Limits (documented, checked): each stream's timestamps must be non-decreasing
 (split a log at autopilot reboots first, :func:`split_at_reboots`); the
 streaming queue limit (``max_pending``) and NUMERIC resets are not modelled;
-calibration events are a streaming feature. The Kalman kind has no vectorised
-form: ``estimate_batch`` runs the streaming filter over the merged samples.
+The thrust-scale calibrator (calibration.py) is run over the same sub-sampled
+accepted samples as the streaming form runs it (:func:`_calibrate`), so the
+calibration events agree too. The Kalman kind has no vectorised form:
+``estimate_batch`` runs the streaming filter over the merged samples.
 """
 
 from __future__ import annotations
@@ -26,13 +28,15 @@ import numpy as np
 import numpy.typing as npt
 from scipy.signal import lfilter
 
+from companion.core.estimation.calibration import ThrustScaleCalibrator
 from companion.core.estimation.discrete import linear_recurrence, lowpass_batch
-from companion.core.estimation.enums import EstimatorKind, RejectReason
+from companion.core.estimation.enums import CalibrationStatus, EstimatorKind, RejectReason
 from companion.core.estimation.factory import make_estimator, parse_kind
 from companion.core.estimation.inputs import allocations, motor_commands_batch, setpoint_command_batch
-from companion.core.estimation.outputs import EstimatorStats
+from companion.core.estimation.outputs import CalibrationEvent, EstimatorStats
 from companion.core.estimation.params import EstimatorParams
-from companion.core.frames import G_M_S2, FloatArray, quat_to_rot_batch
+from companion.core.estimation.streaming import _CALIB_PERIOD_S
+from companion.core.frames import G_M_S2, FloatArray, quat_to_rot_batch, rot_f
 from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs, ThrustSetpoint
 from companion.core.vehicle import VehicleParams
 
@@ -133,6 +137,12 @@ class BatchResult:
     reject_code: IntArray  # (N,) ACCEPTED (-1) or an index into REASONS
     stats: EstimatorStats
     covariance: FloatArray | None = None  # (N, 6, 6), Kalman only
+    # the estimate's interval (s, 0 at the start of a run) and the attitude it used (w, x, y, z), as
+    # WrenchEstimate.dt_s / q_ned_b (zeros where not accepted)
+    dt_s: FloatArray | None = None  # (N,)
+    q_ned_b: FloatArray | None = None  # (N, 4)
+    calibration: tuple[CalibrationEvent, ...] = ()  # the thrust-scale calibrator's events, oldest first
+    calibration_status: CalibrationStatus = CalibrationStatus.UNKNOWN  # after the last sample
 
     def reason(self, i: int) -> RejectReason | None:
         c = int(self.reject_code[i])
@@ -333,6 +343,15 @@ def _mat_t(x: FloatArray, M: FloatArray) -> FloatArray:
     return out
 
 
+def _lowpass(k_rad_s: float, dt_s: FloatArray, u: FloatArray, x0: FloatArray) -> FloatArray:
+    """discrete.lowpass_batch; a gain so high that ``1 - e^{-K dt}`` is 1 for every interval (the pipeline's
+    per-sample estimator) passes ``u`` through (the streaming form's ``x + 1 (u - x)``, to rounding) instead of
+    restarting the prefix products at every sample."""
+    if dt_s.size and -math.expm1(-k_rad_s * float(dt_s.min())) == 1.0:
+        return u.copy()
+    return lowpass_batch(k_rad_s, dt_s, u, x0)
+
+
 def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
     return np.stack(
         [
@@ -449,18 +468,25 @@ def estimate_batch(
     vehicle: VehicleParams,
     params: EstimatorParams | None,
     inputs: BatchInputs,
+    calibrator: ThrustScaleCalibrator | None = None,
 ) -> BatchResult:
-    """Run an estimator over whole arrays; equal (to rounding) to the streaming form fed in time order."""
+    """Run an estimator over whole arrays; equal (to rounding) to the streaming form fed in time order.
+
+    ``calibrator``: the thrust-scale calibrator to continue (its status and landed reference carry over, as
+    a streaming estimator's do across :meth:`~StreamingEstimator.reset`); by default a new one when
+    ``params.calibration.enabled``. The Kalman kind's streaming fallback always runs its own.
+    """
     k = parse_kind(kind)
     p = params if params is not None else EstimatorParams()
     if k is EstimatorKind.KALMAN:
         return _batch_by_streaming(k, vehicle, p, inputs)
     # huge or non-finite inputs are expected here: they are detected and rejected, not warned about
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        return _estimate_batch(k, vehicle, p, inputs)
+        return _estimate_batch(k, vehicle, p, inputs, calibrator)
 
 
-def _estimate_batch(k: EstimatorKind, vehicle: VehicleParams, p: EstimatorParams, inputs: BatchInputs) -> BatchResult:
+def _estimate_batch(k: EstimatorKind, vehicle: VehicleParams, p: EstimatorParams, inputs: BatchInputs,
+                    calibrator: ThrustScaleCalibrator | None = None) -> BatchResult:
     g = p.gating
     st = _Streams(vehicle, p, inputs)
     t = np.asarray(inputs.imu_t_s, dtype=float)
@@ -527,12 +553,25 @@ def _estimate_batch(k: EstimatorKind, vehicle: VehicleParams, p: EstimatorParams
     force_b = np.zeros((N, 3))
     valid = np.zeros(N, dtype=bool)
     drag_used = np.zeros(N, dtype=bool)
+    dt_out = np.zeros(N)
+    q_out = np.zeros((N, 4))
+    calib = calibrator
+    if calib is None and p.calibration.enabled:
+        calib = ThrustScaleCalibrator(p.calibration, vehicle.mass_kg, p.thrust_scale)
+    cal_events: list[CalibrationEvent] = []
     ctx = _Ctx(k, vehicle, p, st, acc, gyr)
     ci = np.flatnonzero(start | update)  # samples that touch the estimator state
     starts = np.flatnonzero(start[ci])
     for s0, s1 in zip(starts.tolist(), [*starts[1:].tolist(), ci.size]):
         sel = ci[s0:s1]  # one run, positions in the IMU-ok list
         run = _Run(ctx, to[sel], ja[sel], jp[sel], fp[sel])
+        run_rows = io[sel]
+        dt_out[run_rows[1:]] = np.diff(run.T)
+        q_out[run_rows] = _take(st.q, run.ja)
+        if calib is not None:
+            if s0 > 0:  # a restart after a gap (StreamingEstimator._reset_run)
+                calib.reset_phase()
+            run.calib = _CalibFeed(calib, run.T, cal_events)
         for b0 in range(0, sel.size, _BLOCK):
             b1 = min(b0 + _BLOCK, sel.size)
             lo = max(b0 - 1, 0)  # one sample of overlap for the differences
@@ -541,6 +580,9 @@ def _estimate_batch(k: EstimatorKind, vehicle: VehicleParams, p: EstimatorParams
             if rows_i[-1] - rows_i[0] == rows_i.size - 1:  # contiguous: slices are much cheaper
                 rows = slice(int(rows_i[0]), int(rows_i[-1]) + 1)
             f_blk, m_blk, R_blk = run.block(lo, b0, b1, io[sel[lo:b1]])
+            if run.calib is not None and f_blk.shape[0]:
+                run.calib.feed(b0, b1, run.blk_a, _take(gyr, rows_i), _take(st.q, run.ja[b0:b1]), run.blk_thrust,
+                               run.vfresh[b0:b1], _take(st.vel, run.jp[b0:b1]) if st.vel.shape[0] else None)
             force[rows] = f_blk
             torque_b[rows] = m_blk
             torque_ned[rows] = _rot(R_blk, m_blk)
@@ -573,7 +615,64 @@ def _estimate_batch(k: EstimatorKind, vehicle: VehicleParams, p: EstimatorParams
         late_inputs=0,
         dropped_inputs=0,
     )
-    return BatchResult(k, t.copy(), force, torque_ned, torque_b, force_b, accepted, valid, drag_used, code, stats)
+    dt_out[~accepted] = 0.0
+    q_out[~accepted] = 0.0
+    return BatchResult(k, t.copy(), force, torque_ned, torque_b, force_b, accepted, valid, drag_used, code, stats,
+                       dt_s=dt_out, q_ned_b=q_out, calibration=tuple(cal_events),
+                       calibration_status=calib.status if calib is not None else CalibrationStatus.UNKNOWN)
+
+
+class _CalibFeed:
+    """The thrust-scale calibrator of one run, fed as StreamingEstimator._finish feeds it: every update
+    (not the start) adds its interval, and once the sum reaches _CALIB_PERIOD_S the calibrator gets that
+    sample (centre-of-mass specific force, rates, attitude, modelled thrust, speed) with the summed interval."""
+
+    __slots__ = ("T", "acc_dt", "cal", "events")
+
+    def __init__(self, cal: ThrustScaleCalibrator, T: FloatArray, events: list[CalibrationEvent]) -> None:
+        self.cal = cal
+        self.T = T
+        self.events = events
+        self.acc_dt = 0.0
+
+    def feed(self, b0: int, b1: int, a_cm: FloatArray, gyro: FloatArray, q: FloatArray, thrust: FloatArray,
+             vfresh: BoolArray, vel: FloatArray | None) -> None:
+        """Run samples ``b0..b1-1`` (row 0 of the run is its start and feeds nothing); the arrays hold one
+        row per sample of that range (``thrust``: the modelled thrust, the interval's mean)."""
+        cal = self.cal
+        T = self.T
+        lo = max(b0, 1)
+        if lo >= b1:
+            return
+        acc_dt = self.acc_dt
+        picks: list[tuple[int, float]] = []
+        for j, d in enumerate((T[lo:b1] - T[lo - 1 : b1 - 1]).tolist()):  # the running sum, as streaming adds it
+            acc_dt += d
+            if acc_dt >= _CALIB_PERIOD_S:
+                picks.append((j + lo - b0, acc_dt))
+                acc_dt = 0.0
+        self.acc_dt = acc_dt
+        if not picks:
+            return
+        idx = [i for i, _ in picks]
+        ts = T[b0:b1][idx].tolist()
+        a = a_cm[idx].tolist()
+        g = gyro[idx].tolist()
+        qs = q[idx].tolist()
+        th = thrust[idx].tolist()
+        if vel is not None:
+            v = vel[idx].tolist()
+            fresh = vfresh[idx].tolist()
+        else:
+            v = [[0.0, 0.0, 0.0]] * len(idx)
+            fresh = [False] * len(idx)
+        for (_, acc), ti, ai, gi, qi, thi, vi, fr in zip(picks, ts, a, g, qs, th, v, fresh):
+            speed2 = vi[0] * vi[0] + vi[1] * vi[1] + vi[2] * vi[2] if fr else None
+            cal.update(ti, acc, (ai[0], ai[1], ai[2]), (gi[0], gi[1], gi[2]), rot_f((qi[0], qi[1], qi[2], qi[3])),
+                       thi, speed2)
+        if cal.events:
+            self.events.extend(cal.events)
+            cal.events.clear()
 
 
 class _Ctx:
@@ -631,6 +730,11 @@ class _Run:
         self.t_ref = float(self.vel_t[0])
         self.v_ref = st.vel[jp[0]].copy() if st.vel.shape[0] else np.zeros(3)
         self.pre = float(T[0] - self.vel_t[0])
+        self.calib: _CalibFeed | None = None
+        # the last block's centre-of-mass specific force and modelled thrust (mean over each interval; NaN at
+        # the run's start), one row per block sample, for the calibrator
+        self.blk_a = np.zeros((0, 3))
+        self.blk_thrust = np.zeros(0)
 
     def block(self, lo: int, b0: int, b1: int, rows: IntArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Force (NED), body torque and R of samples ``b0..b1-1``; ``lo`` is ``b0 - 1`` except at the start."""
@@ -667,6 +771,9 @@ class _Run:
         force = np.zeros((nb, 3))
         torque = np.zeros((nb, 3))
         first = lo == b0  # the block starts the run: row 0 is the start (zero estimate)
+        if self.calib is not None:
+            self.blk_a = a if first else a[1:]
+            self.blk_thrust = np.concatenate(([math.nan], -avg[:, 2])) if first else -avg[:, 2]
         if nb > 1:
             kf, km = c.p.k_i_force_rad_s, c.p.k_i_torque_rad_s
             mom = w * c.I_diag if c.I_diag is not None else _mat_t(w, c.I)  # p = I w
@@ -674,11 +781,11 @@ class _Run:
             if kind in (EstimatorKind.HYBRID, EstimatorKind.MOMENTUM):
                 # (12) exact: mean external torque over each interval, then the exact low-pass
                 ebar = np.diff(mom, axis=0) / dt[:, None] - avg[:, 3:] + 0.5 * (cor[1:] + cor[:-1])
-                torque[1:] = lowpass_batch(km, dt, ebar, self.tq)
+                torque[1:] = _lowpass(km, dt, ebar, self.tq)
                 self.tq = torque[-1].copy()
             if kind is EstimatorKind.HYBRID:
                 f_raw = _rot(R[1:], m * a[1:] - avg[:, :3] - drag_b[1:])  # (11)
-                force[1:] = lowpass_batch(kf, dt, f_raw, self.f)
+                force[1:] = _lowpass(kf, dt, f_raw, self.f)
                 self.f = force[-1].copy()
             elif kind is EstimatorKind.MOMENTUM:
                 force[1:] = self._momentum(T, dt, R, avg, drag_b, vel, lo, b1, first)
@@ -686,10 +793,10 @@ class _Run:
                 if first:  # start where the force estimate is zero
                     self.f = (R[0] @ (self.w0[:3] + drag_b[0])) / m + G_M_S2 * _E3
                 rdd = _rot(R[1:], a[1:]) + G_M_S2 * _E3
-                acc_f = lowpass_batch(kf, dt, rdd, self.f)
+                acc_f = _lowpass(kf, dt, rdd, self.f)
                 self.f = acc_f[-1].copy()
                 force[1:] = m * acc_f - m * G_M_S2 * _E3 - _rot(R[1:], avg[:, :3] + drag_b[1:])
-                wd_f = lowpass_batch(km, dt, np.diff(w, axis=0) / dt[:, None], self.tq)
+                wd_f = _lowpass(km, dt, np.diff(w, axis=0) / dt[:, None], self.tq)
                 self.tq = wd_f[-1].copy()
                 Iwd = wd_f * c.I_diag if c.I_diag is not None else _mat_t(wd_f, c.I)
                 torque[1:] = Iwd + 0.5 * (cor[1:] + cor[:-1]) - avg[:, 3:]
@@ -800,11 +907,15 @@ def _batch_by_streaming(
     valid = np.zeros(N, dtype=bool)
     drag = np.zeros(N, dtype=bool)
     code = np.full(N, ACCEPTED, dtype=np.int64)
+    dt_s = np.zeros(N)
+    q = np.zeros((N, 4))
+    cal: list[CalibrationEvent] = []
     for _, is_imu, i, s in _merged_samples(inp):
         if not is_imu:
             est.push(s)  # type: ignore[arg-type]
             continue
         r = est.step(s)  # type: ignore[arg-type]
+        cal.extend(est.drain_events())
         if r is None:
             code[i] = _CODE[est.last_reject if est.last_reject is not None else RejectReason.NUMERIC]
             continue
@@ -812,8 +923,10 @@ def _batch_by_streaming(
         valid[i] = r.valid
         drag[i] = r.drag_compensated
         force[i], torque_b[i], torque_ned[i], force_b[i] = r.force_ned, r.torque_b, r.torque_ned, r.force_b
+        dt_s[i], q[i] = r.dt_s, r.q_ned_b
         if r.covariance is not None:
             cov[i] = r.covariance
     return BatchResult(
-        kind, t.copy(), force, torque_ned, torque_b, force_b, accepted, valid, drag, code, est.stats, cov
+        kind, t.copy(), force, torque_ned, torque_b, force_b, accepted, valid, drag, code, est.stats, cov,
+        dt_s=dt_s, q_ned_b=q, calibration=tuple(cal), calibration_status=est.calibration_status,
     )

@@ -1,0 +1,296 @@
+"""The pipeline over a whole log at once: both of the Pipeline's estimators in their batch form
+(:func:`companion.core.estimation.batch.estimate_batch`), then the Pipeline's own supervisor stepped
+sample by sample over the per-sample estimates, exactly as :meth:`Pipeline.step` steps it.
+
+The parts come from a :class:`~companion.core.pipeline.Pipeline` built for the run (its user estimator's
+kind and parameters, its per-sample estimator's parameters, its supervisor), so nothing of the pipeline is
+defined twice here. The batch form gives the streaming form's estimates when every input sample is in
+effect by its timestamp (docs/REPLAY.md, "Batch and streaming"):
+
+- ULog / DataFlash: the inputs resampled onto the IMU clock come in timestamp order, each before the IMU
+  sample of its time, so this always holds (:func:`segments_from_aligned`);
+- .tlog: samples in arrival order, as the daemon got them. :func:`segments_from_tlog` checks that no input
+  sample arrived after an IMU sample it should have been in effect for (a late sample) and that no
+  stream's queue could have overflowed; otherwise the driver replays that log through the streaming
+  Pipeline (the same result, at the streaming cost).
+
+An autopilot reboot splits the log into segments; the pipeline is reset between them, as the daemon
+resets it (the calibrator keeps its state across the reset, as the streaming estimator's does).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+import numpy.typing as npt
+
+from companion.core.estimation import CalibrationEvent, EstimatorKind
+from companion.core.estimation.batch import BatchInputs, BatchResult, estimate_batch
+from companion.core.estimation.calibration import ThrustScaleCalibrator
+from companion.core.estimation.outputs import EstimatorStats
+from companion.core.estimation.params import EstimatorParams
+from companion.core.pipeline import Pipeline, PipelineConfig
+from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs
+from companion.core.supervision.events import Event
+from companion.core.supervision.supervisor import FlightPhase
+from companion.core.vehicle import VehicleParams
+from companion.replay.logdata import REBOOT, FloatArray
+from companion.replay.streams import Aligned
+
+IntArray = npt.NDArray[np.int64]
+PROGRESS_EVERY = 4000  # supervisor samples between progress reports
+
+
+@dataclass(frozen=True, slots=True)
+class Segment:
+    """One stretch of a log between autopilot reboots, as batch inputs plus what the supervisor is given."""
+
+    inputs: BatchInputs
+    # the positions the pipeline holds (finite ones, in the order it got them) and, per IMU sample, the index
+    # of the latest one it holds at that sample (-1: none yet): Pipeline.position
+    pos_t_s: FloatArray  # (P,)
+    pos_ned: FloatArray  # (P, 3)
+    vel_ned: FloatArray  # (P, 3)
+    pos_idx: IntArray  # (N,)
+
+
+@dataclass(slots=True)
+class RunResult:
+    events: list[Event]
+    rows: FloatArray  # (n, 7): t_s, force_ned, torque_ned of the user estimator's valid estimates
+    detection: FloatArray  # (m, 3): t_s, max_i |band-passed force_i| (N), airborne 0/1, per supervised sample
+    calibration: list[CalibrationEvent]
+    stats: EstimatorStats
+    calibration_status: str
+
+
+def segments_from_aligned(al: Aligned) -> list[Segment]:
+    """ULog / DataFlash: the aligned inputs (one segment; every position up to an IMU time is held at it)."""
+    t = al.t_s
+    pos = al.position
+    if pos is not None and len(pos):
+        pt, pv = pos.t_s, pos.values
+        fin = np.isfinite(pt) & np.all(np.isfinite(pv), axis=1)
+        pt, pv = pt[fin], pv[fin]
+    else:
+        pt, pv = np.zeros(0), np.zeros((0, 6))
+    inputs = BatchInputs(imu_t_s=t, accel_b=al.imu[:, :3], gyro_b=al.imu[:, 3:], att_t_s=t[al.q_ok],
+                         q_ned_b=al.q[al.q_ok], motor_t_s=t[al.u_ok], motor_outputs=al.u[al.u_ok], pos_t_s=pt,
+                         vel_ned=pv[:, 3:6], pos_ned=pv[:, :3])
+    pos_idx = (np.searchsorted(pt, t, side="right") - 1).astype(np.int64)
+    return [Segment(inputs, pt, pv[:, :3], pv[:, 3:6], pos_idx)]
+
+
+def segments_from_tlog(samples: Sequence[object], params: EstimatorParams) -> list[Segment] | None:
+    """A .tlog's decoded samples (arrival order, REBOOT markers) as segments; None when the arrival order
+    makes the streaming result differ from the timestamp order the batch form assumes (see the module doc)."""
+    out: list[Segment] = []
+    cur: list[object] = []
+    for s in [*samples, REBOOT]:
+        if s == REBOOT:
+            if cur:
+                seg = _tlog_segment(cur, params)
+                if seg is None:
+                    return None
+                out.append(seg)
+            cur = []
+        else:
+            cur.append(s)
+    return out
+
+
+def _tlog_segment(samples: list[object], params: EstimatorParams) -> Segment | None:
+    imu: list[ImuSample] = []
+    att: list[AttitudeSample] = []
+    mot: list[MotorOutputs] = []
+    pos: list[LocalPosition] = []
+    held: list[LocalPosition] = []  # finite positions, as Pipeline.push keeps them
+    pos_idx: list[int] = []
+    # per input stream: how many IMU samples had arrived before each input sample
+    arr_att: list[int] = []
+    arr_mot: list[int] = []
+    arr_pos: list[int] = []
+    isfinite = math.isfinite
+    for s in samples:
+        tp = type(s)
+        if tp is ImuSample:
+            imu.append(s)  # type: ignore[arg-type]
+            pos_idx.append(len(held) - 1)
+        elif tp is AttitudeSample:
+            att.append(s)  # type: ignore[arg-type]
+            arr_att.append(len(imu))
+        elif tp is MotorOutputs:
+            mot.append(s)  # type: ignore[arg-type]
+            arr_mot.append(len(imu))
+        elif tp is LocalPosition:
+            p: LocalPosition = s  # type: ignore[assignment]
+            pos.append(p)
+            arr_pos.append(len(imu))
+            if all(isfinite(x) for x in (p.t_s, *p.pos_ned, *p.vel_ned)):
+                held.append(p)
+    if not imu:
+        return None
+    inputs = BatchInputs.from_samples(imu, att, mot, pos)
+    g = params.gating
+    t_imu = inputs.imu_t_s
+    a2 = np.einsum("ij,ij->i", inputs.accel_b, inputs.accel_b)
+    w2 = np.einsum("ij,ij->i", inputs.gyro_b, inputs.gyro_b)
+    gated = np.isfinite(t_imu) & (a2 <= g.max_accel_m_s2**2) & (w2 <= g.max_gyro_rad_s**2)
+    t_ok = t_imu[gated]
+    if t_ok.size > 1 and np.any(np.diff(t_ok) < 0.0):
+        return None  # time went back without a confirmed reboot: the streaming form's TIME_BACKWARDS
+    for ts, arr in ((inputs.att_t_s, arr_att), (inputs.motor_t_s, arr_mot), (inputs.pos_t_s, arr_pos)):
+        if ts is None or not _in_time(np.asarray(ts), np.asarray(arr, dtype=np.int64), t_imu, gated,
+                                      g.max_pending):
+            return None
+    hp = np.array([(p.t_s, *p.pos_ned, *p.vel_ned) for p in held], dtype=float).reshape(-1, 7)
+    return Segment(inputs, hp[:, 0], hp[:, 1:4], hp[:, 4:7], np.asarray(pos_idx, dtype=np.int64))
+
+
+def _in_time(ts: FloatArray, arrived_after: IntArray, t_imu: FloatArray, gated: npt.NDArray[np.bool_],
+             max_pending: int) -> bool:
+    """True when a stream's samples are in effect exactly by timestamp in the streaming form: finite
+    timestamps non-decreasing in arrival order, none stamped at or before an IMU sample that arrived before
+    it (it would be late), and the queue of samples ahead of the IMU never reaching ``max_pending``."""
+    fin = np.isfinite(ts)
+    ts, arrived_after = ts[fin], arrived_after[fin]
+    if ts.size == 0:
+        return True
+    if np.any(np.diff(ts) < 0.0):
+        return False
+    # the latest IMU time that had arrived before each input sample (IMU times are non-decreasing here)
+    t_before = np.where(arrived_after > 0, t_imu[np.maximum(arrived_after - 1, 0)], -np.inf)
+    t_before = np.where(np.isfinite(t_before), t_before, -np.inf)
+    if np.any(ts <= t_before):
+        return False
+    # queue length just before each IMU sample that consumes (passes the gate): inputs that arrived before it
+    # minus those its predecessor consumed (timestamp <= its time)
+    k = np.flatnonzero(gated)
+    if k.size == 0:
+        return ts.size < max_pending
+    arrived = np.searchsorted(arrived_after, k, side="right")  # inputs with arrived_after <= k: before IMU k
+    consumed_prev = np.concatenate(([0], np.searchsorted(ts, t_imu[k[:-1]], side="right")))
+    return bool(np.all(arrived - consumed_prev < max_pending))
+
+
+def streaming_only(params: EstimatorParams) -> str | None:
+    """Why the batch form cannot reproduce the streaming Pipeline with these parameters (None: it can).
+
+    A pipeline that applies a thrust model its calibrator learned in flight changes both estimators'
+    models in the middle of a run; the batch form runs one model over the whole log."""
+    cal = params.calibration
+    apply = getattr(cal, "apply", None)
+    learning = getattr(cal, "learning", None)
+    if cal.enabled and getattr(apply, "value", None) == "auto" and getattr(learning, "enabled", False):
+        return "the configuration applies a thrust model learned in flight (calibration apply = auto)"
+    return None
+
+
+def per_sample_params(pipe: Pipeline) -> EstimatorParams:
+    """The per-sample estimator's parameters, as the Pipeline built them; its calibrator's events are never
+    read (Pipeline.step drains the user estimator's only), so none is run."""
+    p = pipe.raw.params
+    return replace(p, calibration=replace(p.calibration, enabled=False))
+
+
+def run_batch(vehicle: VehicleParams, config: PipelineConfig, segments: list[Segment],
+              progress: Callable[[float], None] | None = None, n_total: int = 0) -> RunResult:
+    pipe = Pipeline(vehicle, config)
+    kind = config.estimator
+    up = config.estimator_params
+    rp = per_sample_params(pipe)
+    calib = ThrustScaleCalibrator(up.calibration, vehicle.mass_kg, up.thrust_scale) if up.calibration.enabled \
+        else None
+    events: list[Event] = []
+    rows: list[FloatArray] = []
+    det: list[tuple[float, float, float]] = []
+    cal: list[CalibrationEvent] = []
+    stats: list[EstimatorStats] = []
+    status = "unknown"
+    running = False
+    n_seen = 0
+    for i, seg in enumerate(segments):
+        if i:  # an autopilot reboot: Pipeline.reset
+            pipe.reset()
+            if calib is not None:
+                calib.reset_phase()
+        user = estimate_batch(kind, vehicle, up, seg.inputs, calibrator=calib)
+        raw = estimate_batch(EstimatorKind.HYBRID, vehicle, rp, seg.inputs)
+        st = user.stats
+        if i and running:  # the reset ended a run (StreamingEstimator._reset_run counts it)
+            st = replace(st, resets=st.resets + 1)
+        running = bool(user.accepted.any() or user.stats.resets)
+        stats.append(st)
+        cal.extend(user.calibration)
+        status = user.calibration_status.value
+        ok = user.valid
+        rows.append(np.column_stack([user.t_s[ok], user.force_ned[ok], user.torque_ned[ok]]))
+        n_seen = _supervise(pipe, raw, seg, events, det, progress, n_seen, n_total)
+    return RunResult(events, np.vstack(rows) if rows else np.zeros((0, 7)), np.array(det, dtype=float).reshape(-1, 3),
+                     cal, _sum_stats(stats), status)
+
+
+def _supervise(pipe: Pipeline, raw: BatchResult, seg: Segment, events: list[Event],
+               det: list[tuple[float, float, float]], progress: Callable[[float], None] | None, n_seen: int,
+               n_total: int) -> int:
+    """Pipeline.step's supervisor call for every per-sample estimate that is valid with dt > 0."""
+    assert raw.dt_s is not None and raw.q_ned_b is not None
+    use = raw.valid & (raw.dt_s > 0.0)
+    idx = np.flatnonzero(use)
+    if idx.size == 0:
+        return n_seen
+    t = raw.t_s[idx].tolist()
+    dt = raw.dt_s[idx].tolist()
+    f = list(zip(*raw.force_ned[idx].T.tolist()))
+    m = list(zip(*raw.torque_b[idx].T.tolist()))
+    q = list(zip(*raw.q_ned_b[idx].T.tolist()))
+    pj = seg.pos_idx[idx].tolist()
+    ptup = list(zip(*seg.pos_ned.T.tolist())) if seg.pos_t_s.size else []
+    vtup = list(zip(*seg.vel_ned.T.tolist())) if seg.pos_t_s.size else []
+    pts = seg.pos_t_s.tolist()
+    sv = pipe.supervisor
+    step = sv.step
+    filt = sv.filters
+    phases = sv.phases
+    airborne = FlightPhase.AIRBORNE
+    add = det.append
+    extend = events.extend
+    for k, (ti, dti, fi, mi, qi, j) in enumerate(zip(t, dt, f, m, q, pj)):
+        if j >= 0:
+            ev = step(ti, dti, fi, mi, qi, ptup[j], vtup[j], pts[j])
+        else:
+            ev = step(ti, dti, fi, mi, qi, None, None, None)
+        if ev:
+            extend(ev)
+        fd = filt.f_det
+        fb = filt.f_base
+        add((ti, max(abs(fd[0] - fb[0]), abs(fd[1] - fb[1]), abs(fd[2] - fb[2])),
+             1.0 if phases.phase is airborne else 0.0))
+        if progress is not None and k % PROGRESS_EVERY == 0 and n_total:
+            progress(min(0.99, (n_seen + k) / n_total))
+    sv.drain_detections()
+    return n_seen + len(t)
+
+
+def _sum_stats(stats: list[EstimatorStats]) -> EstimatorStats:
+    if len(stats) == 1:
+        return stats[0]
+    first = stats[0]
+
+    def total(name: str) -> int:
+        return sum(int(getattr(s, name)) for s in stats)
+
+    def by_reason(name: str) -> dict:  # type: ignore[type-arg]
+        out = dict(getattr(first, name))
+        for s in stats[1:]:
+            for k, v in getattr(s, name).items():
+                out[k] = out.get(k, 0) + v
+        return out
+
+    return EstimatorStats(steps=total("steps"), accepted=total("accepted"), resets=total("resets"),
+                          rejected_steps=by_reason("rejected_steps"), rejected_inputs=by_reason("rejected_inputs"),
+                          renormalised_quaternions=total("renormalised_quaternions"),
+                          late_inputs=total("late_inputs"), dropped_inputs=total("dropped_inputs"))

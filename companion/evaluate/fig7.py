@@ -76,7 +76,7 @@ def run_one(config: str, speed: float, seed: int, imu: str = "ideal", imu_rate_h
     done = 0
     while done < n_max and not found:
         done += h.step(n_max - done)
-    sim._close_episodes(sim.t_s + 1.0)
+    sim.close_episodes(sim.t_s + 1.0)
     eps = [e for e in sim.episodes if e.obstacle == "plane"]
     if not found or not eps:
         return Fig7Run(config, speed, seed, imu, False, "none", math.nan, math.nan, math.nan)

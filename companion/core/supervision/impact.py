@@ -17,10 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.core.frames import FloatArray, Mat3, Quat, Vec3, mat_t_vec_f, mat_vec_f, rot_f
+from companion.core.frames import FloatArray, Mat3, Quat, Vec3, cross_f, mat_t_vec_f, mat_vec_f, rot_f
 from companion.core.supervision.classify import classify, pulse_features
 from companion.core.supervision.events import CollisionEvent, Event, FaultEvent, FaultKind, SupervisorSettings
 from companion.core.supervision.filters import WrenchFilters
+from companion.core.supervision.friction_normal import MU_MAX_DEFAULT, estimate_normal
 from companion.core.supervision.isolation import isolate
 from companion.core.vehicle import VehicleParams
 
@@ -32,6 +33,7 @@ CONFIDENCE_SIGNAL_SCALE = 3.0  # x max(f_c): a detection signal this strong give
 PULSE_END_FRAC = 0.05  # of the peak: the pulse has ended after two samples below it
 
 RawSample = tuple[float, Vec3, Vec3, Quat]  # (t_s, force_ned, torque_b, q_ned_b) of one supervisor sample
+HISTORY_SAMPLES = 4  # attitudes and velocities kept from before the current sample (pre-impact state)
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,6 +45,7 @@ class Detection:
     plane_normal_ned: Vec3
     plane_point_ned: Vec3 | None
     contact_point_b: Vec3
+    normal_uncertainty_deg: float = math.nan  # the true normal lies within this angle of plane_normal_ned
 
 
 @dataclass(slots=True)
@@ -62,6 +65,7 @@ class _Impact:
     q: Quat
     pos_ned: Vec3 | None
     vel_ned: Vec3 | None
+    omega_b: Vec3 | None  # pre-impact body rate, rad/s
     window_end: float
     pulse: list[float]
     pulse_dir_ned: Vec3 | None
@@ -83,20 +87,50 @@ class ImpactTracker:
     """The impact being measured (at most one): isolation window, detection, pulse, collision event."""
 
     def __init__(self, vehicle: VehicleParams, f_c_n: tuple[float, float, float], isolation_window_s: float,
-                 pulse_window_max_s: float, settings: SupervisorSettings) -> None:
+                 pulse_window_max_s: float, settings: SupervisorSettings, friction_max: float = MU_MAX_DEFAULT
+                 ) -> None:
         self.vehicle = vehicle
+        self.friction_max = friction_max
         self.f_c_n = f_c_n
         self.isolation_window_s = isolation_window_s
         self.pulse_window_max_s = pulse_window_max_s
         self.settings = settings
         inv = _inverse3(vehicle.inertia_kg_m2)
         self._inertia_inv = inv
+        self._inertia_inv_np = np.asarray(inv, dtype=float)
         self.impact: _Impact | None = None
         self._detections: list[Detection] = []
+        self._hist: list[tuple[float, Quat, Vec3 | None, float]] = []
 
     def reset(self) -> None:
         self.impact = None
         self._detections = []
+        self._hist = []
+
+    def note(self, t_s: float, q: Quat, vel_ned: Vec3 | None, vel_t_s: float | None) -> None:
+        """One processed sample's attitude and the velocity then known (taken at ``vel_t_s``): the state
+        before an impact is read from these (the gyro's body rate from successive attitudes)."""
+        h = self._hist
+        h.append((t_s, q, vel_ned, vel_t_s if vel_t_s is not None else t_s))
+        if len(h) > HISTORY_SAMPLES:
+            del h[0]
+
+    def _pre_impact_state(self, t_before_s: float) -> tuple[Vec3 | None, Vec3 | None]:
+        """Velocity (NED) and body rate from the samples ending at or before ``t_before_s`` (the start of
+        the impact's first sample interval): the velocity measured before then, the rate between the last
+        two attitudes."""
+        h = [x for x in self._hist if x[0] <= t_before_s + 1e-9]
+        vel = None
+        for _, _, v, tv in reversed(h):
+            if v is not None and tv <= t_before_s + 1e-9:
+                vel = v
+                break
+        omega = None
+        if len(h) >= 2:
+            (t0, q0, _, _), (t1, q1, _, _) = h[-2], h[-1]
+            if t1 > t0:
+                omega = _body_rate(q0, q1, t1 - t0)
+        return vel, omega
 
     def drain_detections(self) -> list[Detection]:
         d, self._detections = self._detections, []
@@ -128,6 +162,7 @@ class ImpactTracker:
         imp = _Impact(t_detect=t_s, t_onset=t_s, signal=sig, base_f_ned=base_f, base_m_b=base_m,
                       imp_f_b=[0.0, 0.0, 0.0], imp_m_b=[0.0, 0.0, 0.0], imp_f_ned=[0.0, 0.0, 0.0],
                       first_f_ned=(0.0, 0.0, 0.0), first_m_b=(0.0, 0.0, 0.0), q=q, pos_ned=pos, vel_ned=vel,
+                      omega_b=None,
                       window_end=t_s + max(self.isolation_window_s, dt_s) - 1e-9, pulse=[], pulse_dir_ned=None,
                       pulse_end=t_s + self.pulse_window_max_s)
         # the impact may have begun in the previous sample (its share was below f_c): include it
@@ -135,6 +170,11 @@ class ImpactTracker:
             pt, pf, pm, pq = prev
             imp.t_onset = pt
             self._accumulate(imp, pf, pm, rot_f(pq), t_s - pt if t_s > pt else dt_s)
+        # the state before the impact: up to the start of its first sample's interval
+        t_first = imp.t_onset - dt_s
+        pre_vel, imp.omega_b = self._pre_impact_state(t_first)
+        if pre_vel is not None or vel is None:
+            imp.vel_ned = pre_vel
         self.impact = imp
 
     def _accumulate(self, imp: _Impact, f_ned: Vec3, m_b: Vec3, R: Mat3, dt: float,
@@ -198,21 +238,31 @@ class ImpactTracker:
         if iso is None or jn <= 0.0:
             self.impact = None
             return
-        n_ned = (imp.imp_f_ned[0] / jn, imp.imp_f_ned[1] / jn, imp.imp_f_ned[2] / jn)
         Rq = rot_f(imp.q)
         rc_ned = mat_vec_f(Rq, iso.contact_point_b)
         plane_point = None
         if imp.pos_ned is not None:
             plane_point = (imp.pos_ned[0] + rc_ned[0], imp.pos_ned[1] + rc_ned[1], imp.pos_ned[2] + rc_ned[2])
+        # the normal: the impulse direction turned by the friction the contact point's slip implies
+        # (companion.core.supervision.friction_normal), with the bound that covers the truth
+        ne = estimate_normal((imp.imp_f_ned[0], imp.imp_f_ned[1], imp.imp_f_ned[2]), iso.contact_point_b, imp.q,
+                             imp.vel_ned, imp.omega_b, self.vehicle.mass_kg, self._inertia_inv_np,
+                             self.friction_max)
+        n_ned = ne.normal_ned
         approach = math.nan
         if imp.vel_ned is not None:
-            # velocity of the contact point toward the surface (rotation neglected over the approach)
-            approach = -(imp.vel_ned[0] * n_ned[0] + imp.vel_ned[1] * n_ned[1] + imp.vel_ned[2] * n_ned[2])
+            # normal approach speed of the contact point (its rotation included when the rate is known)
+            vc = imp.vel_ned
+            if imp.omega_b is not None:
+                wr = mat_vec_f(Rq, cross_f(imp.omega_b, iso.contact_point_b))
+                vc = (vc[0] + wr[0], vc[1] + wr[1], vc[2] + wr[2])
+            approach = -(vc[0] * n_ned[0] + vc[1] * n_ned[1] + vc[2] * n_ned[2])
         # confidence: the line must meet the hull, and the impulse must stand out of the noise
         conf = (max(0.0, 1.0 - iso.miss_m / HULL_MISS_MAX_M)
                 * (1.0 - math.exp(-imp.signal / (CONFIDENCE_SIGNAL_SCALE * max(self.f_c_n)))))
         imp.pulse_dir_ned = n_ned
-        self._detections.append(Detection(imp.t_detect, n_ned, plane_point, iso.contact_point_b))
+        self._detections.append(Detection(imp.t_detect, n_ned, plane_point, iso.contact_point_b,
+                                          ne.uncertainty_deg))
         # re-express the pulse so far as normal force (it was accumulated as magnitude)
         imp.pulse = [max(0.0, x) for x in imp.pulse]
         imp.emitted = True
@@ -224,6 +274,9 @@ class ImpactTracker:
             "plane_point_ned": plane_point if plane_point is not None else (math.nan, math.nan, math.nan),
             "plane_normal_ned": n_ned, "confidence": conf, "approach_speed_m_s": approach,
             "hull_miss_m": iso.miss_m, "detection_signal_n": imp.signal,
+            "normal_uncertainty_deg": ne.uncertainty_deg, "impulse_direction_ned": ne.impulse_direction_ned,
+            "friction_angle_deg": ne.friction_angle_deg, "friction_angle_max_deg": ne.friction_angle_max_deg,
+            "slip_speed_m_s": ne.slip_speed_m_s, "friction_regime": ne.regime.value,
         }
         if iso.miss_m > HULL_MISS_MAX_M:
             out.append(FaultEvent(t_s, FaultKind.ISOLATION_FAILED,
@@ -251,6 +304,18 @@ class ImpactTracker:
         Ii = self._inertia_inv
         q = sum(c[i] * (Ii[i][0] * c[0] + Ii[i][1] * c[1] + Ii[i][2] * c[2]) for i in range(3))
         return 1.0 / (1.0 / self.vehicle.mass_kg + q)
+
+
+def _body_rate(q0: Quat, q1: Quat, dt_s: float) -> Vec3:
+    """Mean body rate (rad/s) turning ``q0`` into ``q1`` over ``dt_s``: ``2 vec(q0* q1) / dt`` (small angles)."""
+    w0, x0, y0, z0 = q0[0], -q0[1], -q0[2], -q0[3]
+    w1, x1, y1, z1 = q1
+    w = w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1
+    x = w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1
+    y = w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1
+    z = w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1
+    sgn = 2.0 / dt_s if w >= 0.0 else -2.0 / dt_s
+    return (x * sgn, y * sgn, z * sgn)
 
 
 def _inverse3(m: FloatArray) -> list[list[float]]:

@@ -1,0 +1,221 @@
+"""Impacts beyond the paper's Fig. 7: oblique, frictional, on every airframe, walls, ceilings and boxes.
+
+One run: the vehicle, already at speed, flies into one surface whose normal is ``angle_deg`` off the
+direction of flight, with Coulomb coefficient ``friction``; the run goes on for
+``AFTER_IMPACT_S`` after the first touch so that rebounds and cartwheels are scored too. Every truth
+contact episode with the surface at >= 0.3 m/s (``sim/truth.py``: its first point, normal and
+time) must be reported as its own collision event: matched one to one, in time order, to the first
+unused event from one IMU period before to five periods (+10 ms) after it. Scored per impact: the
+normal error of the reported normal and of the raw impulse direction, whether the stated
+``normal_uncertainty_deg`` covers the true normal, and the contact point's error (body axes).
+
+Surfaces: ``wall`` (a vertical plane, the slip sideways), ``ceiling`` (a horizontal plane above,
+flown into upwards and forwards), ``box`` (the side of a 2 m box turned about z). The surface's
+azimuth is turned so that one arm tip leads (no two tips touch at once by construction) plus a
+random ±10°.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.config.vehicle import load_vehicle
+from companion.core.estimation import EstimatorParams
+from companion.core.pipeline import PipelineConfig
+from companion.core.supervision.events import CollisionEvent
+from companion.evaluate.harness import Harness
+from companion.evaluate.metrics import IMPACT_MIN_SPEED_M_S
+from sim.scenario import parse_scenario
+
+SURFACES = ("wall", "ceiling", "box")
+ANGLES_DEG = (0.0, 20.0, 40.0, 60.0)
+FRICTIONS = (0.0, 0.3, 0.6)
+NORMAL_SPEEDS_M_S = (0.5, 1.0)  # approach speed along the normal (the flight speed is this / cos(angle))
+IMUS = (("ideal", 1000.0), ("icm42688", 250.0))
+SHIPPED_AIRFRAMES = ("paper-quad", "hummingbird", "hexa-x")
+HEAVY_AIRFRAME = "heavy-quad"  # issue 13's ~3 kg airframe, swept when its vehicle file is present
+APPROACH_GAP_M = 0.3  # normal distance from the leading tip to the surface at the start
+AFTER_IMPACT_S = 0.6
+AZIMUTH_JITTER_DEG = 10.0
+MATCH_LATE_PERIODS = 5
+MATCH_LATE_EXTRA_S = 0.01
+MATERIAL = "polycarbonate"  # rigid; its friction is overridden per cell
+
+
+def airframes(config_dir: Path | None = None) -> tuple[str, ...]:
+    """The shipped airframes, and the heavy one when its vehicle file exists."""
+    from companion.config.paths import config_root
+
+    root = config_dir if config_dir is not None else config_root() / "vehicles"
+    heavy = (HEAVY_AIRFRAME,) if (root / f"{HEAVY_AIRFRAME}.toml").exists() else ()
+    return SHIPPED_AIRFRAMES + heavy
+
+
+@dataclass(frozen=True, slots=True)
+class ImpactScore:
+    airframe: str
+    surface: str
+    angle_deg: float
+    friction: float
+    imu: str
+    seed: int
+    impact_speed_m_s: float
+    t_truth_s: float
+    detected: bool
+    normal_error_deg: float  # reported normal vs truth (nan when missed)
+    raw_normal_error_deg: float  # impulse direction vs truth
+    uncertainty_deg: float
+    covered: bool
+    point_error_m: float  # contact point, body axes
+    first: bool  # the run's first impact
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / float(np.linalg.norm(v))
+
+
+def _leading_azimuth(points_b: np.ndarray) -> float:
+    """Azimuth (rad) of the outermost horizontal contact point nearest the nose: a surface facing it is
+    touched by that one point first."""
+    r = np.hypot(points_b[:, 0], points_b[:, 1])
+    outer = points_b[r >= r.max() - 1e-6]
+    az = np.arctan2(outer[:, 1], outer[:, 0])
+    return float(az[np.argmin(np.abs(az))])
+
+
+def impact_scenario(airframe: str, surface: str, angle_deg: float, friction: float, imu: str, imu_rate_hz: float,
+                    seed: int, normal_speed_m_s: float) -> tuple[dict[str, Any], float]:
+    """The scenario dict and the time of the first touch (s)."""
+    if surface not in SURFACES:
+        raise ValueError(f"unknown surface {surface!r}; known: {SURFACES}")
+    veh = load_vehicle(airframe)
+    pts = np.asarray(veh.contact_points_b, dtype=float)
+    rng = np.random.default_rng(seed)
+    th = math.radians(angle_deg)
+    speed = normal_speed_m_s / math.cos(th)
+    x0 = np.array([0.0, rng.uniform(-0.05, 0.05), -1.5 + rng.uniform(-0.05, 0.05)])
+    if surface == "ceiling":
+        # the surface above, its normal down (+z); the vehicle climbs into it and forwards (the slip along +x)
+        n = np.array([0.0, 0.0, 1.0])
+        tang = np.array([1.0, 0.0, 0.0])
+    else:
+        az = _leading_azimuth(pts) + math.radians(rng.uniform(-AZIMUTH_JITTER_DEG, AZIMUTH_JITTER_DEG))
+        facing = np.array([math.cos(az), math.sin(az), 0.0])  # from the vehicle toward the surface
+        n = -facing
+        sgn = 1.0 if rng.uniform() < 0.5 else -1.0
+        tang = sgn * np.array([-math.sin(az), math.cos(az), 0.0])
+    d = _unit(-math.cos(th) * n + math.sin(th) * tang)  # direction of flight
+    extent = float(np.max(pts @ -n))  # the leading point's reach toward the surface (level attitude)
+    p0 = x0 - n * (extent + APPROACH_GAP_M)
+    t_hit = APPROACH_GAP_M / normal_speed_m_s
+    t_end = t_hit + AFTER_IMPACT_S
+    v0 = speed * d
+    far = x0 + v0 * (t_end + 1.0)
+    obstacle: dict[str, Any] = {"name": "surface", "material": MATERIAL, "friction": friction}
+    if surface == "box":
+        half = 1.0
+        obstacle.update({"type": "box", "center_ned_m": list(p0 - n * half), "size_m": [2 * half] * 3,
+                         "yaw_deg": math.degrees(math.atan2(-n[1], -n[0]))})
+    else:
+        obstacle.update({"type": "plane", "point_ned_m": list(p0), "normal_ned": list(n)})
+    sc = {
+        "name": f"impact-{airframe}-{surface}-{angle_deg:g}-{friction:g}", "vehicle": airframe,
+        "duration_s": t_end + 0.1, "seed": seed,
+        "initial": {"state": "hover", "pos_ned_m": list(x0), "vel_ned_m_s": list(v0)},
+        "reference": {"waypoints": [
+            {"t_s": 0.0, "pos_ned_m": list(x0), "vel_ned_m_s": list(v0)},
+            {"t_s": t_end + 1.0, "pos_ned_m": list(far), "vel_ned_m_s": list(v0)},
+        ]},
+        "imu": {"profile": imu, "rate_hz": imu_rate_hz},
+        "obstacles": [obstacle],
+    }
+    return sc, t_hit
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return math.degrees(math.acos(max(-1.0, min(1.0, float(a @ b) / float(np.linalg.norm(a) * np.linalg.norm(b))))))
+
+
+def run_impacts(airframe: str, surface: str, angle_deg: float, friction: float, imu: str, imu_rate_hz: float,
+                seed: int, normal_speed_m_s: float = NORMAL_SPEEDS_M_S[0],
+                config: PipelineConfig | None = None) -> list[ImpactScore]:
+    """One run, every truth impact >= 0.3 m/s scored."""
+    spec, _ = impact_scenario(airframe, surface, angle_deg, friction, imu, imu_rate_hz, seed, normal_speed_m_s)
+    sc = parse_scenario(spec)
+    cfg = config or PipelineConfig(estimator_params=EstimatorParams(k_i_force_rad_s=3.0, k_i_torque_rad_s=12.0))
+    h = Harness(sc, cfg)
+    events: list[CollisionEvent] = []
+    h.output_listeners.append(lambda out: events.extend(e for e in out.events if isinstance(e, CollisionEvent)))
+    n_max = round(sc.duration_s / h.sim.dt_s)
+    done = 0
+    while done < n_max:
+        done += h.step(n_max - done)
+    h.sim.finish()
+    period = 1.0 / imu_rate_hz
+    eps = sorted((e for e in h.sim.episodes if e.obstacle == "surface" and e.impact_speed_m_s >= IMPACT_MIN_SPEED_M_S),
+                 key=lambda e: e.t_start_s)
+    used: set[int] = set()
+    out: list[ImpactScore] = []
+    for k, ep in enumerate(eps):
+        match = None
+        for i, ev in enumerate(events):
+            if i not in used and ep.t_start_s - period <= ev.t_s <= ep.t_start_s + MATCH_LATE_PERIODS * period \
+                    + MATCH_LATE_EXTRA_S:
+                match = i
+                break
+        n_true = np.asarray(ep.surface_normal_ned, dtype=float)
+        if match is None:
+            out.append(ImpactScore(airframe, surface, angle_deg, friction, imu, seed, ep.impact_speed_m_s,
+                                   ep.t_start_s, False, math.nan, math.nan, math.nan, False, math.nan, k == 0))
+            continue
+        used.add(match)
+        ev = events[match]
+        err = _angle_deg(n_true, np.asarray(ev.plane_normal_ned))
+        raw = _angle_deg(n_true, np.asarray(ev.impulse_direction_ned)) \
+            if all(math.isfinite(x) for x in ev.impulse_direction_ned) else err
+        unc = ev.normal_uncertainty_deg
+        perr = float(np.linalg.norm(np.asarray(ev.contact_point_b) - np.asarray(ep.point_b)))
+        out.append(ImpactScore(airframe, surface, angle_deg, friction, imu, seed, ep.impact_speed_m_s, ep.t_start_s,
+                               True, err, raw, unc, bool(err <= unc), perr, k == 0))
+    return out
+
+
+def job(args: tuple[str, str, float, float, str, float, int, float]) -> list[ImpactScore]:
+    return run_impacts(*args)
+
+
+def jobs(seeds: int, frames: tuple[str, ...] | None = None) -> list[tuple[str, str, float, float, str, float, int, float]]:
+    """Every cell: airframe x surface x angle x friction x IMU, ``seeds`` runs each (alternating normal speeds)."""
+    frames = frames if frames is not None else airframes()
+    return [(a, s, ang, mu, imu, rate, seed, NORMAL_SPEEDS_M_S[seed % len(NORMAL_SPEEDS_M_S)])
+            for imu, rate in IMUS for a in frames for s in SURFACES for ang in ANGLES_DEG for mu in FRICTIONS
+            for seed in range(seeds)]
+
+
+def summarise(scores: list[ImpactScore], keys: tuple[str, ...]) -> list[dict[str, Any]]:
+    """Per cell of ``keys`` (ImpactScore field names): detection, median errors, coverage."""
+    cells: dict[tuple[Any, ...], list[ImpactScore]] = {}
+    for s in scores:
+        cells.setdefault(tuple(getattr(s, k) for k in keys), []).append(s)
+    rows = []
+    for key in sorted(cells):
+        ss = cells[key]
+        det = [s for s in ss if s.detected]
+        row: dict[str, Any] = dict(zip(keys, key, strict=True))
+        row.update({
+            "impacts": len(ss), "detected": len(det),
+            "median_normal_error_deg": float(np.median([s.normal_error_deg for s in det])) if det else math.nan,
+            "p95_normal_error_deg": float(np.percentile([s.normal_error_deg for s in det], 95)) if det else math.nan,
+            "median_raw_error_deg": float(np.median([s.raw_normal_error_deg for s in det])) if det else math.nan,
+            "median_uncertainty_deg": float(np.median([s.uncertainty_deg for s in det])) if det else math.nan,
+            "coverage": sum(s.covered for s in det) / len(det) if det else math.nan,
+            "median_point_error_m": float(np.median([s.point_error_m for s in det])) if det else math.nan,
+            "p95_point_error_m": float(np.percentile([s.point_error_m for s in det], 95)) if det else math.nan,
+        })
+        rows.append(row)
+    return rows

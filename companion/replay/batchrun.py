@@ -9,10 +9,12 @@ effect by its timestamp (docs/REPLAY.md, "Batch and streaming"):
 
 - ULog / DataFlash: the inputs resampled onto the IMU clock come in timestamp order, each before the IMU
   sample of its time, so this always holds (:func:`segments_from_aligned`);
-- .tlog: samples in arrival order, as the daemon got them. :func:`segments_from_tlog` checks that no input
-  sample arrived after an IMU sample it should have been in effect for (a late sample) and that no
-  stream's queue could have overflowed; otherwise the driver replays that log through the streaming
-  Pipeline (the same result, at the streaming cost).
+- .tlog: samples in arrival order, as the daemon got them. :func:`segments_from_tlog` gives a sample that
+  arrived after an IMU sample stamped at or after its own time (a late sample) the time the streaming
+  form takes it from (just after that IMU sample; its age still counts from its timestamp), and checks
+  that no stream's queue could have overflowed and that a late motor output followed an accepted step;
+  otherwise the driver replays that log through the streaming Pipeline (the same result, at the
+  streaming cost).
 
 An autopilot reboot splits the log into segments; the pipeline is reset between them, as the daemon
 resets it (the calibrator keeps its state across the reset, as the streaming estimator's does).
@@ -22,13 +24,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
 
-from companion.core.estimation import CalibrationEvent, EstimatorKind
-from companion.core.estimation.batch import BatchInputs, BatchResult, estimate_batch
+from companion.core.estimation import CalibrationEvent, EstimatorKind, RejectReason
+from companion.core.estimation.batch import REASONS, BatchInputs, BatchResult, estimate_batch
 from companion.core.estimation.calibration import ThrustScaleCalibrator
 from companion.core.estimation.outputs import EstimatorStats
 from companion.core.estimation.params import EstimatorParams
@@ -41,6 +43,7 @@ from companion.replay.logdata import REBOOT, FloatArray
 from companion.replay.streams import Aligned
 
 IntArray = npt.NDArray[np.int64]
+_GAP_CODE = REASONS.index(RejectReason.GAP)
 PROGRESS_EVERY = 4000  # supervisor samples between progress reports
 
 
@@ -55,6 +58,10 @@ class Segment:
     pos_ned: FloatArray  # (P, 3)
     vel_ned: FloatArray  # (P, 3)
     pos_idx: IntArray  # (N,)
+    # .tlog: the IMU sample after which each late motor-output sample arrived. The streaming form applies
+    # such a sample from its last accepted step, the batch form from that IMU sample: the same if that
+    # sample was accepted (checked after the run, see run_batch)
+    late_motor_after: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 @dataclass(slots=True)
@@ -102,6 +109,10 @@ def segments_from_tlog(samples: Sequence[object], params: EstimatorParams) -> li
     return out
 
 
+class NotBatchable(Exception):
+    """The batch form would not reproduce the streaming pipeline on this log (one-line reason)."""
+
+
 def _tlog_segment(samples: list[object], params: EstimatorParams) -> Segment | None:
     imu: list[ImuSample] = []
     att: list[AttitudeSample] = []
@@ -142,38 +153,54 @@ def _tlog_segment(samples: list[object], params: EstimatorParams) -> Segment | N
     t_ok = t_imu[gated]
     if t_ok.size > 1 and np.any(np.diff(t_ok) < 0.0):
         return None  # time went back without a confirmed reboot: the streaming form's TIME_BACKWARDS
+    eff: list[FloatArray] = []
+    late_motor = np.zeros(0, dtype=np.int64)
     for ts, arr in ((inputs.att_t_s, arr_att), (inputs.motor_t_s, arr_mot), (inputs.pos_t_s, arr_pos)):
-        if ts is None or not _in_time(np.asarray(ts), np.asarray(arr, dtype=np.int64), t_imu, gated,
-                                      g.max_pending):
+        got = _effective(np.asarray(ts, dtype=float), np.asarray(arr, dtype=np.int64), t_imu, gated, g.max_pending)
+        if got is None:
             return None
+        eff.append(got[0])
+        if ts is inputs.motor_t_s:
+            late_motor = got[1]
+    inputs = replace(inputs, att_from_t_s=eff[0], motor_from_t_s=eff[1], pos_from_t_s=eff[2])
     hp = np.array([(p.t_s, *p.pos_ned, *p.vel_ned) for p in held], dtype=float).reshape(-1, 7)
-    return Segment(inputs, hp[:, 0], hp[:, 1:4], hp[:, 4:7], np.asarray(pos_idx, dtype=np.int64))
+    return Segment(inputs, hp[:, 0], hp[:, 1:4], hp[:, 4:7], np.asarray(pos_idx, dtype=np.int64), late_motor)
 
 
-def _in_time(ts: FloatArray, arrived_after: IntArray, t_imu: FloatArray, gated: npt.NDArray[np.bool_],
-             max_pending: int) -> bool:
-    """True when a stream's samples are in effect exactly by timestamp in the streaming form: finite
-    timestamps non-decreasing in arrival order, none stamped at or before an IMU sample that arrived before
-    it (it would be late), and the queue of samples ahead of the IMU never reaching ``max_pending``."""
+def _effective(ts: FloatArray, arrived_after: IntArray, t_imu: FloatArray, gated: npt.NDArray[np.bool_],
+               max_pending: int) -> tuple[FloatArray, IntArray] | None:
+    """When each sample of a stream takes effect in the streaming form, and the IMU sample each late one
+    arrived after; None when that form's queue does something the batch form does not model.
+
+    A sample stamped at or before an IMU sample that arrived before it is late: the streaming form takes
+    it at its next step, so it is in effect from just after that IMU sample's time (its age still counts
+    from its timestamp). Finite timestamps must be non-decreasing in arrival order, and the queue of
+    samples ahead of the IMU must never reach ``max_pending`` (where the streaming form folds samples)."""
+    eff = ts.copy()
     fin = np.isfinite(ts)
-    ts, arrived_after = ts[fin], arrived_after[fin]
-    if ts.size == 0:
-        return True
-    if np.any(np.diff(ts) < 0.0):
-        return False
+    tsf, arr = ts[fin], arrived_after[fin]
+    if tsf.size == 0:
+        return eff, np.zeros(0, dtype=np.int64)
+    if np.any(np.diff(tsf) < 0.0):
+        return None
     # the latest IMU time that had arrived before each input sample (IMU times are non-decreasing here)
-    t_before = np.where(arrived_after > 0, t_imu[np.maximum(arrived_after - 1, 0)], -np.inf)
+    t_before = np.where(arr > 0, t_imu[np.maximum(arr - 1, 0)], -np.inf)
     t_before = np.where(np.isfinite(t_before), t_before, -np.inf)
-    if np.any(ts <= t_before):
-        return False
+    late = tsf <= t_before
+    ef = np.where(late, np.nextafter(t_before, np.inf), tsf)
+    if np.any(np.diff(ef) < 0.0):
+        return None
+    eff[fin] = ef
     # queue length just before each IMU sample that consumes (passes the gate): inputs that arrived before it
-    # minus those its predecessor consumed (timestamp <= its time)
+    # minus those the previous one took (in effect by its time)
     k = np.flatnonzero(gated)
     if k.size == 0:
-        return ts.size < max_pending
-    arrived = np.searchsorted(arrived_after, k, side="right")  # inputs with arrived_after <= k: before IMU k
-    consumed_prev = np.concatenate(([0], np.searchsorted(ts, t_imu[k[:-1]], side="right")))
-    return bool(np.all(arrived - consumed_prev < max_pending))
+        ok = ef.size < max_pending
+    else:
+        arrived = np.searchsorted(arr, k, side="right")  # inputs with arrived_after <= k: before IMU k
+        taken_prev = np.concatenate(([0], np.searchsorted(ef, t_imu[k[:-1]], side="right")))
+        ok = bool(np.all(arrived - taken_prev < max_pending))
+    return (eff, (arr[late] - 1).astype(np.int64)) if ok else None
 
 
 def streaming_only(params: EstimatorParams) -> str | None:
@@ -219,6 +246,7 @@ def run_batch(vehicle: VehicleParams, config: PipelineConfig, segments: list[Seg
                 calib.reset_phase()
         user = estimate_batch(kind, vehicle, up, seg.inputs, calibrator=calib)
         raw = estimate_batch(EstimatorKind.HYBRID, vehicle, rp, seg.inputs)
+        _check_late_motors(seg, user, raw)
         st = user.stats
         if i and running:  # the reset ended a run (StreamingEstimator._reset_run counts it)
             st = replace(st, resets=st.resets + 1)
@@ -231,6 +259,19 @@ def run_batch(vehicle: VehicleParams, config: PipelineConfig, segments: list[Seg
         n_seen = _supervise(pipe, raw, seg, events, det, progress, n_seen, n_total)
     return RunResult(events, np.vstack(rows) if rows else np.zeros((0, 7)), np.array(det, dtype=float).reshape(-1, 3),
                      cal, _sum_stats(stats), status)
+
+
+def _check_late_motors(seg: Segment, *results: BatchResult) -> None:
+    """A late motor-output sample is applied from the estimator's last accepted step (streaming) or from the
+    IMU sample it arrived after (batch): the same when that sample was accepted, or when no run had started
+    yet (the run's start takes the command in effect). Raises NotBatchable otherwise."""
+    if seg.late_motor_after.size == 0:
+        return
+    for r in results:
+        started = np.cumsum(r.accepted | (r.reject_code == _GAP_CODE)) > 0
+        k = seg.late_motor_after
+        if not np.all(r.accepted[k] | ~started[k]):
+            raise NotBatchable("a motor-output sample arrived late after a rejected IMU sample")
 
 
 def _supervise(pipe: Pipeline, raw: BatchResult, seg: Segment, events: list[Event],

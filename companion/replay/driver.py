@@ -48,6 +48,7 @@ from companion.core.supervision.events import CollisionEvent, Event, LandingEven
 from companion.core.supervision.supervisor import FlightPhase, Supervisor, SupervisorParams
 from companion.core.vehicle import VehicleParams
 from companion.replay.batchrun import (
+    NotBatchable,
     RunResult,
     Segment,
     run_batch,
@@ -300,7 +301,7 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
             assert stream is not None
             segments = segments_from_tlog(stream, base_params)
         engine = "batch" if segments is not None else \
-            "streaming (a .tlog with inputs that arrived late: the batch form would not reproduce it)"
+            "streaming (a .tlog whose input queues the batch form does not model)"
 
     # ---- thrust scale: the prior from the autopilot's hover thrust, then the log's hover windows
     prior = 1.0
@@ -313,9 +314,14 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
     n_total = len(data.imu)
 
     def run(scale: float) -> RunResult:
+        nonlocal segments, engine
         pc = PipelineConfig(est_kind, replace(base_params, thrust_scale=scale), sup)
         if segments is not None:
-            return run_batch(vehicle, pc, segments, progress, n_total)
+            try:
+                return run_batch(vehicle, pc, segments, progress, n_total)
+            except NotBatchable as e:
+                segments = None
+                engine = f"streaming ({e})"
         return _run_pipeline(vehicle, pc, samples, progress, n_total)
 
     if cfg is not None and cfg.sets("estimator.thrust_scale"):

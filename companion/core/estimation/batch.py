@@ -72,6 +72,13 @@ class BatchInputs:
     pos_t_s: FloatArray | None = None  # (Np,)
     vel_ned: FloatArray | None = None  # (Np, 3) m/s
     pos_ned: FloatArray | None = None  # (Np, 3) m (only checked for finiteness)
+    # when each sample takes effect, if later than its timestamp (None: at its timestamp). A sample that
+    # reached the streaming estimator after an IMU sample stamped at or after its own time (a late sample)
+    # is only taken at the next step; its age still counts from its timestamp. Non-decreasing, >= the
+    # timestamps.
+    att_from_t_s: FloatArray | None = None  # (Na,)
+    motor_from_t_s: FloatArray | None = None  # (Nm,)
+    pos_from_t_s: FloatArray | None = None  # (Np,)
 
     def __post_init__(self) -> None:
         n = _f(self.imu_t_s, (-1,), "imu_t_s").shape[0]
@@ -86,6 +93,9 @@ class BatchInputs:
         if ns:
             _f(self.thrust_n, (ns,), "thrust_n")
         npos = _f(self.pos_t_s, (-1,), "pos_t_s").shape[0]
+        for name, count in (("att_from_t_s", na), ("motor_from_t_s", nm), ("pos_from_t_s", npos)):
+            if getattr(self, name) is not None:
+                _f(getattr(self, name), (count,), name)
         if npos:
             _f(self.vel_ned, (npos, 3), "vel_ned")
             if self.pos_ned is not None:
@@ -177,15 +187,21 @@ def _check_sorted(t: FloatArray, name: str) -> None:
         raise ValueError(f"{name} timestamps must be non-decreasing; split the log at reboots (split_at_reboots)")
 
 
-def _held(stream_t: FloatArray, t: FloatArray, max_age: float) -> tuple[IntArray, BoolArray]:
-    """Index of the sample in effect at each ``t`` (ZOH, latest with ts <= t) and its freshness."""
-    if stream_t.shape == t.shape and np.array_equal(stream_t, t):  # stamped with the IMU (common)
+def _held(stream_t: FloatArray, t: FloatArray, max_age: float,
+          stamp: FloatArray | None = None) -> tuple[IntArray, BoolArray]:
+    """Index of the sample in effect at each ``t`` (ZOH, latest in effect at or before t) and its freshness.
+
+    ``stream_t``: when each sample takes effect; ``stamp``: its timestamp, for the age (default the same)."""
+    if stamp is None:
+        stamp = stream_t
+    if stream_t.shape == t.shape and np.array_equal(stream_t, t) and (stamp is stream_t or np.array_equal(stamp, t)):
+        # stamped with the IMU (common)
         return np.arange(t.shape[0]), np.ones(t.shape[0], dtype=bool)
     j = np.searchsorted(stream_t, t, side="right") - 1
     ok = j >= 0
     jj = np.where(ok, j, 0)
     if stream_t.size:
-        age = t - stream_t[jj]
+        age = t - stamp[jj]
         ok &= (age >= 0.0) & (age <= max_age)
     else:
         ok[:] = False
@@ -373,15 +389,25 @@ def _rot_t(R: FloatArray, v: FloatArray) -> FloatArray:
 
 @dataclass(frozen=True, slots=True)
 class _Channel:
-    """An input-wrench stream: timestamps, raw values, allocation, raw -> commanded speeds."""
+    """An input-wrench stream: when each sample takes effect, raw values, allocation, raw -> commanded speeds,
+    and the timestamps (for the age)."""
 
     t: FloatArray
     raw: FloatArray
     B: FloatArray
     to_cmd: Callable[[FloatArray], FloatArray]
+    stamp: FloatArray
 
     def cmd(self, i0: int, i1: int) -> FloatArray:
         return self.to_cmd(self.raw[i0:i1])
+
+
+def _from(from_t: npt.ArrayLike | None, t: FloatArray) -> FloatArray:
+    """When each sample takes effect: ``from_t`` if given (never before its timestamp), else its timestamp."""
+    if from_t is None:
+        return t
+    f = np.asarray(from_t, dtype=float)
+    return np.where(f > t, f, t)
 
 
 class _Streams:
@@ -403,8 +429,10 @@ class _Streams:
         self.renorm = int(renorm.sum())
         qn = np.where(renorm[:, None], q / np.where(n > 0, n, 1.0)[:, None], q)
         self.att_t = t[good]
+        self.att_from = _from(inp.att_from_t_s, t)[good]
         self.q = qn[good]
         _check_sorted(self.att_t, "attitude")
+        _check_sorted(self.att_from, "attitude (in effect from)")
 
         B_m, B_s = allocations(vehicle, p.input_model, p.thrust_scale)
         self.channels: list[_Channel] = []
@@ -427,13 +455,15 @@ class _Streams:
             self._count(RejectReason.NON_FINITE, ~fin)
             self._count(RejectReason.WRONG_SIZE, fin & ~wide)
             keep = fin & wide
+            mf = _from(inp.motor_from_t_s if mt.size else None, mt)
             if not keep.all():
-                mt, mo = mt[keep], mo[keep]
+                mt, mo, mf = mt[keep], mo[keep], mf[keep]
             if width < need:
                 mo = np.zeros((0, need))
             _check_sorted(mt, "motor output")
+            _check_sorted(mf, "motor output (in effect from)")
             # commanded speeds are computed per block (Channel.cmd): no stream-sized temporaries
-            self.channels.append(_Channel(mt, mo, B_m, lambda o: motor_commands_batch(vehicle, o)))
+            self.channels.append(_Channel(mf, mo, B_m, lambda o: motor_commands_batch(vehicle, o), mt))
         if B_s is not None:
             st = np.asarray(inp.setpoint_t_s if inp.setpoint_t_s is not None else np.zeros(0), dtype=float)
             th = np.asarray(inp.thrust_n if st.size else np.zeros(0), dtype=float)
@@ -443,7 +473,7 @@ class _Streams:
             self._count(RejectReason.OUT_OF_RANGE, fin & ~rng)
             st, th = st[rng], th[rng]
             _check_sorted(st, "setpoint")
-            self.channels.append(_Channel(st, th, B_s, lambda x: setpoint_command_batch(vehicle, x)))
+            self.channels.append(_Channel(st, th, B_s, lambda x: setpoint_command_batch(vehicle, x), st))
         # position
         pt = np.asarray(inp.pos_t_s if inp.pos_t_s is not None else np.zeros(0), dtype=float)
         pv = np.asarray(inp.vel_ned if pt.size else np.zeros((0, 3)), dtype=float).reshape(-1, 3)
@@ -453,8 +483,10 @@ class _Streams:
         self._count(RejectReason.NON_FINITE, ~fin)
         self._count(RejectReason.OUT_OF_RANGE, fin & ~rng)
         self.pos_t = pt[rng]
+        self.pos_from = _from(inp.pos_from_t_s if pt.size else None, pt)[rng]
         self.vel = pv[rng]
         _check_sorted(self.pos_t, "position")
+        _check_sorted(self.pos_from, "position (in effect from)")
 
     def _count(self, reason: RejectReason, mask: BoolArray) -> None:
         self.rej_inputs[reason] += int(np.count_nonzero(mask))
@@ -511,13 +543,13 @@ def _estimate_batch(k: EstimatorKind, vehicle: VehicleParams, p: EstimatorParams
     _check_sorted(to, "IMU")
 
     # 2. freshness of each stream at each IMU time; the first failing one names the reason
-    ja, fresh = _held(st.att_t, to, g.max_age_attitude_s)
+    ja, fresh = _held(st.att_from, to, g.max_age_attitude_s, st.att_t)
     stale = np.full(io.shape[0], _CODE[RejectReason.STALE_ATTITUDE])
     for ch in st.channels:
-        _, fc = _held(ch.t, to, g.max_age_input_s)
+        _, fc = _held(ch.t, to, g.max_age_input_s, ch.stamp)
         stale[fresh & ~fc] = _CODE[RejectReason.STALE_INPUT]
         fresh &= fc
-    jp, fp = _held(st.pos_t, to, g.max_age_position_s)
+    jp, fp = _held(st.pos_from, to, g.max_age_position_s, st.pos_t)
     needs_vel = k is EstimatorKind.MOMENTUM
     if needs_vel:
         stale[fresh & ~fp] = _CODE[RejectReason.STALE_VELOCITY]

@@ -157,22 +157,24 @@ def test_touchdown_confirms_a_landing_and_reports_inconsistency() -> None:
 
 # ------------------------------------------------------------------- contacts
 def test_contact_starts_and_ends_with_hysteresis() -> None:
-    c = ContactTracker(PAPER.hull, SETTINGS, f_contact_n=0.4, contact_on_s=0.25, contact_off_s=0.25)
+    c = ContactTracker(PAPER.hull, SETTINGS, f_contact_n=0.4, contact_on_s=0.25, contact_off_s=0.25,
+                       sigma_ratio=5.0, level_tau_s=1.0)
     out: list[Event] = []
     f_push = (-1.0, 0.0, 0.0)
     m_push = tuple(np.cross((0.27, 0.0, 0.0), f_push))
     for k in range(300):
-        c.step(1.0 + k * 1e-3, f_push, m_push, ID_Q, out)  # type: ignore[arg-type]
+        c.step(1.0 + k * 1e-3, 1e-3, f_push, m_push, ID_Q, Z3, Z3, out)  # type: ignore[arg-type]
     assert c.in_contact and [e.type for e in out] == [EventType.CONTACT_START]
     assert out[0].t_s == 1.0
     np.testing.assert_allclose(out[0].contact_point_b, (0.27, 0.0, 0.0), atol=1e-9)  # type: ignore[attr-defined]
     for k in range(300):
-        c.step(2.0 + k * 1e-3, (-0.3, 0.0, 0.0), Z3, ID_Q, out)  # below f_contact but above half: still on
+        # below f_contact but above half: still on
+        c.step(2.0 + k * 1e-3, 1e-3, (-0.3, 0.0, 0.0), Z3, ID_Q, Z3, Z3, out)
     assert c.in_contact
     for k in range(300):
-        c.step(3.0 + k * 1e-3, Z3, Z3, ID_Q, out)
+        c.step(3.0 + k * 1e-3, 1e-3, Z3, Z3, ID_Q, Z3, Z3, out)
     assert not c.in_contact and out[-1].type is EventType.CONTACT_END and out[-1].t_s == 3.0
-    c.end(4.0, Z3, Z3, ID_Q, out)  # idempotent
+    c.end(4.0, ID_Q, out)  # idempotent
     assert len(out) == 2
 
 

@@ -83,14 +83,6 @@ class CollisionEvent:
     hull_miss_m: float  # 0 when the line of action meets the hull
     detection_signal_n: float  # peak band-passed force at detection
     settings: SupervisorSettings
-    # the normal's honesty (docs/THEORY.md, "Frictional impacts"): plane_normal_ned is the impulse direction,
-    # which friction tilts by up to atan(mu) off the true normal; these bound how far
-    normal_uncertainty_deg: float = math.nan  # the true normal lies within this angle of plane_normal_ned
-    impulse_direction_ned: Vec3 = (math.nan, math.nan, math.nan)
-    friction_angle_deg: float = math.nan  # angle between the impulse and plane_normal_ned (0: the impulse's)
-    friction_angle_max_deg: float = math.nan  # the largest tilt of an admissible normal from the impulse
-    slip_speed_m_s: float = math.nan  # the contact point's pre-impact speed across the impulse (nan: no velocity)
-    friction_regime: str = "unknown"  # none (friction_max 0) | unknown (no velocity: the cone) | bounded
     type: EventType = EventType.COLLISION
 
 
@@ -99,12 +91,15 @@ class ContactEvent:
     """A sustained contact (a push, a lean on a surface): start (``type=CONTACT_START``) or end."""
 
     t_s: float
-    force_ned: Vec3  # low-passed external force at the event, N
-    torque_ned: Vec3
+    force_ned: Vec3  # this contact's own force (low-passed, the wind's and the other open contacts' removed), N
+    torque_ned: Vec3  # this contact's own torque, N m
     contact_point_b: Vec3 | None
     duration_s: float  # 0 at the start
     settings: SupervisorSettings
     type: EventType = EventType.CONTACT_START
+    contact_id: int = 0  # numbers the contacts of a supervisor's life from 1; a start and its end share it
+    open_contacts: int = 0  # contacts open after this event (a start on top of a sustained contact: >= 2)
+    aero_force_ned: Vec3 = (0.0, 0.0, 0.0)  # the aerodynamic force estimate at the event, N (not in force_ned)
 
 
 @dataclass(frozen=True, slots=True)

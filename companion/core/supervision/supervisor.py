@@ -15,7 +15,9 @@ One unit per concern, composed here in a fixed order per sample:
 - :class:`~companion.core.supervision.detection.CollisionDetector`: (18) with hysteresis and re-arm;
 - :class:`~companion.core.supervision.impact.ImpactTracker`: the isolation window, (19), the
   :class:`Detection` for reflexes, then the pulse and the classified :class:`CollisionEvent`;
-- :class:`~companion.core.supervision.contacts.ContactTracker`: sustained contacts;
+- :class:`~companion.core.supervision.aero.AeroEstimator`: the online wind and the aerodynamic force;
+- :class:`~companion.core.supervision.contacts.ContactTracker`: sustained contacts apart from the wind,
+  overlapping ones each its own;
 - :class:`~companion.core.supervision.contact_map.ContactMap`: every located collision's plane.
 """
 
@@ -26,12 +28,12 @@ import math
 from dataclasses import dataclass
 
 from companion.core.frames import Quat, Vec3
+from companion.core.supervision.aero import AeroEstimator
 from companion.core.supervision.contact_map import ContactMap
 from companion.core.supervision.contacts import ContactTracker
 from companion.core.supervision.detection import CollisionDetector, threshold_ratio
 from companion.core.supervision.events import Event, EventType, FaultEvent, FaultKind, SupervisorSettings
 from companion.core.supervision.filters import WrenchFilters
-from companion.core.supervision.friction_normal import MU_MAX_DEFAULT
 from companion.core.supervision.impact import Detection, ImpactTracker, RawSample
 from companion.core.supervision.phase import FlightPhase, PhaseTracker
 from companion.core.vehicle import VehicleParams
@@ -40,7 +42,6 @@ log = logging.getLogger(__name__)
 
 POSITION_MAX_EXTRAPOLATION_S = 0.5  # a position older than this is used as it is, not moved by its velocity
 _IDENTITY: Quat = (1.0, 0.0, 0.0, 0.0)
-FRICTION_MAX_LIMIT = 2.0  # the simulator's and any plausible bumper's Coulomb coefficient stays below this
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,6 +61,13 @@ class SupervisorParams:
     k_contact_rad_s: float = 5.0
     contact_on_s: float = 0.25
     contact_off_s: float = 0.25
+    # wind is not touch (aero.py, contacts.py): the wind estimate follows the slow force on quiet samples with
+    # this time constant; a contact must stand out of the residual's measured spread by contact_sigma_ratio
+    wind_track_tau_s: float = 1.0
+    wind_spread_tau_s: float = 30.0
+    max_wind_m_s: float = 25.0
+    contact_sigma_ratio: float = 5.0
+    contact_level_tau_s: float = 1.0  # an open contact's force level follows a slowly changing push
     takeoff_load_frac: float = 0.1  # ground carries less than this fraction of the weight: lifted off
     takeoff_confirm_s: float = 0.05
     takeoff_climb_m: float = 0.03
@@ -71,24 +79,17 @@ class SupervisorParams:
     landing_max_tilt_deg: float = 15.0
     landing_max_lateral_frac: float = 0.25
     warmup_s: float = 0.05
-    # the highest Coulomb coefficient of the surfaces expected: an impact's normal is stated within the
-    # friction cone atan(friction_max), narrowed by the contact point's approach and rebound
-    # (friction_normal.py); 0 takes every impact for frictionless (the paper's model: the normal is the
-    # impulse direction)
-    friction_max: float = MU_MAX_DEFAULT
 
     def __post_init__(self) -> None:
         if not self.retrigger_ratio >= 1.0:
             raise ValueError(f"SupervisorParams.retrigger_ratio must be >= 1, got {self.retrigger_ratio!r}")
         for name in ("k_detect_rad_s", "k_baseline_rad_s", "rearm_s", "isolation_window_s", "f_contact_n",
                      "k_contact_rad_s", "contact_on_s", "contact_off_s", "takeoff_confirm_s",
-                     "landing_confirm_s", "ground_gate_m", "pulse_window_max_s", "freeze_max_s"):
+                     "landing_confirm_s", "ground_gate_m", "pulse_window_max_s", "freeze_max_s", "wind_track_tau_s",
+                     "wind_spread_tau_s", "max_wind_m_s", "contact_sigma_ratio", "contact_level_tau_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"SupervisorParams.{name} must be a finite number > 0, got {v!r}")
-        if not (math.isfinite(self.friction_max) and 0.0 <= self.friction_max <= FRICTION_MAX_LIMIT):
-            raise ValueError(f"SupervisorParams.friction_max must be in [0, {FRICTION_MAX_LIMIT}], "
-                             f"got {self.friction_max!r}")
         if len(self.f_c_n) != 3 or not all(math.isfinite(x) and x > 0 for x in self.f_c_n):
             raise ValueError(f"SupervisorParams.f_c_n must be three finite numbers > 0, got {self.f_c_n!r}")
         if self.k_baseline_rad_s >= self.k_detect_rad_s:
@@ -113,10 +114,14 @@ class Supervisor:
             ground_gate_m=p.ground_gate_m, default_ground_z_ned_m=p.default_ground_z_ned_m,
             landing_max_tilt_deg=p.landing_max_tilt_deg, landing_max_lateral_frac=p.landing_max_lateral_frac)
         self.detector = CollisionDetector(p.rearm_s, p.retrigger_ratio)
-        self.impacts = ImpactTracker(vehicle, p.f_c_n, p.isolation_window_s, p.pulse_window_max_s, self.settings,
-                                     p.friction_max)
+        self.impacts = ImpactTracker(vehicle, p.f_c_n, p.isolation_window_s, p.pulse_window_max_s, self.settings)
         self.contacts = ContactTracker(vehicle.hull, self.settings, f_contact_n=p.f_contact_n,
-                                       contact_on_s=p.contact_on_s, contact_off_s=p.contact_off_s)
+                                       contact_on_s=p.contact_on_s, contact_off_s=p.contact_off_s,
+                                       sigma_ratio=p.contact_sigma_ratio, level_tau_s=p.contact_level_tau_s)
+        d = vehicle.drag_lin_b
+        self.aero = AeroEstimator((float(d[0]), float(d[1]), float(d[2])), k_slow_rad_s=p.k_contact_rad_s,
+                                  track_tau_s=p.wind_track_tau_s, spread_tau_s=p.wind_spread_tau_s,
+                                  max_wind_m_s=p.max_wind_m_s)
         self.counters = {t: 0 for t in EventType}
         self.reset()
 
@@ -130,15 +135,10 @@ class Supervisor:
         self.detector.reset()
         self.impacts.reset()
         self.contacts.reset()
+        self.aero.reset()
 
     def drain_detections(self) -> list[Detection]:
         return self.impacts.drain_detections()
-
-    def thrust_model_changed(self) -> None:
-        """The per-sample force's thrust model changed (a learned model applied, docs/ESTIMATION.md): the slow
-        states restart from the detection filter's force, as after a take-off, so the disappearance of the
-        bias it removed is not taken for a force (call once the detection filter has settled on the new one)."""
-        self.filters.restart_from_detection()
 
     # --------------------------------------------------------------- main step
     def step(self, t_s: float, dt_s: float, force_ned: Vec3, torque_b: Vec3, q_ned_b: Quat,
@@ -195,10 +195,10 @@ class Supervisor:
                 # the ground's load is gone: restart the detection and contact filters from here, so
                 # its disappearance is not taken for a force
                 filters.restart_from_detection()
+                self.aero.restart()
         else:
             self._step_airborne(t_s, dt_s, force_ned, torque_b, q_ned_b, pos_ned, vel_ned, band, out)
         self._prev_raw = (t_s, force_ned, torque_b, q_ned_b)
-        self.impacts.note(t_s, q_ned_b, vel_ned, pos_t_s if vel_ned is not None else None)
         for ev in out:
             self.counters[ev.type] += 1
         return out
@@ -213,15 +213,13 @@ class Supervisor:
             impacts.drop()
             filters.unfreeze()
             if self.phases.touchdown(t_s, onset, filters.f_slow, vel, q, pos, out):
-                self.contacts.end(t_s, filters.f_slow, filters.m_slow, self._q_last(), out)
+                self.contacts.end(t_s, self._q_last(), out, self.aero.aero_force_ned)
             else:
                 self.detector.armed = False
             return
         # ---- collision detection (18), with hysteresis and re-arm
         ratio = threshold_ratio(band, self.p.f_c_n)
-        fb = filters.f_base
-        fresh = threshold_ratio((f_ned[0] - fb[0], f_ned[1] - fb[1], f_ned[2] - fb[2]), self.p.f_c_n)
-        if self.detector.update(t_s, ratio, impacts.impact is not None, fresh):
+        if self.detector.update(t_s, ratio, impacts.impact is not None):
             sig = math.sqrt(band[0] ** 2 + band[1] ** 2 + band[2] ** 2)
             impacts.start(t_s, dt_s, q, pos, vel, sig, self._prev_raw, filters)
         if impacts.impact is not None:
@@ -229,8 +227,14 @@ class Supervisor:
                                  out)
             if ev is not None and math.isfinite(ev.plane_point_ned[0]):
                 self.map.add(ev.t_s, ev.plane_point_ned, ev.plane_normal_ned, ev.surface_class.value)
-        # ---- sustained contact
-        self.contacts.step(t_s, filters.f_slow, filters.m_slow, self._q_last(), out)
+        # ---- sustained contact, apart from the wind: only quiet samples teach the wind estimate
+        q_last = self._q_last()
+        aero = self.aero
+        f_slow = filters.f_slow
+        r = aero.residual(t_s, dt_s, f_slow, q_last, vel)
+        if self.contacts.step(t_s, dt_s, r, filters.m_slow, q_last, aero.spread_ned, aero.aero_force_ned, out) \
+                and impacts.impact is None:
+            aero.learn(t_s, f_slow, q_last, r)
 
     def _q_last(self) -> Quat:
         """The previous sample's attitude (the slow wrench's last rotation)."""
@@ -248,6 +252,16 @@ class Supervisor:
     @property
     def in_contact(self) -> bool:
         return self.contacts.in_contact
+
+    @property
+    def aero_force_ned(self) -> Vec3:
+        """The aerodynamic force estimate (N, NED): drag on the air-relative velocity with the online wind."""
+        return self.aero.aero_force_ned
+
+    @property
+    def wind_ned(self) -> Vec3:
+        """The online wind estimate (m/s, NED; see aero.py)."""
+        return self.aero.wind_ned
 
     @property
     def detection_signal_ned(self) -> Vec3:

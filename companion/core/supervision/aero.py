@@ -1,0 +1,146 @@
+"""The aerodynamic part of the slow external force: drag on the air-relative velocity, with an online wind.
+
+The supervisor's per-sample force holds the vehicle's whole drag (the per-sample estimator subtracts none):
+with the vehicle file's linear body drag ``D = diag(d)``,
+
+    f_aero_ned = R D R^T (w_ned - v_ned)
+
+for the wind ``w_ned`` and the ground velocity ``v_ned`` (LOCAL_POSITION_NED). Every quiet sample (no
+contact open or pending, no impact being measured) gives the wind that would explain the whole slow force,
+
+    w_implied = v + R D^{-1} R^T f_slow,
+
+and the wind estimate follows it with the time constant ``track_tau_s`` (a running mean for the first
+``track_tau_s`` after a start or a take-off), bounded at ``max_wind_m_s`` (when every axis has a drag
+model). What the wind cannot explain, ``r = f_slow - f_aero``, is the residual a contact shows in.
+
+Gusts are not all slow: Dryden turbulence has a ``1/omega^2`` tail above ``V/L``, so the residual of a
+tracked wind keeps a random wander whose size grows with the wind and the airframe's drag. Its spread is
+measured on quiet samples (``spread_ned``: the per-axis RMS over ``spread_tau_s``): a contact must stand out
+of it (:mod:`companion.core.supervision.contacts`). A contact differs from that wander by being a step that
+holds: its force appears within a fraction of a second and stays, while the tracker is frozen.
+
+The velocity is low-passed with the same first-order filter as the slow force (``k_slow_rad_s``), so the
+two are compared at the same lag. Without a velocity the vehicle is taken as still. An axis whose drag
+coefficient is not positive carries no drag model: along it the tracked quantity is the slow force itself
+(the estimate is then a slowly varying force, not a wind).
+
+Nothing here is the simulator's: the wind is estimated from the external force, the attitude and the
+ground velocity alone (docs/SUPERVISION.md, "Wind is not touch").
+"""
+
+from __future__ import annotations
+
+import math
+
+from companion.core.frames import Mat3, Quat, Vec3, mat_t_vec_f, mat_vec_f, rot_f
+
+_Z3: Vec3 = (0.0, 0.0, 0.0)
+
+
+class AeroEstimator:
+    """Online wind and aerodynamic force from the slow external force (one airborne sample at a time)."""
+
+    __slots__ = ("_alpha_dt", "_alphas", "_bounded", "_d", "_dinv", "_k_slow", "_t_start", "aero_force_ned",
+                 "max_wind_m_s", "spread_tau_s", "track_tau_s", "v_slow_ned", "var_ned", "wind_ned")
+
+    def __init__(self, drag_b: Vec3, *, k_slow_rad_s: float, track_tau_s: float, spread_tau_s: float,
+                 max_wind_m_s: float) -> None:
+        for name, v in (("k_slow_rad_s", k_slow_rad_s), ("track_tau_s", track_tau_s),
+                        ("spread_tau_s", spread_tau_s), ("max_wind_m_s", max_wind_m_s)):
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"AeroEstimator.{name} must be a finite number > 0, got {v!r}")
+        if len(drag_b) != 3 or not all(math.isfinite(x) and x >= 0.0 for x in drag_b):
+            raise ValueError(f"AeroEstimator: drag coefficients must be three finite numbers >= 0, got {drag_b!r}")
+        self._d: Vec3 = (float(drag_b[0]), float(drag_b[1]), float(drag_b[2]))
+        # 0: no drag model along that body axis (the slow force is tracked as it is)
+        self._dinv: Vec3 = (1.0 / self._d[0] if self._d[0] > 0.0 else 0.0,
+                            1.0 / self._d[1] if self._d[1] > 0.0 else 0.0,
+                            1.0 / self._d[2] if self._d[2] > 0.0 else 0.0)
+        self._bounded = all(x > 0.0 for x in self._d)  # a wind in m/s on every axis: bounded at max_wind_m_s
+        self._k_slow = k_slow_rad_s
+        self.track_tau_s = track_tau_s
+        self.spread_tau_s = spread_tau_s
+        self.max_wind_m_s = max_wind_m_s
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the wind and the spread (a new run)."""
+        self.wind_ned: Vec3 = _Z3  # m/s (along a drag-less axis: N)
+        self.aero_force_ned: Vec3 = _Z3  # N, the aerodynamic force at the last sample
+        self.v_slow_ned: Vec3 = _Z3
+        self.var_ned: Vec3 = _Z3  # per-axis mean square of the quiet residual, N^2
+        self._t_start = math.nan  # first sample of the current tracking (nan: not started)
+        self._alpha_dt = math.nan
+        self._alphas = (0.0, 0.0, 0.0)  # velocity low-pass, wind tracker, spread
+
+    def restart(self) -> None:
+        """A new flight (after a take-off): the wind is learnt again from its first samples; the spread is
+        the air's and is kept."""
+        self._t_start = math.nan
+
+    @property
+    def spread_ned(self) -> Vec3:
+        """Per-axis RMS of the residual on quiet samples, N."""
+        v = self.var_ned
+        return (math.sqrt(v[0]), math.sqrt(v[1]), math.sqrt(v[2]))
+
+    def residual(self, t_s: float, dt_s: float, f_slow_ned: Vec3, q_ned_b: Quat, vel_ned: Vec3 | None) -> Vec3:
+        """The slow force minus the aerodynamic force of the current wind estimate (N, NED); also updates
+        :attr:`aero_force_ned` and the slow velocity. Starts the tracker on its first sample."""
+        if dt_s != self._alpha_dt:
+            self._alpha_dt = dt_s
+            self._alphas = (-math.expm1(-self._k_slow * dt_s), -math.expm1(-dt_s / self.track_tau_s),
+                            -math.expm1(-dt_s / self.spread_tau_s))
+        a_v = self._alphas[0]
+        vs = self.v_slow_ned
+        if vel_ned is not None:
+            vs = self.v_slow_ned = (vs[0] + a_v * (vel_ned[0] - vs[0]), vs[1] + a_v * (vel_ned[1] - vs[1]),
+                                    vs[2] + a_v * (vel_ned[2] - vs[2]))
+        R = rot_f(q_ned_b)
+        if not math.isfinite(self._t_start):
+            self._t_start = t_s
+            self.wind_ned = self._implied(R, f_slow_ned, vs)
+        fa = self.aero_force_ned = self._force(R, self.wind_ned, vs)
+        return (f_slow_ned[0] - fa[0], f_slow_ned[1] - fa[1], f_slow_ned[2] - fa[2])
+
+    def learn(self, t_s: float, f_slow_ned: Vec3, q_ned_b: Quat, r_ned: Vec3) -> None:
+        """A quiet sample (no contact open or pending, no impact): the wind follows the slow force, the spread
+        takes the residual ``r_ned`` that :meth:`residual` returned for it."""
+        _, a_w, a_s = self._alphas
+        elapsed = t_s - self._t_start
+        if elapsed < self.track_tau_s:  # a running mean until the time constant is reached
+            a_w = max(a_w, self._alpha_dt / (elapsed + self._alpha_dt))
+        w = self.wind_ned
+        wi = self._implied(rot_f(q_ned_b), f_slow_ned, self.v_slow_ned)
+        w = (w[0] + a_w * (wi[0] - w[0]), w[1] + a_w * (wi[1] - w[1]), w[2] + a_w * (wi[2] - w[2]))
+        n = math.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2)
+        if self._bounded and n > self.max_wind_m_s:
+            s = self.max_wind_m_s / n
+            w = (w[0] * s, w[1] * s, w[2] * s)
+        self.wind_ned = w
+        if self.spread_tau_s > elapsed:
+            a_s = max(a_s, self._alpha_dt / (elapsed + self._alpha_dt))
+        v = self.var_ned
+        self.var_ned = (v[0] + a_s * (r_ned[0] ** 2 - v[0]), v[1] + a_s * (r_ned[1] ** 2 - v[1]),
+                        v[2] + a_s * (r_ned[2] ** 2 - v[2]))
+
+    # ------------------------------------------------------------------ the drag model
+    def _implied(self, R: Mat3, f_ned: Vec3, v_ned: Vec3) -> Vec3:
+        """The wind that explains ``f_ned`` at ground velocity ``v_ned``: v + R D^-1 R^T f (a drag-less body
+        axis keeps the force itself)."""
+        fb = mat_t_vec_f(R, f_ned)
+        vb = mat_t_vec_f(R, v_ned)
+        d, di = self._d, self._dinv
+        return mat_vec_f(R, (vb[0] + di[0] * fb[0] if d[0] > 0.0 else fb[0],
+                             vb[1] + di[1] * fb[1] if d[1] > 0.0 else fb[1],
+                             vb[2] + di[2] * fb[2] if d[2] > 0.0 else fb[2]))
+
+    def _force(self, R: Mat3, w_ned: Vec3, v_ned: Vec3) -> Vec3:
+        """The aerodynamic force R D R^T (w - v) (a drag-less body axis: the tracked force itself)."""
+        wb = mat_t_vec_f(R, w_ned)
+        vb = mat_t_vec_f(R, v_ned)
+        d = self._d
+        return mat_vec_f(R, (d[0] * (wb[0] - vb[0]) if d[0] > 0.0 else wb[0],
+                             d[1] * (wb[1] - vb[1]) if d[1] > 0.0 else wb[1],
+                             d[2] * (wb[2] - vb[2]) if d[2] > 0.0 else wb[2]))

@@ -40,6 +40,15 @@ from sim.trajectory import WaypointTrajectory
 
 log = logging.getLogger(__name__)
 
+# PX4's rule for entering OFFBOARD: a setpoint stream faster than this for at least this long
+OFFBOARD_STREAM_MIN_HZ = 2.0
+OFFBOARD_STREAM_MIN_S = 1.0
+OFFBOARD_LOSS_TIMEOUT_S = 1.0  # PX4 COM_OF_LOSS_T
+# in OFFBOARD the setpoint-loss timer is checked at least this often (the simulator's blocks end there)
+OFFBOARD_CHECK_PERIOD_S = 0.004
+# ArduPilot GUIDED climb rate: the altitude target restarts from the vehicle after a gap longer than this
+CLIMB_RESTART_GAP_S = 0.05
+
 
 class FlightMode(Enum):
     """Autopilot modes (the MAVLink endpoint maps them onto PX4 / ArduPilot numbers)."""
@@ -131,7 +140,10 @@ class Autopilot:
         self.mode = FlightMode.MANUAL
         self.landed = True
         self.offboard = OffboardSetpoint()
-        self.offboard_loss_timeout_s = 1.0  # PX4 COM_OF_LOSS_T
+        self.offboard_loss_timeout_s = OFFBOARD_LOSS_TIMEOUT_S
+        self.offboard_stream_min_hz = OFFBOARD_STREAM_MIN_HZ
+        self.offboard_stream_min_s = OFFBOARD_STREAM_MIN_S
+        self._stream_start_t = -1.0  # when the current unbroken setpoint stream began; < 0: none
         self.offboard_loss_mode = FlightMode.HOLD
         self.offboard_losses = 0
         # position-control references
@@ -148,6 +160,9 @@ class Autopilot:
         self._thrust_n = 0.0
         self._land_timer_s = 0.0
         self._last_t = 0.0
+        # ArduPilot GUIDED climb-rate control: its altitude target and when it last ran (< 0: never)
+        self._climb_z_d = 0.0
+        self._climb_last_t = -1.0
         self.mode_listeners: list = []  # callables(mode, armed) on every change
 
     # ------------------------------------------------------------------ commands
@@ -229,15 +244,10 @@ class Autopilot:
         return CommandResult.DENIED
 
     # offboard setpoint stream
-    offboard_stream_min_hz = 2.0
-    offboard_stream_min_s = 1.0
-
     def set_offboard(self, sp: OffboardSetpoint) -> None:
         if self._stream_start_t < 0 or sp.t_s - self.offboard.t_s > 1.0 / self.offboard_stream_min_hz:
             self._stream_start_t = sp.t_s
         self.offboard = sp
-
-    _stream_start_t = -1.0
 
     def offboard_stream_ok(self, t_s: float) -> bool:
         """PX4: setpoints faster than 2 Hz for at least 1 s before OFFBOARD is accepted."""
@@ -264,6 +274,15 @@ class Autopilot:
         self._thrust_n = self.vehicle.weight_n
 
     # ----------------------------------------------------------------- control
+    def next_event_t_s(self, t_s: float) -> float:
+        """The first time after ``t_s`` at which :meth:`update` must run again: the next position-loop
+        tick, or sooner in OFFBOARD (its setpoint-loss timer). Until then the control vector it filled
+        holds (the attitude loop runs in the kernel at every physics step)."""
+        nxt = self._next_pos_t if self._next_pos_t > t_s + 1e-9 else t_s + self.pos_period_s
+        if self.mode is FlightMode.OFFBOARD:
+            nxt = min(nxt, t_s + OFFBOARD_CHECK_PERIOD_S)
+        return nxt
+
     def update(self, est: EstimatedState, C: np.ndarray) -> None:
         """Fill the kernel's control vector for this physics step."""
         t = est.t_s
@@ -413,9 +432,6 @@ class Autopilot:
 
     # ------------------------------------------------ ArduPilot GUIDED (additions)
     # Used only by the MAVLink endpoint's ArduPilot personality; nothing above calls them.
-    _climb_z_d = 0.0
-    _climb_last_t = -1.0
-
     def engage_guided(self, t_s: float) -> CommandResult:
         """ArduPilot GUIDED / GUIDED_NOGPS: a setpoint takes effect at once (no PX4 prior-stream rule)."""
         if not self.armed or self.offboard.kind is SetpointKind.NONE:
@@ -427,7 +443,7 @@ class Autopilot:
         """Collective thrust (N) that tracks a climb rate, as ArduPilot's z controller does: the
         climb rate moves an altitude target (so 0 holds altitude); PD on it with the z gains of (5)."""
         z, vz = float(est.pos_ned[2]), float(est.vel_ned[2])
-        if self._climb_last_t < 0.0 or est.t_s - self._climb_last_t > 0.05:
+        if self._climb_last_t < 0.0 or est.t_s - self._climb_last_t > CLIMB_RESTART_GAP_S:
             self._climb_z_d = z  # (re)start: hold the altitude we are at
         self._climb_last_t = est.t_s
         vz_d = -climb_rate_m_s  # NED: down positive

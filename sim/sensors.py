@@ -122,6 +122,14 @@ class ImuModel:
     def noisy(self) -> bool:
         return self._noisy
 
+    def use_buffers(self, acc6: np.ndarray, gyro_bias: np.ndarray) -> None:
+        """Keep the sample accumulator and the gyro bias in the given arrays (views of the simulator's packed
+        kernel state, which reads the bias and adds to the accumulator), starting from their current values."""
+        acc6[:] = self.acc6
+        gyro_bias[:] = self.gyro_bias
+        self.acc6 = acc6
+        self.gyro_bias = gyro_bias
+
     @property
     def pending_steps(self) -> int:
         """Physics steps already integrated into the sample under way."""
@@ -151,7 +159,7 @@ class ImuModel:
         accel = accel + self.accel_bias + sa * self._noise.next3()
         gyro = gyro + self.gyro_bias + sg * self._noise.next3()
         self.accel_bias = self.accel_bias + self._rw_a * self._noise.next3()
-        self.gyro_bias = self.gyro_bias + self._rw_g * self._noise.next3()
+        self.gyro_bias[:] = self.gyro_bias + self._rw_g * self._noise.next3()  # in place: the kernel reads it
         return accel, gyro
 
 

@@ -22,7 +22,7 @@ from companion.core.frames import G_M_S2, euler_to_quat, quat_to_rot
 from companion.core.vehicle import VehicleParams
 from sim.autopilot import Autopilot, EstimatedState, FlightMode
 from sim.kernel import autopilot as autopilot_kernel
-from sim.kernel import contacts, integrator, layout
+from sim.kernel import contacts, integrator, layout, packing
 from sim.materials import Material, material
 from sim.scenario import ActionKind, InitialState, Scenario
 from sim.sensors import IMU_PROFILES, EstimateModel, ImuModel
@@ -116,7 +116,7 @@ class Simulator:
         self.X[layout.X_POS : layout.X_POS + 3] = pos
         self.C = np.zeros(autopilot_kernel.C_LEN)
         self.C[autopilot_kernel.C_QD] = 1.0
-        self.Y = np.zeros(integrator.Y_LEN)
+        self.Y = np.zeros(layout.Y_LEN)
         self.omega_cmd = np.zeros(n)
         self.m_cmd_b = np.zeros(3)
         self.f_app_ned = np.zeros(3)
@@ -140,6 +140,7 @@ class Simulator:
                 self.autopilot.mode = FlightMode.MISSION
         self._actions = sorted(scenario.reference.actions, key=lambda a: a.t_s) if scenario.autostart else []
         self._next_action = 0
+        self._pack()
 
         self.truth = TruthRecorder(n, capacity=int(scenario.duration_s / self.dt_s) + 2) if record_truth else None
         self.episodes: list[ContactEpisode] = []
@@ -151,6 +152,29 @@ class Simulator:
         self._scratch: np.ndarray | None = None
         self.last_imu: SimImuSample | None = None
         self.max_substeps_used = 1
+
+    def _pack(self) -> None:
+        """Move the kernel's arrays into the two packed arrays (``sim.kernel.packing``) and keep views of
+        them under the same names: the kernel is then called with two arrays instead of twenty."""
+        n_rot, n_pts, n_obs = self.rotor_pos.shape[0], self.pts.shape[0], self.O.shape[0]
+        self.model = np.zeros(packing.model_offsets(n_rot, n_pts, n_obs)[-1])
+        self.model[packing.M_N_ROTORS] = n_rot
+        self.model[packing.M_N_POINTS] = n_pts
+        self.model[packing.M_N_OBSTACLES] = n_obs
+        views = packing.unpack_model(self.model)
+        for view, a in zip(views, (self.P, self.inertia, self.inertia_inv, self.rotor_pos, self.spin, self.Minv,
+                                   self.pts, self.O), strict=True):
+            view[...] = a
+        self.P, self.inertia, self.inertia_inv, self.rotor_pos, self.spin, self.Minv, self.pts, self.O = views
+        self.state = np.zeros(packing.state_offsets(n_rot, n_pts, n_obs)[-1])
+        views = packing.unpack_state(self.model, self.state)
+        for view, a in zip(views, (self.X, self.CS, self.E, self.C, self.f_app_ned, self.m_app_b, self.wind_ned,
+                                   self.Y, self.omega_cmd, self.m_cmd_b, self.imu.acc6, self.imu.gyro_bias),
+                           strict=True):
+            view[...] = a
+        (self.X, self.CS, self.E, self.C, self.f_app_ned, self.m_app_b, self.wind_ned, self.Y, self.omega_cmd,
+         self.m_cmd_b, acc6, gyro_bias) = views
+        self.imu.use_buffers(acc6, gyro_bias)
 
     # ----------------------------------------------------------------- world rows
     @staticmethod
@@ -277,9 +301,7 @@ class Simulator:
         t = self.t_s
         n = min(max_steps, MAX_BLOCK_STEPS, self.imu.steps_per_sample - self.imu.pending_steps,
                 self._wind_every - i % self._wind_every)
-        ap = self.autopilot
-        nxt = ap._next_pos_t if ap._next_pos_t > t + 1e-9 else t + ap.pos_period_s
-        n = min(n, max(1, math.ceil((nxt - t) / dt - 1e-9)))
+        n = min(n, max(1, math.ceil((self.autopilot.next_event_t_s(t) - t) / dt - 1e-9)))
         if self._next_action < len(self._actions):
             n = min(n, max(1, math.ceil((self._actions[self._next_action].t_s - t) / dt - 1e-9)))
         for a in self.scenario.applied:
@@ -288,9 +310,6 @@ class Simulator:
             for edge in (a.t_start_s, a.t_end_s):
                 if edge > t + 1e-12:
                     n = min(n, max(1, math.ceil((edge - t) / dt - 1e-9)))
-        if ap.mode is FlightMode.OFFBOARD:
-            # the offboard-loss timer is checked at every autopilot update
-            n = min(n, max(1, round(0.004 / dt)))
         return max(1, n)
 
     def advance(self, max_steps: int = 1 << 30) -> int:
@@ -307,7 +326,7 @@ class Simulator:
         self.autopilot.update(self.est, self.C)
         self._applied_wrench(t0)
         if self.step_index % self._wind_every == 0:
-            self.wind_ned = self.wind.update()
+            self.wind_ned[:] = self.wind.update()
         n = self._block_len(max_steps)
         em = self.estimate_model
         att = em.att_noise_block(n)
@@ -321,10 +340,7 @@ class Simulator:
         cmd = self._cmd_hist if self._cmd_hist.shape[0] >= n else np.zeros((n, self.vehicle.n_rotors))
         self._cmd_hist = cmd
         # the kernel adds this block's IMU integrals straight into the IMU model's accumulator
-        max_sub = integrator.run_block(self.P, self.inertia, self.inertia_inv, self.rotor_pos, self.spin, self.Minv,
-                              self.pts, self.O, self.X, self.CS, self.E, self.C, self.f_app_ned, self.m_app_b,
-                              self.wind_ned, t0, self.dt_s, n, att, rate, imu.gyro_bias, self.Y,
-                              self.omega_cmd, self.m_cmd_b, rows, row0, imu.acc6, cmd)
+        max_sub = integrator.run_block(self.model, self.state, t0, self.dt_s, n, att, rate, rows, row0, cmd)
         self.step_index += n
         if truth is not None:
             truth.commit(n)
@@ -335,7 +351,7 @@ class Simulator:
                 for f in self.step_listeners:
                     f(t0 + k * self.dt_s, cmd[k])
         t1 = self.t_s
-        self._close_episodes(t1)
+        self.close_episodes(t1)
         if imu.add_steps(n):
             spinning = bool(self.X[layout.X_ROT] > 1.0)
             accel, gyro = imu.take(spinning)
@@ -351,7 +367,9 @@ class Simulator:
             self._scratch = np.zeros((max(n, MAX_BLOCK_STEPS), 23 + 2 * self.vehicle.n_rotors))
         return self._scratch
 
-    def _close_episodes(self, t: float) -> None:
+    def close_episodes(self, t: float) -> None:
+        """Record every contact episode whose last touch is more than ``EPISODE_MERGE_GAP_S`` before ``t``
+        (the simulator does this after every block; callers that stop early pass a later ``t``)."""
         E = self.E
         for j in range(E.shape[0]):
             if E[j, contacts.E_ACTIVE] > 0.0 and t - E[j, contacts.E_T_LAST] > EPISODE_MERGE_GAP_S:

@@ -193,7 +193,7 @@ def run_impact(imu: str, rate_hz: float, kind: str, speed: float, seed: int,
         ep = next((e for e in sim.episodes if e.obstacle == "plane"), None)
         if ep is not None and sim.t_s > ep.t_start_s + 0.3:
             break
-    sim._close_episodes(sim.t_s + 1.0)
+    sim.close_episodes(sim.t_s + 1.0)
     eps = [e for e in sim.episodes if e.obstacle == "plane"]
     if not eps:
         raise RuntimeError(f"no impact in {sc.name} seed {seed}")

@@ -11,40 +11,49 @@ Everything is plain float64 arrays so numba can compile it; set ``NUMBA_DISABLE_
 ordinary Python. The compiled functions are cached on disk (``cache=True``).
 
 numba's cache checks only the file a function is written in, not the files of the functions it calls:
-a cached ``integrator.step`` would keep an old ``contacts.contact_forces`` compiled into it. So on
-import the sources of this package are hashed; when the hash differs from the one recorded beside the
-cache, every kernel file's time stamp is renewed, which makes numba recompile all of them once.
+a cached ``integrator.run_block`` would keep an old ``contacts.contact_forces`` compiled into it. So on
+import the sources of this package are hashed together; when the hash differs from the one recorded
+beside the cache, every kernel function's cache is flushed and compiles afresh once (~20 s).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
-import os
 from pathlib import Path
+from types import ModuleType
+
+from sim.kernel import autopilot, contacts, integrator, layout, packing, rotation, vehicle
 
 _HERE = Path(__file__).resolve().parent
-_STAMP = _HERE / "__pycache__" / "kernel-sources.sha256"
+_STAMP_NAME = "kernel-sources.sha256"
 
 
-def _renew_stale_cache() -> None:
-    files = sorted(p for p in _HERE.glob("*.py"))
+def _sources_digest() -> str:
     h = hashlib.sha256()
-    for p in files:
+    for p in sorted(_HERE.glob("*.py")):
         h.update(p.name.encode())
         h.update(p.read_bytes())
-    digest = h.hexdigest()
+    return h.hexdigest()
+
+
+def _flush_stale_caches(modules: tuple[ModuleType, ...]) -> None:
+    caches = [d._cache for m in modules for d in vars(m).values()
+              if getattr(d, "_cache", None) is not None and getattr(d, "py_func", None) is not None
+              and d.py_func.__module__ == m.__name__]
+    if not caches:
+        return
+    stamp = Path(caches[0].cache_path) / _STAMP_NAME
+    digest = _sources_digest()
     try:
-        if _STAMP.read_text().strip() == digest:
+        if stamp.read_text().strip() == digest:
             return
     except OSError:
         pass
-    try:
-        for p in files:
-            os.utime(p)  # a new time stamp: numba's cache index no longer matches, it recompiles
-        _STAMP.parent.mkdir(exist_ok=True)
-        _STAMP.write_text(digest + "\n")
-    except OSError:
-        return  # a read-only install: its sources do not change under its cache
+    for c in caches:
+        c.flush()
+    with contextlib.suppress(OSError):  # an unwritable cache: numba does not save there either
+        stamp.write_text(digest + "\n")
 
 
-_renew_stale_cache()
+_flush_stale_caches((autopilot, contacts, integrator, layout, packing, rotation, vehicle))

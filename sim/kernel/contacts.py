@@ -47,7 +47,7 @@ E_OBS = 18  # obstacle index
 E_LEN = 19
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def contact_forces(
     P: np.ndarray,
     X: np.ndarray,
@@ -200,9 +200,8 @@ def contact_forces(
 
 
 @njit(cache=True)
-def substeps_needed(P: np.ndarray, X: np.ndarray, pts: np.ndarray, O: np.ndarray, dt: float) -> int:
-    """Sub-steps for this physics step: resolve the stiffest contact that can occur in it."""
-    R = np.empty((3, 3))
+def substeps_needed(P: np.ndarray, X: np.ndarray, pts: np.ndarray, O: np.ndarray, dt: float, R: np.ndarray) -> int:
+    """Sub-steps for this physics step: resolve the stiffest contact that can occur in it (``R``: 3x3 scratch)."""
     quat_to_rot(X[X_Q : X_Q + 4], R)
     w0, w1, w2 = X[X_W], X[X_W + 1], X[X_W + 2]
     best_dt = dt

@@ -7,7 +7,7 @@ for the position-dependent contact forces, so a stiff impact gains no energy; th
 kick is implicit in the gyroscopic term. ``run_block`` runs ``nsteps`` of them with the control vector
 held and writes the truth rows and the IMU integrals.
 
-The per-step outputs Y (``Y_*``) are the step's integrals (trapezoid over the sub-steps).
+The per-step outputs Y (``sim.kernel.layout.Y_*``) are the step's integrals (trapezoid over the sub-steps).
 """
 
 from __future__ import annotations
@@ -19,19 +19,30 @@ from numba import njit
 
 from sim.kernel.autopilot import C_EST_Q, C_EST_W, C_MODE, C_THRUST, MODE_IDLE, MODE_OFF, attitude_control, mix
 from sim.kernel.contacts import substeps_needed
-from sim.kernel.layout import P_MOTOR_LAG, P_OMEGA_MIN, P_TAU_DN, P_TAU_UP, X_POS, X_Q, X_ROT, X_VEL, X_W
-from sim.kernel.rotation import mat3_vec, noisy_quat, quat_integrate
-from sim.kernel.vehicle import rigid_body_derivatives, specific_force_at_imu
+from sim.kernel.layout import (
+    P_MOTOR_LAG,
+    P_OMEGA_MIN,
+    P_TAU_DN,
+    P_TAU_UP,
+    X_POS,
+    X_Q,
+    X_ROT,
+    X_VEL,
+    X_W,
+    Y_DTHETA_B,
+    Y_DV_B,
+    Y_FCONTACT,
+    Y_FDRAG_NED,
+    Y_FEXT_NED,
+    Y_LEN,
+    Y_MEXT_B,
+    Y_NSUB,
+)
+from sim.kernel.packing import unpack_model, unpack_state
+from sim.kernel.rotation import mat3_vec_into, noisy_quat, quat_integrate
+from sim.kernel.vehicle import DERIV_SCRATCH_LEN, rigid_body_derivatives, specific_force_at_imu
 
-# ---- per-step outputs Y
-Y_DV_B = 0  # integral of specific force at the IMU, body, over the step (m/s)
-Y_DTHETA_B = 3  # integral of body rates over the step (rad)
-Y_FEXT_NED = 6  # integral of the true external force, NED (N s)
-Y_MEXT_B = 9  # integral of the true external torque, body (N m s)
-Y_FDRAG_NED = 12  # integral of the modelled (linear body) drag force, NED (N s)
-Y_NSUB = 15  # sub-steps used
-Y_FCONTACT = 16  # integral of the contact force (all obstacles), NED (N s)
-Y_LEN = 19
+STEP_SCRATCH_LEN = 36  # floats of scratch a physics step needs besides the derivatives
 
 
 @njit(cache=True)
@@ -56,8 +67,13 @@ def step(
     Y: np.ndarray,
     omega_cmd: np.ndarray,
     m_cmd_b: np.ndarray,
+    R: np.ndarray,
+    W: np.ndarray,
 ) -> None:
-    """Advance the world by ``dt``: attitude control, mixing, motors, dynamics, contacts."""
+    """Advance the world by ``dt``: attitude control, mixing, motors, dynamics, contacts.
+
+    ``R`` (3x3) and ``W`` (``STEP_SCRATCH_LEN + DERIV_SCRATCH_LEN`` floats) are scratch: the sub-steps
+    allocate nothing."""
     n = rotor_pos.shape[0]
     mode = int(C[C_MODE])
     if mode == MODE_OFF:
@@ -74,20 +90,26 @@ def step(
 
     for a in range(Y_LEN):
         Y[a] = 0.0
-    nsub = substeps_needed(P, X, pts, O, dt)
+    nsub = substeps_needed(P, X, pts, O, dt, R)
     h = dt / nsub
     Y[Y_NSUB] = nsub
 
-    acc = np.empty(3)
-    wdot = np.empty(3)
-    fext = np.empty(3)
-    mext = np.empty(3)
-    fdrag = np.empty(3)
-    fcon = np.empty(3)
-    sf = np.empty(3)
+    acc = W[0:3]
+    wdot = W[3:6]
+    fext = W[6:9]
+    mext = W[9:12]
+    fdrag = W[12:15]
+    fcon = W[15:18]
+    sf = W[18:21]
+    wh = W[21:24]
+    Iwh = W[24:27]
+    tau = W[27:30]
+    we = W[30:33]
+    Iwe = W[33:36]
+    WD = W[STEP_SCRATCH_LEN : STEP_SCRATCH_LEN + DERIV_SCRATCH_LEN]
     rigid_body_derivatives(P, inertia, inertia_inv, rotor_pos, spin, X, pts, O, CS, E, f_app_ned, m_app_b, wind_ned,
-                 t0, 0.0, False, acc, wdot, fext, mext, fdrag, fcon)
-    specific_force_at_imu(P, X, acc, wdot, sf)
+                           t0, 0.0, False, acc, wdot, fext, mext, fdrag, fcon, R, WD)
+    specific_force_at_imu(P, X, acc, wdot, sf, R)
     lag = P[P_MOTOR_LAG] > 0.5
     t = t0
     for _s in range(nsub):
@@ -111,9 +133,9 @@ def step(
             om = X[X_ROT + i]
             tgt = omega_cmd[i]
             if lag:
-                tau = P[P_TAU_UP] if tgt > om else P[P_TAU_DN]
-                if tau > 0.0:
-                    X[X_ROT + i] = tgt + (om - tgt) * math.exp(-h / tau)
+                tau_m = P[P_TAU_UP] if tgt > om else P[P_TAU_DN]
+                if tau_m > 0.0:
+                    X[X_ROT + i] = tgt + (om - tgt) * math.exp(-h / tau_m)
                 else:
                     X[X_ROT + i] = tgt
             else:
@@ -121,20 +143,22 @@ def step(
         t = t0 + (_s + 1) * h
         # forces at the new configuration, then the second half kick
         rigid_body_derivatives(P, inertia, inertia_inv, rotor_pos, spin, X, pts, O, CS, E, f_app_ned, m_app_b,
-                     wind_ned, t, h, True, acc, wdot, fext, mext, fdrag, fcon)
+                               wind_ned, t, h, True, acc, wdot, fext, mext, fdrag, fcon, R, WD)
         for a in range(3):
             X[X_VEL + a] += 0.5 * h * acc[a]
         # second half kick of the rates: implicit in the gyroscopic term (w_e = w_h + h/2 I^-1 (tau - w_e x I w_e)),
         # which keeps the scheme second order (an explicit one would be first order in dt)
-        wh = X[X_W : X_W + 3].copy()
-        Iwh = mat3_vec(inertia, wh)
-        tau = mat3_vec(inertia, wdot)
+        for a in range(3):
+            wh[a] = X[X_W + a]
+        mat3_vec_into(inertia, wh, Iwh)
+        mat3_vec_into(inertia, wdot, tau)
         tau[0] += wh[1] * Iwh[2] - wh[2] * Iwh[1]
         tau[1] += wh[2] * Iwh[0] - wh[0] * Iwh[2]
         tau[2] += wh[0] * Iwh[1] - wh[1] * Iwh[0]
-        we = wh + 0.5 * h * wdot
+        for a in range(3):
+            we[a] = wh[a] + 0.5 * h * wdot[a]
         for _it in range(3):
-            Iwe = mat3_vec(inertia, we)
+            mat3_vec_into(inertia, we, Iwe)
             g0 = tau[0] - (we[1] * Iwe[2] - we[2] * Iwe[1])
             g1 = tau[1] - (we[2] * Iwe[0] - we[0] * Iwe[2])
             g2 = tau[2] - (we[0] * Iwe[1] - we[1] * Iwe[0])
@@ -144,7 +168,7 @@ def step(
                 we[a] = wh[a] + 0.5 * h * wdot[a]
         for a in range(3):
             X[X_W + a] = we[a]
-        specific_force_at_imu(P, X, acc, wdot, sf)
+        specific_force_at_imu(P, X, acc, wdot, sf, R)
         for a in range(3):
             Y[Y_DV_B + a] += 0.5 * h * sf[a]
             Y[Y_DTHETA_B + a] += 0.5 * h * X[X_W + a]
@@ -156,43 +180,30 @@ def step(
 
 @njit(cache=True)
 def run_block(
-    P: np.ndarray,
-    inertia: np.ndarray,
-    inertia_inv: np.ndarray,
-    rotor_pos: np.ndarray,
-    spin: np.ndarray,
-    Minv: np.ndarray,
-    pts: np.ndarray,
-    O: np.ndarray,
-    X: np.ndarray,
-    CS: np.ndarray,
-    E: np.ndarray,
-    C: np.ndarray,
-    f_app_ned: np.ndarray,
-    m_app_b: np.ndarray,
-    wind_ned: np.ndarray,
+    model: np.ndarray,
+    state: np.ndarray,
     t0: float,
     dt: float,
     nsteps: int,
     att_noise: np.ndarray,
     rate_noise: np.ndarray,
-    gyro_bias: np.ndarray,
-    Y: np.ndarray,
-    omega_cmd: np.ndarray,
-    m_cmd_b: np.ndarray,
     truth: np.ndarray,
     row0: int,
-    imu_acc: np.ndarray,
     cmd_hist: np.ndarray,
 ) -> int:
     """``nsteps`` physics steps with the control vector held, except the attitude loop's inputs: the
     autopilot's attitude and rate estimates are the truth plus the given noise at every step.
 
-    Writes one truth row per step (``truth[row0 + k]``), adds the IMU integrals to ``imu_acc`` and the
-    commanded rotor speeds to ``cmd_hist``; returns the largest sub-step count used.
+    ``model`` and ``state`` are the packed arrays of ``sim.kernel.packing``. Writes one truth row per step
+    (``truth[row0 + k]``), adds the IMU integrals to the state's IMU accumulator and the commanded rotor
+    speeds to ``cmd_hist``; returns the largest sub-step count used.
     """
+    P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O = unpack_model(model)
+    X, CS, E, C, f_app_ned, m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias = unpack_state(model, state)
     n = rotor_pos.shape[0]
     qe = np.empty(4)
+    R = np.empty((3, 3))
+    W = np.empty(STEP_SCRATCH_LEN + DERIV_SCRATCH_LEN)
     inv = 1.0 / dt
     max_sub = 1
     for k in range(nsteps):
@@ -203,7 +214,7 @@ def run_block(
             C[C_EST_W + i] = X[X_W + i] + gyro_bias[i] + rate_noise[k, i]
         t = t0 + k * dt
         step(P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, X, CS, E, C, f_app_ned, m_app_b, wind_ned,
-             t, dt, Y, omega_cmd, m_cmd_b)
+             t, dt, Y, omega_cmd, m_cmd_b, R, W)
         row = truth[row0 + k]
         row[0] = t + dt
         for i in range(13):

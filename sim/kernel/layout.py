@@ -30,3 +30,13 @@ X_VEL = 3
 X_Q = 6
 X_W = 10
 X_ROT = 13
+
+# ---- per-step outputs Y
+Y_DV_B = 0  # integral of specific force at the IMU, body, over the step (m/s)
+Y_DTHETA_B = 3  # integral of body rates over the step (rad)
+Y_FEXT_NED = 6  # integral of the true external force, NED (N s)
+Y_MEXT_B = 9  # integral of the true external torque, body (N m s)
+Y_FDRAG_NED = 12  # integral of the modelled (linear body) drag force, NED (N s)
+Y_NSUB = 15  # sub-steps used
+Y_FCONTACT = 16  # integral of the contact force (all obstacles), NED (N s)
+Y_LEN = 19

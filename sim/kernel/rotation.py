@@ -8,6 +8,13 @@ import numpy as np
 from numba import njit
 
 
+@njit(cache=True, inline="always")
+def mat3_vec_into(M: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
+    """``out = M v`` for a 3x3 matrix (``out`` must not be ``v``), without allocating."""
+    for i in range(3):
+        out[i] = M[i, 0] * v[0] + M[i, 1] * v[1] + M[i, 2] * v[2]
+
+
 @njit(cache=True)
 def mat3_vec(M: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``M v`` for a 3x3 matrix, in plain loops: numba's ``@`` goes through scipy's BLAS, whose import alone
@@ -18,7 +25,7 @@ def mat3_vec(M: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def quat_to_rot(q: np.ndarray, R: np.ndarray) -> None:
     w, x, y, z = q[0], q[1], q[2], q[3]
     R[0, 0] = 1 - 2 * (y * y + z * z)
@@ -54,7 +61,7 @@ def rot_to_quat(m: np.ndarray, q: np.ndarray) -> None:
         q[i] = sg * q[i] / n
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def quat_integrate(q: np.ndarray, w: np.ndarray, dt: float) -> None:
     """q <- q ⊗ exp(w dt / 2): exact for constant body rates over dt."""
     ang = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2]) * dt

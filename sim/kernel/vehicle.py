@@ -24,10 +24,12 @@ from sim.kernel.layout import (
     X_VEL,
     X_W,
 )
-from sim.kernel.rotation import mat3_vec, quat_to_rot
+from sim.kernel.rotation import mat3_vec_into, quat_to_rot
+
+DERIV_SCRATCH_LEN = 33  # floats of scratch rigid_body_derivatives needs
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def rigid_body_derivatives(
     P: np.ndarray,
     inertia: np.ndarray,
@@ -51,13 +53,18 @@ def rigid_body_derivatives(
     mext_b: np.ndarray,
     fdrag_ned: np.ndarray,
     fcon_ned: np.ndarray,
+    R: np.ndarray,
+    W: np.ndarray,
 ) -> None:
-    R = np.empty((3, 3))
+    """Accelerations of the rigid body (NED, and the body rates') and the step's wrench records, from the
+    rotors, drag, contacts and the applied wrench. ``R`` (3x3) and ``W`` (``DERIV_SCRATCH_LEN``) are
+    scratch, so that a sub-step allocates nothing."""
     quat_to_rot(X[X_Q : X_Q + 4], R)
     n = rotor_pos.shape[0]
     # rotors: thrust along -z_b, yaw drag torque -spin k_m T
     thrust = 0.0
-    mrot = np.zeros(3)
+    mrot = W[0:3]
+    mrot[:] = 0.0
     omega_sum = 0.0
     for i in range(n):
         om = X[X_ROT + i]
@@ -69,16 +76,16 @@ def rigid_body_derivatives(
         mrot[2] += -spin[i] * P[P_KM] * T
     # aerodynamics: linear body drag on the air-relative velocity (+ optional rotor drag)
     v = X[X_VEL : X_VEL + 3]
-    vrel = np.empty(3)
+    vrel = W[3:6]
     for a in range(3):
         vrel[a] = v[a] - wind_ned[a]
-    vb = np.empty(3)
-    vgb = np.empty(3)
+    vb = W[6:9]
+    vgb = W[9:12]
     for a in range(3):
         vb[a] = R[0, a] * vrel[0] + R[1, a] * vrel[1] + R[2, a] * vrel[2]
         vgb[a] = R[0, a] * v[0] + R[1, a] * v[1] + R[2, a] * v[2]
-    faero_b = np.empty(3)
-    fmodel_b = np.empty(3)
+    faero_b = W[12:15]
+    fmodel_b = W[15:18]
     for a in range(3):
         faero_b[a] = -P[P_DRAG + a] * vb[a]
         fmodel_b[a] = -P[P_DRAG + a] * vgb[a]
@@ -86,8 +93,8 @@ def rigid_body_derivatives(
         faero_b[0] -= P[P_ROTOR_DRAG] * omega_sum * vb[0]
         faero_b[1] -= P[P_ROTOR_DRAG] * omega_sum * vb[1]
     # contacts
-    fc = np.empty(3)
-    mc = np.empty(3)
+    fc = W[18:21]
+    mc = W[21:24]
     contact_forces(P, X, R, pts, O, CS, E, t, h, update, fc, mc)
     for a in range(3):
         fcon_ned[a] = fc[a]
@@ -103,8 +110,9 @@ def rigid_body_derivatives(
         acc_ned[a] = ftot / mass
     acc_ned[2] += P[P_G]
     w = X[X_W : X_W + 3]
-    Iw = mat3_vec(inertia, w)
-    tau = np.empty(3)
+    Iw = W[24:27]
+    mat3_vec_into(inertia, w, Iw)
+    tau = W[27:30]
     for a in range(3):
         mext_b[a] = mc[a] + m_app_b[a]
         tau[a] = mrot[a] + mext_b[a]
@@ -112,17 +120,18 @@ def rigid_body_derivatives(
     tau[0] -= w[1] * Iw[2] - w[2] * Iw[1]
     tau[1] -= w[2] * Iw[0] - w[0] * Iw[2]
     tau[2] -= w[0] * Iw[1] - w[1] * Iw[0]
-    wd = mat3_vec(inertia_inv, tau)
+    wd = W[30:33]
+    mat3_vec_into(inertia_inv, tau, wd)
     for a in range(3):
         wdot_b[a] = wd[a]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def specific_force_at_imu(
-    P: np.ndarray, X: np.ndarray, acc_ned: np.ndarray, wdot_b: np.ndarray, out_b: np.ndarray
+    P: np.ndarray, X: np.ndarray, acc_ned: np.ndarray, wdot_b: np.ndarray, out_b: np.ndarray, R: np.ndarray
 ) -> None:
-    """Accelerometer reading at the IMU's lever arm r: R^T (r'' - g e3) + w' x r + w x (w x r)."""
-    R = np.empty((3, 3))
+    """Accelerometer reading at the IMU's lever arm r: R^T (r'' - g e3) + w' x r + w x (w x r); ``R``: 3x3
+    scratch."""
     quat_to_rot(X[X_Q : X_Q + 4], R)
     ax, ay, az = acc_ned[0], acc_ned[1], acc_ned[2] - P[P_G]
     for a in range(3):

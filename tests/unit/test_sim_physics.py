@@ -156,7 +156,7 @@ def test_point_mass_restitution_matches_hunt_crossley(mat: str, v_in: float) -> 
     n = 0
     while not sim.episodes and n < 20000:
         sim.step()
-        sim._close_episodes(sim.t_s)
+        sim.close_episodes(sim.t_s)
         n += 1
     # THEN e matches the exact Hunt-Crossley restitution within 1 %, and 1 - alpha v within 5 %
     e = -sim.vel_ned[0] / v_in
@@ -187,7 +187,7 @@ def test_elastic_bounces_gain_no_energy() -> None:
         sim.step()
         if sim.pos_ned[2] < -0.01:  # in flight: no elastic energy stored
             peaks.append(energy())
-    sim._close_episodes(sim.t_s + 1.0)
+    sim.close_episodes(sim.t_s + 1.0)
     assert len(sim.episodes) >= 6
     # THEN the mechanical energy never grows, and what a stiff contact's discretisation loses is < 0.1 %
     assert max(peaks) <= e0 * (1.0 + 1e-7)

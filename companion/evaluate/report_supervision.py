@@ -28,7 +28,16 @@ IMUS = (("ideal", 1000.0), ("icm42688", 250.0))
 # and alone by ``--only NAME``; its text sits between markers in docs/SUPERVISION.md so that a run of
 # one section replaces only that section. Register one with a line ``("name", builder),`` here.
 SectionBuilder = Callable[[Path, int], str]
+
+
+def _sweep_section(out_dir: Path, workers: int) -> str:
+    from companion.evaluate.sweep_report import build_sweep_section
+
+    return build_sweep_section(out_dir, workers)
+
+
 SECTIONS: list[tuple[str, SectionBuilder]] = [
+    ("sweep", _sweep_section),
 ]
 CORE_SECTION = "fig7"  # the Fig. 7 / scenarios / classification part built by this module itself
 

@@ -185,16 +185,19 @@ def run_impacts(airframe: str, surface: str, angle_deg: float, friction: float, 
     return out
 
 
-def job(args: tuple[str, str, float, float, str, float, int, float]) -> list[ImpactScore]:
-    return run_impacts(*args)
+Job = tuple[str, str, float, float, str, float, int, float]
 
 
-def jobs(seeds: int, frames: tuple[str, ...] | None = None) -> list[tuple[str, str, float, float, str, float, int, float]]:
+def jobs(seeds: int, frames: tuple[str, ...] | None = None) -> list[Job]:
     """Every cell: airframe x surface x angle x friction x IMU, ``seeds`` runs each (alternating normal speeds)."""
     frames = frames if frames is not None else airframes()
     return [(a, s, ang, mu, imu, rate, seed, NORMAL_SPEEDS_M_S[seed % len(NORMAL_SPEEDS_M_S)])
             for imu, rate in IMUS for a in frames for s in SURFACES for ang in ANGLES_DEG for mu in FRICTIONS
             for seed in range(seeds)]
+
+
+def job(args: Job) -> list[ImpactScore]:
+    return run_impacts(*args)
 
 
 def summarise(scores: list[ImpactScore], keys: tuple[str, ...]) -> list[dict[str, Any]]:

@@ -226,7 +226,8 @@ class Supervisor:
             ev = impacts.measure(t_s, dt_s, f_ned, m_b, q, self._prev_raw[3] if self._prev_raw is not None else None,
                                  out)
             if ev is not None and math.isfinite(ev.plane_point_ned[0]):
-                self.map.add(ev.t_s, ev.plane_point_ned, ev.plane_normal_ned, ev.surface_class.value)
+                self.map.add(ev.t_s, ev.plane_point_ned, ev.plane_normal_ned, ev.surface_class.value,
+                             ev.normal_uncertainty_deg)
         # ---- sustained contact, apart from the wind: only quiet samples teach the wind estimate
         q_last = self._q_last()
         aero = self.aero

@@ -218,6 +218,7 @@ class Daemon:
         self._last_hb_wall = -math.inf
         self._autopilot_present = False
         self._inhibited = False
+        self._inhibit_kind: FaultKind | None = None
         self._imu_timer: asyncio.TimerHandle | None = None
         self._imu_wall_period_s = 1.0 / max(self.ss.imu_hz, 1.0)
         self._prev_imu: tuple[Any, Any] = (None, None)
@@ -578,8 +579,12 @@ class Daemon:
         """Input not to be trusted: no reflex, no setpoint from it; control handed back at once."""
         self._healthy_n = 0
         if self._inhibited:
+            if kind is not self._inhibit_kind:  # a different fault meanwhile is reported too (no second hand-back)
+                self._inhibit_kind = kind
+                self._emit(FaultEvent(self._t(), kind, detail))
             return
         self._inhibited = True
+        self._inhibit_kind = kind
         self.stats.stale_inhibits += 1
         self._emit(FaultEvent(self._t(), kind, detail))
         if self.authority in (Authority.COMPANION, Authority.REQUESTING):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -160,3 +161,10 @@ async def shutdown(d: Daemon) -> None:
     await asyncio.sleep(0)
     if d._ts_store is not None:
         d._ts_store.close()
+
+
+async def until(cond: Callable[[], bool], timeout_s: float) -> None:
+    """Wait for a condition on a running daemon's state (polled every 10 ms), TimeoutError after ``timeout_s``."""
+    async with asyncio.timeout(timeout_s):
+        while not cond():  # noqa: ASYNC110 - the daemon's clock and authority: no event to wait on
+            await asyncio.sleep(0.01)

@@ -12,6 +12,7 @@ import pytest
 
 from tests.integration.daemon_support import Watcher, is_, start_daemon, stop_daemon
 from tests.integration.sim_mavlink_support import SimProcess
+from tests.reliability.harness import until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180),
               # one live flight at a time: sim + daemon in real time are timing-sensitive on a 2-core machine
@@ -52,7 +53,9 @@ def test_stream_faults_inhibit_report_and_recover(tmp_path: Path) -> None:
             assert got, (kind, faults_between(w, t0 - 0.01, t0 + dur + 0.2))
             assert got[0]["t_s"] - t0 <= within, (kind, got[0])
             # AND the input recovers once the data is good again
-            rec = [e for e in faults_between(w, t0, t0 + dur + 0.5) if e["fault"] == "input_recovered"]
+            # (the recovery that follows this report: a loaded machine can stall the daemon's loop, which is
+            # stale input of its own, inhibited and recovered from)
+            rec = [e for e in faults_between(w, got[0]["t_s"], t0 + dur + 0.5) if e["fault"] == "input_recovered"]
             assert rec and rec[0]["t_s"] >= t0 + dur - 1e-6, (kind, rec)
         for kind, t0, dur in BENIGN:
             # duplicates and reordering are refused sample by sample (counted) without inhibiting
@@ -88,5 +91,69 @@ def test_imu_dropout_during_a_reflex_hands_control_back_at_once(tmp_path: Path) 
         assert t_hold and 4.5 <= t_hold[0] < 4.5 + 0.3, t_hold
         assert "offboard lost" not in log.lower()  # handed back, not the autopilot's failsafe
         assert w.stale_sends == 0
+
+    asyncio.run(body())
+
+
+DROPOUT_T0_S = 4.5  # wall: the stop reflex (from ~3.3 s) holds the vehicle in OFFBOARD; settle_time_s keeps it there
+HANDBACK_WITHIN_S = 0.3  # COM_OF_LOSS_T is 1 s in the simulated PX4
+
+
+@pytest.mark.parametrize("dropout_s", [5.0, None], ids=["5s", "for-good"])
+def test_long_and_permanent_imu_dropout_during_a_reflex(tmp_path: Path, dropout_s: float | None) -> None:
+    """The IMU stream stops for 5 s / for good while the companion flies a reflex's hold; every other
+    stream (HEARTBEAT, attitude, position, outputs) goes on."""
+    fault = f"imu_dropout@{DROPOUT_T0_S:g}" + (f":{dropout_s:g}" if dropout_s is not None else "")
+    duration_s = DROPOUT_T0_S + (dropout_s + 1.5 if dropout_s is not None else 3.0)
+    t_check_s = duration_s - 0.5  # the daemon's state looked at while the simulator still flies
+    sent_at_fault = -1
+    status: dict[str, Any] = {}
+
+    async def body() -> None:
+        nonlocal sent_at_fault, status
+        d, w, task, port = await start_daemon(tmp_path, "control.settle_time_s=30.0")
+        sim = SimProcess(tmp_path / "sim.log", mavlink=f"udpout:127.0.0.1:{port}", scenario="wall",
+                         extra=["--duration", f"{duration_s:g}", "--fault", fault])
+        try:
+            async with sim:
+                await w.wait(is_("reflex"), 60.0)
+                await w.wait(lambda e: is_("fault", fault="stale_input")(e) and e["t_s"] >= DROPOUT_T0_S - 0.01,
+                             60.0)
+                sent_at_fault = len(w.setpoints)
+                # the vehicle's clock still advances (ATTITUDE_QUATERNION, LOCAL_POSITION_NED, HEARTBEAT)
+                await until(lambda: d._t() >= t_check_s, 60.0)
+                status = d.status()
+                assert not task.done()  # the daemon keeps running whatever the input did
+                assert await sim.wait(60.0) == 0
+        finally:
+            rc = await stop_daemon(d, task)
+        assert rc == 0
+        faults = [e for e in w.of("fault") if DROPOUT_T0_S - 0.01 <= e["t_s"] < t_check_s]
+        # THEN inhibited with a fault event (the wall-clock watchdog: streams.stale_timeout_s 0.1 s) ...
+        assert faults and faults[0]["fault"] == "stale_input" and faults[0]["t_s"] < DROPOUT_T0_S + 0.13, faults
+        # ... control handed back to the autopilot's hold well before COM_OF_LOSS_T (not its failsafe)
+        log = (tmp_path / "sim.log").read_text()
+        t_hold = [float(line.split("t=")[1].split()[0]) for line in log.splitlines() if "mode offboard -> hold" in line]
+        assert t_hold and DROPOUT_T0_S <= t_hold[0] < DROPOUT_T0_S + HANDBACK_WITHIN_S, t_hold
+        assert "offboard lost" not in log.lower()
+        recovered = [e for e in faults if e["fault"] == "input_recovered"]
+        if dropout_s is not None:
+            # AND recovery once the data returns (25 good samples), once
+            end = DROPOUT_T0_S + dropout_s
+            assert len(recovered) == 1 and end <= recovered[0]["t_s"] < end + 0.5, recovered
+            assert status["inhibited"] is False and len(w.setpoints) > sent_at_fault
+        else:
+            # AND for good: stays inhibited, nothing sent after the fault, still following the autopilot
+            assert recovered == [] and status["inhibited"] is True
+            assert len(w.setpoints) == sent_at_fault
+            assert d.stats.autopilot_losses == 0 and d.target == (1, 1)
+        assert status["authority"] == "autopilot" and status["stats"]["stale_inhibits"] >= 1
+        # one inhibit for the whole dropout (the IMU's rate reported low meanwhile); no false collision, no reflex
+        end_s = DROPOUT_T0_S + (dropout_s if dropout_s is not None else duration_s)
+        kinds = [e["fault"] for e in faults if e["t_s"] < end_s and e["fault"] not in ("input_recovered", "loop_stall")]
+        assert kinds[0] == "stale_input" and set(kinds[1:]) <= {"stream_rate_low"}, faults
+        assert [e for e in w.of("collision") if e["t_s"] >= DROPOUT_T0_S] == []
+        assert [e for e in w.of("reflex") if e["t_s"] >= DROPOUT_T0_S] == []
+        assert w.stale_sends == 0 and d.stats.unsafe_setpoints == 0 and d.stats.handler_errors == 0
 
     asyncio.run(body())

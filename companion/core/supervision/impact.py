@@ -19,6 +19,7 @@ import numpy as np
 
 from companion.core.frames import FloatArray, Mat3, Quat, Vec3, cross_f, mat_t_vec_f, mat_vec_f, rot_f
 from companion.core.supervision.classify import classify, pulse_features
+from companion.core.supervision.detection import FRESH_IMPACT_RATIO
 from companion.core.supervision.events import CollisionEvent, Event, FaultEvent, FaultKind, SupervisorSettings
 from companion.core.supervision.filters import WrenchFilters
 from companion.core.supervision.friction_normal import MU_MAX_DEFAULT, estimate_normal
@@ -199,6 +200,17 @@ class ImpactTracker:
                                   + df[2] * imp.pulse_dir_ned[2]))
 
     # --------------------------------------------------------------- follow
+    def split(self, t_s: float, dt_s: float, fresh_ratio: float, out: list[Event]) -> CollisionEvent | None:
+        """A new impact in the tail of the one being followed (its pulse already below ``PULSE_END_FRAC`` of
+        its peak, and the per-sample force crossing ``FRESH_IMPACT_RATIO`` x f_c again): the followed one ends
+        here, its CollisionEvent appended and returned, so that the new one starts as its own impact."""
+        imp = self.impact
+        if imp is None or not imp.emitted or imp.below_since < 0.0 or fresh_ratio < FRESH_IMPACT_RATIO:
+            return None
+        ev = self._classify(imp, dt_s)
+        out.append(ev)
+        return ev
+
     def measure(self, t_s: float, dt_s: float, f_ned: Vec3, m_b: Vec3, q: Quat, q_prev: Quat | None,
                 out: list[Event]) -> CollisionEvent | None:
         """One sample of the impact being measured (call only while :attr:`impact` is set).

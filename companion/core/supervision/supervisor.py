@@ -34,6 +34,7 @@ from companion.core.supervision.contacts import ContactTracker
 from companion.core.supervision.detection import CollisionDetector, threshold_ratio
 from companion.core.supervision.events import Event, EventType, FaultEvent, FaultKind, SupervisorSettings
 from companion.core.supervision.filters import WrenchFilters
+from companion.core.supervision.friction_normal import MU_MAX_DEFAULT
 from companion.core.supervision.impact import Detection, ImpactTracker, RawSample
 from companion.core.supervision.phase import FlightPhase, PhaseTracker
 from companion.core.supervision.thresholds import NoiseTracker, vehicle_thresholds
@@ -43,6 +44,7 @@ log = logging.getLogger(__name__)
 
 POSITION_MAX_EXTRAPOLATION_S = 0.5  # a position older than this is used as it is, not moved by its velocity
 _IDENTITY: Quat = (1.0, 0.0, 0.0, 0.0)
+FRICTION_MAX_LIMIT = 2.0  # the simulator's and any plausible bumper's Coulomb coefficient stays below this
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,6 +88,11 @@ class SupervisorParams:
     contact_weight_frac: float = 0.02
     collision_noise_ratio: float = 5.0
     noise_tau_s: float = 10.0
+    # the highest Coulomb coefficient of the surfaces expected: an impact's normal is stated within the
+    # friction cone atan(friction_max), narrowed by the contact point's approach and rebound
+    # (friction_normal.py); 0 takes every impact for frictionless (the paper's model: the normal is the
+    # impulse direction)
+    friction_max: float = MU_MAX_DEFAULT
 
     def __post_init__(self) -> None:
         if not self.retrigger_ratio >= 1.0:
@@ -97,6 +104,9 @@ class SupervisorParams:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"SupervisorParams.{name} must be a finite number > 0, got {v!r}")
+        if not (math.isfinite(self.friction_max) and 0.0 <= self.friction_max <= FRICTION_MAX_LIMIT):
+            raise ValueError(f"SupervisorParams.friction_max must be in [0, {FRICTION_MAX_LIMIT}], "
+                             f"got {self.friction_max!r}")
         if len(self.f_c_n) != 3 or not all(math.isfinite(x) and x > 0 for x in self.f_c_n):
             raise ValueError(f"SupervisorParams.f_c_n must be three finite numbers > 0, got {self.f_c_n!r}")
         if self.k_baseline_rad_s >= self.k_detect_rad_s:
@@ -133,7 +143,8 @@ class Supervisor:
             ground_gate_m=p.ground_gate_m, default_ground_z_ned_m=p.default_ground_z_ned_m,
             landing_max_tilt_deg=p.landing_max_tilt_deg, landing_max_lateral_frac=p.landing_max_lateral_frac)
         self.detector = CollisionDetector(p.rearm_s, p.retrigger_ratio)
-        self.impacts = ImpactTracker(vehicle, self.f_c_n, p.isolation_window_s, p.pulse_window_max_s, self.settings)
+        self.impacts = ImpactTracker(vehicle, self.f_c_n, p.isolation_window_s, p.pulse_window_max_s, self.settings,
+                                     p.friction_max)
         self.contacts = ContactTracker(vehicle.hull, self.settings, f_contact_n=self.f_contact_n,
                                        contact_on_s=p.contact_on_s, contact_off_s=p.contact_off_s,
                                        sigma_ratio=p.contact_sigma_ratio, level_tau_s=p.contact_level_tau_s)
@@ -225,6 +236,7 @@ class Supervisor:
         else:
             self._step_airborne(t_s, dt_s, force_ned, torque_b, q_ned_b, pos_ned, vel_ned, band, out)
         self._prev_raw = (t_s, force_ned, torque_b, q_ned_b)
+        self.impacts.note(t_s, q_ned_b, vel_ned, pos_t_s if vel_ned is not None else None)
         for ev in out:
             self.counters[ev.type] += 1
         return out
@@ -245,7 +257,13 @@ class Supervisor:
             return
         # ---- collision detection (18), with hysteresis and re-arm
         ratio = threshold_ratio(band, self.noise.f_c_n)  # f_c raised to the vehicle's weight and measured noise
-        if self.detector.update(t_s, ratio, impacts.impact is not None):
+        fb = filters.f_base
+        fresh = threshold_ratio((f_ned[0] - fb[0], f_ned[1] - fb[1], f_ned[2] - fb[2]), self.noise.f_c_n)
+        ended = impacts.split(t_s, dt_s, fresh, out)  # a new impact in the tail of the previous one ends it
+        if ended is not None and math.isfinite(ended.plane_point_ned[0]):
+            self.map.add(ended.t_s, ended.plane_point_ned, ended.plane_normal_ned, ended.surface_class.value,
+                         ended.normal_uncertainty_deg)
+        if self.detector.update(t_s, ratio, impacts.impact is not None, fresh):
             sig = math.sqrt(band[0] ** 2 + band[1] ** 2 + band[2] ** 2)
             impacts.start(t_s, dt_s, q, pos, vel, sig, self._prev_raw, filters)
         if impacts.impact is not None:

@@ -83,6 +83,14 @@ class CollisionEvent:
     hull_miss_m: float  # 0 when the line of action meets the hull
     detection_signal_n: float  # peak band-passed force at detection
     settings: SupervisorSettings
+    # the normal's honesty (docs/THEORY.md, "Frictional impacts"): plane_normal_ned is the impulse direction,
+    # which friction tilts by up to atan(mu) off the true normal; these bound how far
+    normal_uncertainty_deg: float = math.nan  # the true normal lies within this angle of plane_normal_ned
+    impulse_direction_ned: Vec3 = (math.nan, math.nan, math.nan)
+    friction_angle_deg: float = math.nan  # angle between the impulse and plane_normal_ned (0: the impulse's)
+    friction_angle_max_deg: float = math.nan  # the largest tilt of an admissible normal from the impulse
+    slip_speed_m_s: float = math.nan  # the contact point's pre-impact speed across the impulse (nan: no velocity)
+    friction_regime: str = "unknown"  # none (friction_max 0) | unknown (no velocity: the cone) | bounded
     type: EventType = EventType.COLLISION
 
 

@@ -36,8 +36,15 @@ def _sweep_section(out_dir: Path, workers: int) -> str:
     return build_sweep_section(out_dir, workers)
 
 
+def _thrust_section(out_dir: Path, workers: int) -> str:
+    from companion.evaluate.thrust_model_report import build_thrust_section
+
+    return build_thrust_section(out_dir, workers)
+
+
 SECTIONS: list[tuple[str, SectionBuilder]] = [
     ("sweep", _sweep_section),
+    ("thrust", _thrust_section),
 ]
 CORE_SECTION = "fig7"  # the Fig. 7 / scenarios / classification part built by this module itself
 

@@ -155,20 +155,21 @@ class ThrustScaleCalibrator:
         else:
             self.due = None
 
-    def model_applied(self, t_s: float, scale: float, fac: float, thrust_n: float) -> None:
-        """The owner now models the rotors with ``(scale, fac)``: report (and log) it."""
-        fit = self.due
+    def set_model(self, scale: float, fac: float) -> None:
+        """The rotor model the owner now uses (the learner inverts the modelled speeds through it)."""
         self._applied = scale
         self.applied_fac = fac
+        self._phase = _Phase.NONE  # a hover window spanning the change would mix two models
+        self._clear()
+
+    def model_applied(self, t_s: float, fit: ThrustModelFit, thrust_n: float, ramp_s: float) -> None:
+        """The owner starts applying ``fit`` (over ``ramp_s``): report (and log) it; it is no longer due."""
         self.due = None
         self._last_apply_t = t_s
         self.status = CalibrationStatus.OK
-        self._phase = _Phase.NONE  # a hover window spanning the change would mix two models
-        self._clear()
-        if fit is None:
-            return
-        log.info("thrust model applied at t=%.3f s: scale %.4f (+-%.4f), THR_MDL_FAC %.3f (+-%.3f), residual %.3f N",
-                 t_s, scale, fit.scale_sigma, fac, fit.fac_sigma, fit.residual_frac * self._weight)
+        log.info("thrust model applied at t=%.3f s over %.2f s: scale %.4f (+-%.4f), THR_MDL_FAC %.3f (+-%.3f), "
+                 "residual %.3f N", t_s, ramp_s, fit.scale, fit.scale_sigma, fit.fac, fit.fac_sigma,
+                 fit.residual_frac * self._weight)
         self.events.append(self._model_event(t_s, CalibrationKind.THRUST_MODEL_APPLIED, fit, thrust_n))
 
     def _model_event(self, t_s: float, kind: CalibrationKind, fit: ThrustModelFit, thrust_n: float) -> CalibrationEvent:

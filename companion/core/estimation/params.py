@@ -120,8 +120,9 @@ class ThrustLearningParams:
     standing_s: float = 1.5  # a contact opening within this of the flight's start is a standing bias: learned
     apply_min_data_s: float = 1.0  # data fitted before a first application
     apply_max_sigma: float = 0.01  # 1-sigma of the predicted thrust at the operating point, fraction
-    apply_min_change: float = 0.01  # the learned curve must differ by this fraction somewhere in use
+    apply_min_change: float = 0.02  # the learned curve must differ by this fraction somewhere in use
     apply_period_s: float = 2.0  # at most one application per this time
+    apply_ramp_s: float = 1.0  # an application moves the model from the old to the new over this time
     report_period_s: float = 10.0  # a THRUST_MODEL event at least this often while learning
 
     def __post_init__(self) -> None:
@@ -134,6 +135,8 @@ class ThrustLearningParams:
             raise _bad(self, "min_thrust_ratio", "below max_thrust_ratio", self.min_thrust_ratio)
         if self.forget_s <= self.lowpass_s:
             raise _bad(self, "forget_s", "above lowpass_s", self.forget_s)
+        if self.apply_ramp_s >= self.apply_period_s:
+            raise _bad(self, "apply_ramp_s", "below apply_period_s", self.apply_ramp_s)
 
 
 @dataclass(frozen=True, slots=True)

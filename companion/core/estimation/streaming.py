@@ -699,10 +699,10 @@ class StreamingEstimator:
         """The rotor model in use: (scale x the file's k_f omega_max^2, THR_MDL_FAC)."""
         return (self.params.thrust_scale * self._model_ratio, self._motor_map.fac)
 
-    def set_thrust_model(self, scale: float, fac: float, t_s: float | None = None) -> None:
+    def set_thrust_model(self, scale: float, fac: float) -> None:
         """Model the rotors as ``scale`` x the vehicle file's thrust on the curve ``fac`` from now on (a learned
-        model applied in flight). Channels shared with a leader or follower are set once; the calibrator
-        reports the change when ``t_s`` is given."""
+        model applied in flight; the calibrator's learner follows it). Channels shared with a leader or
+        follower are set once."""
         if not (math.isfinite(scale) and 0.1 <= scale <= 10.0):
             raise ValueError(f"thrust model scale must be within [0.1, 10], got {scale!r}")
         self._motor_map.set_fac(fac)
@@ -710,12 +710,14 @@ class StreamingEstimator:
         for ch in (self._motors, self._setpoint):
             if ch is not None:
                 ch.set_scale(self._model_ratio)
-        if self._calib is not None and t_s is not None:
-            self._calib.model_applied(t_s, scale, fac, -self._last_thrust_n())
+        if self._calib is not None:
+            self._calib.set_model(scale, fac)
 
-    def _last_thrust_n(self) -> float:
+    @property
+    def modelled_thrust_n(self) -> float:
+        """The modelled collective thrust of the command held now (N)."""
         ch = self._motors if self._motors is not None else self._setpoint
-        return ch.held_w[2] if ch is not None else 0.0
+        return -ch.held_w[2] if ch is not None else 0.0
 
     @property
     def calibration_status(self) -> CalibrationStatus:

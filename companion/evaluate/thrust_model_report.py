@@ -1,0 +1,260 @@
+"""Standing bias vs contact, the thrust model learned in flight, thresholds that follow the vehicle: the
+``thrust`` section of docs/SUPERVISION.md (``companion report supervision --only thrust``).
+
+Scored against the simulator's truth (its external force, truth.csv), on flights the simulator flies with
+rotors that differ from the vehicle file the companion uses (``physics.thrust_scale``,
+``physics.thrust_model_factor``):
+
+- **scale error**: ±10 % thrust, starting landed (take-off at 1 s) or in hover; the time from the start of
+  flight to the first calibration finding (a THRUST_MODEL or THRUST_SCALE event with
+  ``thrust_scale_error``), the scale found, and whether a 1 N push 13 s into the flight is reported as a
+  ``contact``; any other ``contact`` is counted as false;
+- **wrong-shape curve**: each shipped airframe with the simulated rotors on another curve (and 5 % more
+  thrust), 90 s of ordinary flight (take-off, climbs, descents, legs, landing, on the ground after): the
+  vertical force error of the user estimator against the first-order response of the truth while
+  manoeuvring, in the first minute of flight and after it, as a fraction of the weight, learned
+  (``apply = "auto"``) and with the file's model kept (``apply = "report"``); every ``contact`` and
+  collision in the flight (there is none in the truth).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.core.estimation import CalibrationApply, CalibrationKind, CalibrationStatus
+from companion.core.pipeline import PipelineConfig
+from companion.core.supervision.events import EventType
+from companion.evaluate.harness import Harness
+from companion.evaluate.metrics import ideal_lowpass, truth_at, truth_wrench_ned
+from companion.evaluate.sweep_impacts import airframes
+from sim.scenario import Scenario, parse_scenario
+
+SCALES = (0.9, 1.1)
+STARTS = ("landed", "hover")
+SCALE_AIRFRAMES = ("paper-quad", "x500-3kg")
+PUSH_N = 1.0
+PUSH_AFTER_FLIGHT_S = 13.0  # the push starts this long after the start of flight
+PUSH_S = 3.0
+REPORT_BAR_S = 10.0
+CURVE_FLIGHT_S = 90.0
+LEARN_S = 60.0  # "after a minute of ordinary flight"
+ERROR_BAR_FRAC = 0.05
+CURVE_SCALE = 1.05
+TAKEOFF_T_S = 1.0
+AIRBORNE_M = 0.3  # above the resting height: flying
+MANOEUVRE_SPEED_M_S = 0.2  # |v| above: manoeuvring
+
+
+def wrong_curve(fac_file: float) -> float:
+    """The simulated rotors' THR_MDL_FAC for a file's: 0.35 away from it, inside [0, 1]."""
+    return fac_file + 0.35 if fac_file <= 0.5 else fac_file - 0.35
+
+
+def scale_scenario(vehicle: str, scale: float, start: str, imu: str = "icm42688") -> Scenario:
+    t0 = TAKEOFF_T_S if start == "landed" else 0.0
+    d: dict[str, Any] = {
+        "name": f"thrust-scale-{vehicle}-{scale}-{start}", "duration_s": t0 + PUSH_AFTER_FLIGHT_S + PUSH_S + 2.0,
+        "seed": 3, "vehicle": vehicle,
+        "initial": {"state": start, "pos_ned_m": [0.0, 0.0, -1.5] if start == "hover" else [0.0, 0.0, 0.0]},
+        "physics": {"thrust_scale": scale}, "imu": {"profile": imu, "rate_hz": 250.0},
+        "applied": [{"t_start_s": t0 + PUSH_AFTER_FLIGHT_S, "t_end_s": t0 + PUSH_AFTER_FLIGHT_S + PUSH_S,
+                     "force_ned_n": [PUSH_N, 0.0, 0.0], "ramp_s": 0.2}],
+    }
+    if start == "landed":
+        d["reference"] = {"actions": [{"t_s": TAKEOFF_T_S, "action": "takeoff", "altitude_m": 1.5}]}
+    return parse_scenario(d)
+
+
+def curve_scenario(vehicle: str, fac_true: float, imu: str = "icm42688") -> Scenario:
+    """Take off, then climbs and descents of 1.5 m and legs of 3 m for a minute and more, land, stay landed."""
+    wps: list[dict[str, Any]] = []
+    t = TAKEOFF_T_S + 5.0
+    legs = [(0, 0, -2.0), (3, 0, -2.0), (3, 0, -3.5), (0, 2, -3.5), (0, 2, -2.0), (-2, 0, -2.5), (-2, -2, -1.2),
+            (0, 0, -3.0), (2, 2, -3.0), (2, 2, -1.5), (0, 0, -1.5)]
+    for k in range(2):
+        for x, y, z in legs[: len(legs) if k == 0 else 8]:
+            wps.append({"t_s": t, "pos_ned_m": [float(x), float(y), z], "vel_ned_m_s": [0.0, 0.0, 0.0]})
+            t += 3.5
+    land_t = t + 1.0
+    return parse_scenario({
+        "name": f"thrust-curve-{vehicle}", "duration_s": CURVE_FLIGHT_S, "seed": 5, "vehicle": vehicle,
+        "initial": {"state": "landed", "pos_ned_m": [0.0, 0.0, 0.0]},
+        "physics": {"thrust_scale": CURVE_SCALE, "thrust_model_factor": fac_true},
+        "imu": {"profile": imu, "rate_hz": 250.0},
+        "reference": {"waypoints": wps, "actions": [
+            {"t_s": TAKEOFF_T_S, "action": "takeoff", "altitude_m": 2.0},
+            {"t_s": TAKEOFF_T_S + 5.0, "action": "mission"},
+            {"t_s": min(land_t, CURVE_FLIGHT_S - 15.0), "action": "land"}]},
+    })
+
+
+def _config(apply: CalibrationApply) -> PipelineConfig:
+    pc = PipelineConfig()
+    ep = pc.estimator_params
+    return replace(pc, estimator_params=replace(ep, calibration=replace(ep.calibration, apply=apply)))
+
+
+@dataclass(frozen=True, slots=True)
+class _Run:
+    harness: Harness
+    estimates: np.ndarray  # rows of harness.ESTIMATE_COLUMNS
+    calibration: list[Any]
+    t_flight_s: float  # the truth's start of flight (0 when starting in the air)
+
+
+def _run(sc: Scenario, apply: CalibrationApply) -> _Run:
+    h = Harness(sc, _config(apply))
+    cal: list[Any] = []
+    h.output_listeners.append(lambda o: cal.extend(o.calibration))
+    res = h.run()
+    sim = h.sim
+    assert sim.truth is not None
+    z = sim.truth.column("pos_ned_z")
+    t = sim.truth.column("t_s")
+    up = np.flatnonzero(z < z[0] - 0.03)
+    t_flight = 0.0 if sc.initial.state.value == "hover" else (float(t[up[0]]) if up.size else math.inf)
+    return _Run(h, res.estimates, cal, t_flight)
+
+
+def scale_job(args: tuple[str, float, str]) -> dict[str, Any]:
+    vehicle, scale, start = args
+    sc = scale_scenario(vehicle, scale, start)
+    r = _run(sc, CalibrationApply.AUTO)
+    finding = [c for c in r.calibration if c.status is CalibrationStatus.THRUST_SCALE_ERROR
+               and c.kind in (CalibrationKind.THRUST_MODEL, CalibrationKind.THRUST_SCALE)]
+    push_t = sc.applied[0].t_start_s
+    contacts = [e for e in r.harness.events if e.type is EventType.CONTACT_START]
+    push = [e for e in contacts if push_t <= e.t_s <= push_t + PUSH_S]
+    applied = [c for c in r.calibration if c.kind is CalibrationKind.THRUST_MODEL_APPLIED]
+    return {
+        "vehicle": vehicle, "scale": scale, "start": start,
+        "report_s": finding[0].t_s - r.t_flight_s if finding else math.nan,
+        "found_scale": finding[0].thrust_scale if finding else math.nan,
+        "applied_scale": applied[-1].thrust_scale if applied else math.nan,
+        "applied_fac": applied[-1].thrust_model_factor if applied else math.nan,
+        "push_contact": bool(push),
+        "push_force_n": math.sqrt(sum(x * x for x in push[0].force_ned)) if push else math.nan,
+        "false_contacts": len(contacts) - len(push),
+        "collisions": sum(e.type is EventType.COLLISION for e in r.harness.events),
+    }
+
+
+def _vertical_errors(r: _Run) -> tuple[float, float, float, float]:
+    """(max, RMS) of |f_z error| / weight while manoeuvring, in the first minute of flight and after it."""
+    h = r.harness
+    sim = h.sim
+    est = r.estimates[r.estimates[:, 10] > 0.5]  # valid
+    t_tr, f_tr, _ = truth_wrench_ned(sim)
+    k = h.pipeline.config.estimator_params.k_i_force_rad_s
+    ideal_z = ideal_lowpass(t_tr, f_tr[:, 2], k)
+    idx = np.clip(np.searchsorted(t_tr, est[:, 0] - 1e-9), 0, len(t_tr) - 1)
+    err = np.abs(est[:, 3] - ideal_z[idx]) / sim.vehicle.weight_n
+    tr = truth_at(sim, est[:, 0])
+    z0 = float(sim.truth.column("pos_ned_z")[0]) if sim.truth is not None else 0.0
+    speed = np.sqrt(tr["vel_ned_x"] ** 2 + tr["vel_ned_y"] ** 2 + tr["vel_ned_z"] ** 2)
+    # airborne, moving, and a second clear of the ground (take-off and touchdown are the ground's force)
+    flying = (tr["pos_ned_z"] < z0 - AIRBORNE_M) & (speed > MANOEUVRE_SPEED_M_S)
+    t = est[:, 0] - r.t_flight_s
+    early = flying & (t > 1.0) & (t <= LEARN_S)
+    late = flying & (t > LEARN_S)
+
+    def mx(m: np.ndarray) -> tuple[float, float]:
+        return (float(np.max(err[m])), float(np.sqrt(np.mean(err[m] ** 2)))) if m.any() else (math.nan, math.nan)
+
+    return (*mx(early), *mx(late))
+
+
+def curve_job(args: tuple[str, str]) -> dict[str, Any]:
+    vehicle, apply = args
+    from companion.config.vehicle import load_vehicle
+
+    fac_file = load_vehicle(vehicle).thrust_model_factor
+    fac_true = wrong_curve(fac_file)
+    r = _run(curve_scenario(vehicle, fac_true), CalibrationApply(apply))
+    e_max, e_rms, l_max, l_rms = _vertical_errors(r)
+    ev = r.harness.events
+    landing = [e.t_s for e in ev if e.type is EventType.LANDING]
+    contacts = [e.t_s for e in ev if e.type is EventType.CONTACT_START]
+    applied = [c for c in r.calibration if c.kind is CalibrationKind.THRUST_MODEL_APPLIED]
+    model = r.harness.pipeline.estimator.thrust_model
+    return {
+        "vehicle": vehicle, "apply": apply, "fac_file": fac_file, "fac_true": fac_true,
+        "scale_true": CURVE_SCALE, "scale_used": model[0], "fac_used": model[1], "applications": len(applied),
+        "early_max": e_max, "early_rms": e_rms, "late_max": l_max, "late_rms": l_rms,
+        "contacts": len(contacts), "contacts_after_landing": sum(1 for t in contacts if landing and t >= landing[0]),
+        "collisions": sum(e.type is EventType.COLLISION for e in ev),
+    }
+
+
+def _f(x: float, scale: float = 1.0, nd: int = 1) -> str:
+    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x * scale:.{nd}f}"
+
+
+def build_thrust_section(out_dir: Path, workers: int) -> str:
+    t0 = time.perf_counter()
+    frames = airframes()
+    scale_jobs = [(v, s, st) for v in SCALE_AIRFRAMES if v in frames for s in SCALES for st in STARTS]
+    curve_jobs = [(v, a) for v in frames for a in ("auto", "report")]
+    with ProcessPoolExecutor(max_workers=workers) as ex:
+        scale_rows = list(ex.map(scale_job, scale_jobs))
+        curve_rows = list(ex.map(curve_job, curve_jobs))
+    wall = time.perf_counter() - t0
+    return markdown(scale_rows, curve_rows, wall)
+
+
+def markdown(scale_rows: list[dict[str, Any]], curve_rows: list[dict[str, Any]], wall_s: float) -> str:
+    L = ["## Standing bias, the thrust model learned in flight, thresholds that follow the vehicle", "",
+         "`companion report supervision --only thrust` (companion/evaluate/thrust_model_report.py), scored "
+         "against the simulator's truth (its external force). ICM-42688 IMU at 250 Hz, the default pipeline "
+         "(`[estimator.calibration] apply = \"auto\"`). The simulated rotors differ from the vehicle file the "
+         "companion uses (scenario `physics.thrust_scale`, `physics.thrust_model_factor`); the learner and the "
+         "policy are described in docs/ESTIMATION.md.", "",
+         f"### Thrust-scale error ±10 %: found within {REPORT_BAR_S:.0f} s of flight, then a {PUSH_N:.0f} N push "
+         "is a contact", "",
+         "Flight starts at the take-off (1 s) or, starting in hover, at 0. The push is "
+         f"{PUSH_N:.0f} N along north for {PUSH_S:.0f} s, {PUSH_AFTER_FLIGHT_S:.0f} s into the flight.", "",
+         "| airframe | true scale | start | finding after s | scale found | applied (scale, THR_MDL_FAC) | "
+         "push a contact | its force N | other contacts | collisions |",
+         "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in scale_rows:
+        L.append(f"| {r['vehicle']} | {r['scale']:.2f} | {r['start']} | {_f(r['report_s'], nd=2)} | "
+                 f"{_f(r['found_scale'], nd=3)} | {_f(r['applied_scale'], nd=3)}, {_f(r['applied_fac'], nd=2)} | "
+                 f"{'yes' if r['push_contact'] else 'no'} | {_f(r['push_force_n'], nd=2)} | "
+                 f"{r['false_contacts']} | {r['collisions']} |")
+    ok_scale = all(r["report_s"] <= REPORT_BAR_S and r["push_contact"] and r["false_contacts"] == 0
+                   for r in scale_rows)
+    L += ["", f"All found within {REPORT_BAR_S:.0f} s, every push a contact and no other: "
+          f"**{'yes' if ok_scale else 'no'}**.", "",
+          f"### Wrong-shape thrust curve: vertical force error under {ERROR_BAR_FRAC:.0%} of the weight after "
+          "a minute; no contact in climbs, descents or after landing", "",
+          f"{CURVE_FLIGHT_S:.0f} s: take-off, climbs and descents of 1.5 m, legs of 2-3 m (waypoints 3.5 s apart), "
+          "landing, on the ground to the end. The simulated rotors have "
+          f"{CURVE_SCALE:.2f} x the file's thrust on a curve 0.35 away from the file's THR_MDL_FAC. Error: the "
+          "user estimator's vertical force (K = 3 rad/s) against the same first-order response of the truth's, "
+          f"airborne (> {AIRBORNE_M} m) and moving (> {MANOEUVRE_SPEED_M_S} m/s), as % of the weight: in the first "
+          f"minute of flight, and after {LEARN_S:.0f} s. `report`: the file's model kept (the learner only "
+          "reports), for comparison.", "",
+          "| airframe | policy | THR_MDL_FAC file → true | model used at the end (scale, fac) | applications | "
+          "max error, 1st minute | RMS, 1st minute | max error after | RMS after | contacts | after landing | "
+          "collisions |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in curve_rows:
+        L.append(f"| {r['vehicle']} | {r['apply']} | {r['fac_file']:.2f} → {r['fac_true']:.2f} | "
+                 f"{r['scale_used']:.3f}, {r['fac_used']:.2f} | {r['applications']} | "
+                 f"{_f(r['early_max'], 100)} % | {_f(r['early_rms'], 100)} % | {_f(r['late_max'], 100)} % | "
+                 f"{_f(r['late_rms'], 100)} % | {r['contacts']} | {r['contacts_after_landing']} | "
+                 f"{r['collisions']} |")
+    auto = [r for r in curve_rows if r["apply"] == "auto"]
+    ok_err = all(r["late_max"] < ERROR_BAR_FRAC for r in auto)
+    ok_contacts = all(r["contacts"] == 0 for r in auto)
+    L += ["", f"Learned, every airframe under {ERROR_BAR_FRAC:.0%} after a minute: **{'yes' if ok_err else 'no'}**; "
+          f"no contact on any airframe: **{'yes' if ok_contacts else 'no'}**.", "",
+          f"{len(scale_rows) + len(curve_rows)} flights, {wall_s:.0f} s wall.", ""]
+    return "\n".join(L)

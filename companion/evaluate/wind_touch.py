@@ -109,7 +109,7 @@ class CellRun:
     pushes_detected: int
     delays_s: tuple[float, ...]  # contact start minus push start, per detected push
     longest_false_s: float  # the longest false contact (its end minus start; nan when none)
-    wind_error_m_s: float  # |mean wind estimate - mean truth wind| over the run's second half
+    wind_error_m_s: float  # RMS of |wind estimate - the simulator's wind| over the second half, outside contacts
     wall_s: float
 
 
@@ -120,15 +120,16 @@ def run_cell(vehicle: str, wind_m_s: float, sigma_m_s: float, duration_s: float,
     sc, plist = wind_scenario(vehicle, wind_m_s, sigma_m_s, duration_s, seed, pushes)
     h = Harness(sc)
     sup = h.pipeline.supervisor
-    winds: list[tuple[float, float, float]] = []
+    winds: list[float] = []
     every = max(1, round(0.1 / h.sim.dt_s))
     t0 = time.perf_counter()
     n_max = round(sc.duration_s / h.sim.dt_s)
     done = 0
     while done < n_max:
         done += h.step(min(every, n_max - done))
-        if h.sim.t_s > duration_s / 2.0:
-            winds.append(sup.wind_ned)
+        if h.sim.t_s > duration_s / 2.0 and not sup.in_contact:
+            w_est, w_true = sup.wind_ned, h.sim.wind_ned
+            winds.append(math.dist(w_est, (float(w_true[0]), float(w_true[1]), float(w_true[2]))))
     wall = time.perf_counter() - t0
     h.sim.finish()
     events = h.events
@@ -144,10 +145,7 @@ def run_cell(vehicle: str, wind_m_s: float, sigma_m_s: float, duration_s: float,
             detected.append(hit[0].t_s - p.t_start_s)
     false = [e for e in starts if e.contact_id not in matched]
     durations = [ends.get(e.contact_id, sc.duration_s) - e.t_s for e in false]
-    mean_truth = np.array([0.0, 0.0, 0.0])
-    if sc.wind is not None:
-        mean_truth = np.array(sc.wind.mean_ned_m_s, dtype=float)
-    werr = float(np.linalg.norm(np.mean(np.array(winds), axis=0) - mean_truth)) if winds else math.nan
+    werr = float(np.sqrt(np.mean(np.square(winds)))) if winds else math.nan
     return CellRun(vehicle, wind_m_s, sigma_m_s, pushes, duration_s,
                    sum(1 for e in events if isinstance(e, CollisionEvent)), len(starts), len(false), len(plist),
                    len(detected), tuple(detected), max(durations) if durations else math.nan, werr, wall)
@@ -199,8 +197,9 @@ def section(minutes: float = 10.0, push_minutes: float = 2.0, workers: int = 2) 
          "Wind only: every `collision` or `contact` is false. With pushes: the same flight with a 1 N push "
          f"(held {PUSH_HOLD_S:g} s, {PUSH_RAMP_S:g} s ramps) every {PUSH_EVERY_S:g} s at the rearmost contact "
          "point in a random horizontal direction; detected when a `contact` starts during the push or within "
-         f"{PUSH_DETECT_AFTER_END_S:g} s of its end. The wind estimate error compares the mean of the "
-         "supervisor's wind estimate over the second half of the flight with the mean wind.", ""]
+         f"{PUSH_DETECT_AFTER_END_S:g} s of its end. The wind estimate error is the RMS of the distance between "
+         "the supervisor's wind estimate and the simulator's wind (gusts included) over the second half of the "
+         "flight, outside contacts.", ""]
     L += markdown(runs)
     L += ["", "Method (`companion/core/supervision/aero.py`, `contacts.py`): the aerodynamic force is the "
           "vehicle file's linear drag on the air-relative velocity, with the wind estimated online from the "

@@ -12,13 +12,17 @@ contact open or pending, no impact being measured) gives the wind that would exp
 
 and the wind estimate follows it with the time constant ``track_tau_s`` (a running mean for the first
 ``track_tau_s`` after a start or a take-off), bounded at ``max_wind_m_s`` (when every axis has a drag
-model). What the wind cannot explain, ``r = f_slow - f_aero``, is the residual a contact shows in.
+model). What the wind cannot explain, ``r = f_slow - f_aero``, is the residual a contact shows in; it is
+taken against the wind estimate of ``lag_s`` before (a push's ramp and the slow filter's lag are then not
+learnt as wind before the contact is confirmed), and when a contact opens the wind estimate goes back to
+that one and holds (:meth:`AeroEstimator.hold`) until the contact ends.
 
 Gusts are not all slow: Dryden turbulence has a ``1/omega^2`` tail above ``V/L``, so the residual of a
 tracked wind keeps a random wander whose size grows with the wind and the airframe's drag. Its spread is
-measured on quiet samples (``spread_ned``: the per-axis RMS over ``spread_tau_s``): a contact must stand out
-of it (:mod:`companion.core.supervision.contacts`). A contact differs from that wander by being a step that
-holds: its force appears within a fraction of a second and stays, while the tracker is frozen.
+measured on every sample without a contact (``spread_ned``: the per-axis RMS over ``spread_tau_s``, each
+sample clipped at ``SPREAD_CLIP`` times the bar's scale, so a push not yet confirmed barely raises it): a
+contact must stand out of it (:mod:`companion.core.supervision.contacts`). A contact differs from that
+wander by being a step that holds: its force appears within a fraction of a second and stays.
 
 The velocity is low-passed with the same first-order filter as the slow force (``k_slow_rad_s``), so the
 two are compared at the same lag. Without a velocity the vehicle is taken as still. An axis whose drag
@@ -32,21 +36,24 @@ ground velocity alone (docs/SUPERVISION.md, "Wind is not touch").
 from __future__ import annotations
 
 import math
+from collections import deque
 
 from companion.core.frames import Mat3, Quat, Vec3, mat_t_vec_f, mat_vec_f, rot_f
 
 _Z3: Vec3 = (0.0, 0.0, 0.0)
+SPREAD_CLIP = 3.0  # a residual sample enters the spread clipped at this many times the per-axis scale
 
 
 class AeroEstimator:
     """Online wind and aerodynamic force from the slow external force (one airborne sample at a time)."""
 
-    __slots__ = ("_alpha_dt", "_alphas", "_bounded", "_d", "_dinv", "_k_slow", "_t_start", "aero_force_ned",
-                 "max_wind_m_s", "spread_tau_s", "track_tau_s", "v_slow_ned", "var_ned", "wind_ned")
+    __slots__ = ("_alpha_dt", "_alphas", "_bounded", "_d", "_dinv", "_hist", "_k_slow", "_t_start",
+                 "aero_force_ned", "lag_s", "max_wind_m_s", "spread_tau_s", "track_tau_s", "v_slow_ned", "var_ned",
+                 "wind_ned")
 
     def __init__(self, drag_b: Vec3, *, k_slow_rad_s: float, track_tau_s: float, spread_tau_s: float,
-                 max_wind_m_s: float) -> None:
-        for name, v in (("k_slow_rad_s", k_slow_rad_s), ("track_tau_s", track_tau_s),
+                 max_wind_m_s: float, lag_s: float) -> None:
+        for name, v in (("k_slow_rad_s", k_slow_rad_s), ("track_tau_s", track_tau_s), ("lag_s", lag_s),
                         ("spread_tau_s", spread_tau_s), ("max_wind_m_s", max_wind_m_s)):
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"AeroEstimator.{name} must be a finite number > 0, got {v!r}")
@@ -62,6 +69,8 @@ class AeroEstimator:
         self.track_tau_s = track_tau_s
         self.spread_tau_s = spread_tau_s
         self.max_wind_m_s = max_wind_m_s
+        self.lag_s = lag_s
+        self._hist: deque[tuple[float, Vec3]] = deque()  # (t, wind) of the last lag_s: the oldest is the reference
         self.reset()
 
     def reset(self) -> None:
@@ -71,6 +80,7 @@ class AeroEstimator:
         self.v_slow_ned: Vec3 = _Z3
         self.var_ned: Vec3 = _Z3  # per-axis mean square of the quiet residual, N^2
         self._t_start = math.nan  # first sample of the current tracking (nan: not started)
+        self._hist.clear()
         self._alpha_dt = math.nan
         self._alphas = (0.0, 0.0, 0.0)  # velocity low-pass, wind tracker, spread
 
@@ -78,6 +88,20 @@ class AeroEstimator:
         """A new flight (after a take-off): the wind is learnt again from its first samples; the spread is
         the air's and is kept."""
         self._t_start = math.nan
+        self._hist.clear()
+
+    def hold(self) -> None:
+        """A contact opened: the wind goes back to the reference its residual was measured against, and stays
+        there until :meth:`learn` is called again."""
+        if self._hist:
+            self.wind_ned = self._hist[0][1]
+            self._hist.clear()
+        self._hist.append((-math.inf, self.wind_ned))
+
+    @property
+    def reference_wind_ned(self) -> Vec3:
+        """The wind estimate of ``lag_s`` before: the one the residual is taken against (m/s, NED)."""
+        return self._hist[0][1] if self._hist else self.wind_ned
 
     @property
     def spread_ned(self) -> Vec3:
@@ -101,12 +125,16 @@ class AeroEstimator:
         if not math.isfinite(self._t_start):
             self._t_start = t_s
             self.wind_ned = self._implied(R, f_slow_ned, vs)
-        fa = self.aero_force_ned = self._force(R, self.wind_ned, vs)
+            self._hist.clear()
+        h = self._hist
+        while len(h) > 1 and h[1][0] <= t_s - self.lag_s:
+            h.popleft()
+        fa = self.aero_force_ned = self._force(R, h[0][1] if h else self.wind_ned, vs)
         return (f_slow_ned[0] - fa[0], f_slow_ned[1] - fa[1], f_slow_ned[2] - fa[2])
 
-    def learn(self, t_s: float, f_slow_ned: Vec3, q_ned_b: Quat, r_ned: Vec3) -> None:
-        """A quiet sample (no contact open or pending, no impact): the wind follows the slow force, the spread
-        takes the residual ``r_ned`` that :meth:`residual` returned for it."""
+    def learn(self, t_s: float, f_slow_ned: Vec3, q_ned_b: Quat, r_ned: Vec3, scale_ned: Vec3) -> None:
+        """A sample without a contact or an impact: the wind follows the slow force, the spread takes the
+        residual ``r_ned`` that :meth:`residual` returned for it, clipped at ``SPREAD_CLIP * scale_ned``."""
         _, a_w, a_s = self._alphas
         elapsed = t_s - self._t_start
         if elapsed < self.track_tau_s:  # a running mean until the time constant is reached
@@ -119,11 +147,16 @@ class AeroEstimator:
             s = self.max_wind_m_s / n
             w = (w[0] * s, w[1] * s, w[2] * s)
         self.wind_ned = w
+        if self._hist and self._hist[0][0] == -math.inf:  # learning again after a hold: a fresh history
+            self._hist.clear()
+        self._hist.append((t_s, w))
         if self.spread_tau_s > elapsed:
             a_s = max(a_s, self._alpha_dt / (elapsed + self._alpha_dt))
         v = self.var_ned
-        self.var_ned = (v[0] + a_s * (r_ned[0] ** 2 - v[0]), v[1] + a_s * (r_ned[1] ** 2 - v[1]),
-                        v[2] + a_s * (r_ned[2] ** 2 - v[2]))
+        k = SPREAD_CLIP * SPREAD_CLIP
+        c0, c1, c2 = k * scale_ned[0] ** 2, k * scale_ned[1] ** 2, k * scale_ned[2] ** 2
+        self.var_ned = (v[0] + a_s * (min(r_ned[0] ** 2, c0) - v[0]), v[1] + a_s * (min(r_ned[1] ** 2, c1) - v[1]),
+                        v[2] + a_s * (min(r_ned[2] ** 2, c2) - v[2]))
 
     # ------------------------------------------------------------------ the drag model
     def _implied(self, R: Mat3, f_ned: Vec3, v_ned: Vec3) -> Vec3:

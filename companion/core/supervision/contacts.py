@@ -22,8 +22,8 @@ Open contacts form a stack, each with its own force and torque *level*. The devi
 - every open contact ends (``contact_end`` events) when ``|r|_sigma < off_ratio * sigma_ratio`` has held
   for ``contact_off_s``.
 
-:meth:`ContactTracker.step` returns whether the sample was *quiet* (nothing open, no deviation above half
-the bar): only quiet samples teach the wind estimate, so a contact is not learnt as wind.
+:meth:`ContactTracker.step` returns whether no contact is open after the sample: only such samples teach
+the wind estimate, so a contact is not learnt as wind.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from companion.core.supervision.isolation import isolate
 from companion.core.vehicle import ConvexHullModel
 
 CONTACT_OFF_RATIO = 0.5  # of the bar: the hysteresis of the end of a contact
-CANDIDATE_RATIO = 0.5  # of the bar: a deviation this large freezes the wind estimate and the level tracking
+CANDIDATE_RATIO = 0.5  # of the bar: a deviation this large is not followed by the newest contact's level
 _Z3: Vec3 = (0.0, 0.0, 0.0)
 
 
@@ -78,6 +78,11 @@ class ContactTracker:
     def in_contact(self) -> bool:
         return bool(self.open)
 
+    @property
+    def scale_ned(self) -> Vec3:
+        """The per-axis scale ``s_i`` of the bar at the last sample (N)."""
+        return self._scale
+
     def size(self, x: Vec3) -> float:
         """``|x|_sigma`` in units of the per-axis bar scale of the last sample."""
         s = self._scale
@@ -86,7 +91,7 @@ class ContactTracker:
     def step(self, t_s: float, dt_s: float, r_ned: Vec3, m_slow_b: Vec3, q_ned_b: Quat, spread_ned: Vec3,
              aero_force_ned: Vec3, out: list[Event]) -> bool:
         """One airborne sample; ``q_ned_b`` rotates the slow wrench (the previous sample's attitude). Returns
-        whether the sample was quiet (see the module's doc)."""
+        whether no contact is open after it (see the module's doc)."""
         k = self.sigma_ratio
         floor = self.f_contact_n / k
         self._scale = (max(spread_ned[0], floor), max(spread_ned[1], floor), max(spread_ned[2], floor))
@@ -111,13 +116,13 @@ class ContactTracker:
         else:
             self._dev_since = -1.0
         candidate = nd > CANDIDATE_RATIO * k
-        if self.open:
+        if opened:
             if self.size(r_ned) < CONTACT_OFF_RATIO * k:
                 if self._off_since < 0.0:
                     self._off_since = t_s
                 if t_s - self._off_since >= self.contact_off_s:
                     self.end(t_s, q_ned_b, out, aero_force_ned)
-                    return not candidate
+                    return True
             else:
                 self._off_since = -1.0
             if not candidate:  # the newest contact's level follows a slowly changing push
@@ -127,7 +132,7 @@ class ContactTracker:
                 top.force_ned = (f[0] + a * d[0], f[1] + a * d[1], f[2] + a * d[2])
                 top.torque_b = (m[0] + a * dm[0], m[1] + a * dm[1], m[2] + a * dm[2])
             return False
-        return not candidate
+        return True
 
     def _step_change(self, t_s: float, d: Vec3, dm: Vec3, total: Vec3, q_ned_b: Quat, aero_force_ned: Vec3,
                      out: list[Event]) -> None:

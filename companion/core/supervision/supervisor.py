@@ -66,7 +66,8 @@ class SupervisorParams:
     contact_off_s: float = 0.25
     # wind is not touch (aero.py, contacts.py): the wind estimate follows the slow force on quiet samples with
     # this time constant; a contact must stand out of the residual's measured spread by contact_sigma_ratio
-    wind_track_tau_s: float = 1.0
+    wind_track_tau_s: float = 0.5
+    wind_lag_s: float = 0.5  # the residual is taken against the wind estimate of this long before
     wind_spread_tau_s: float = 30.0
     max_wind_m_s: float = 25.0
     contact_sigma_ratio: float = 5.0
@@ -100,7 +101,7 @@ class SupervisorParams:
         for name in ("k_detect_rad_s", "k_baseline_rad_s", "rearm_s", "isolation_window_s", "f_contact_n",
                      "k_contact_rad_s", "contact_on_s", "contact_off_s", "takeoff_confirm_s",
                      "landing_confirm_s", "ground_gate_m", "pulse_window_max_s", "freeze_max_s", "wind_track_tau_s",
-                     "wind_spread_tau_s", "max_wind_m_s", "contact_sigma_ratio", "contact_level_tau_s"):
+                     "wind_lag_s", "wind_spread_tau_s", "max_wind_m_s", "contact_sigma_ratio", "contact_level_tau_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"SupervisorParams.{name} must be a finite number > 0, got {v!r}")
@@ -151,7 +152,7 @@ class Supervisor:
         d = vehicle.drag_lin_b
         self.aero = AeroEstimator((float(d[0]), float(d[1]), float(d[2])), k_slow_rad_s=p.k_contact_rad_s,
                                   track_tau_s=p.wind_track_tau_s, spread_tau_s=p.wind_spread_tau_s,
-                                  max_wind_m_s=p.max_wind_m_s)
+                                  max_wind_m_s=p.max_wind_m_s, lag_s=p.wind_lag_s)
         self.counters = {t: 0 for t in EventType}
         self.reset()
 
@@ -277,9 +278,12 @@ class Supervisor:
         aero = self.aero
         f_slow = filters.f_slow
         r = aero.residual(t_s, dt_s, f_slow, q_last, vel)
-        if self.contacts.step(t_s, dt_s, r, filters.m_slow, q_last, aero.spread_ned, aero.aero_force_ned, out) \
-                and impacts.impact is None:
-            aero.learn(t_s, f_slow, q_last, r)
+        was_open = self.contacts.in_contact
+        if self.contacts.step(t_s, dt_s, r, filters.m_slow, q_last, aero.spread_ned, aero.aero_force_ned, out):
+            if impacts.impact is None:
+                aero.learn(t_s, f_slow, q_last, r, self.contacts.scale_ned)
+        elif not was_open:
+            aero.hold()
         # ---- the detection signal's noise on quiet samples (thresholds.py)
         if impacts.impact is None and self.detector.armed and not self.contacts.in_contact:
             self.noise.update(dt_s, band)

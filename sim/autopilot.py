@@ -23,8 +23,6 @@ import numpy as np
 from companion.core.frames import G_M_S2, quat_to_rot
 from companion.core.vehicle import VehicleParams
 from sim.kernel.autopilot import (
-    C_EST_Q,
-    C_EST_W,
     C_MODE,
     C_QD,
     C_THRUST,
@@ -284,12 +282,11 @@ class Autopilot:
         return nxt
 
     def update(self, est: EstimatedState, C: np.ndarray) -> None:
-        """Fill the kernel's control vector for this physics step."""
+        """Fill the kernel's control vector for the steps until :meth:`next_event_t_s` (its attitude and
+        rate estimates, ``C_EST_*``, the kernel fills at every step from the noisy truth)."""
         t = est.t_s
         dt = t - self._last_t
         self._last_t = t
-        C[C_EST_Q : C_EST_Q + 4] = est.q_ned_b
-        C[C_EST_W : C_EST_W + 3] = est.rates_b
         self._update_land_detector(est, dt)
         if not self.armed:
             C[C_MODE] = MODE_OFF

@@ -92,6 +92,14 @@ class NoiseBlock:
         self._i += 1
         return v
 
+    def next_rows(self, k: int) -> np.ndarray:
+        """The next ``k`` 3-vectors as rows, the same draws as ``k`` calls of :meth:`next3`."""
+        i = self._i
+        if i + k <= self._block:
+            self._i = i + k
+            return self._buf[i : i + k]
+        return np.stack([self.next3() for _ in range(k)])
+
 
 class ImuModel:
     """Accumulates the kernel's per-step integrals and emits noisy averaged samples."""
@@ -109,6 +117,10 @@ class ImuModel:
         self._sig_a = p.accel_noise_density * math.sqrt(self.rate_hz)
         self._rw_g = p.gyro_bias_rw * math.sqrt(self.period_s)
         self._rw_a = p.accel_bias_rw * math.sqrt(self.period_s)
+        # per-sample sigmas of (accel x3, gyro x3), with the motors still and spinning (vibration added)
+        self._sig_still = np.repeat([self._sig_a, self._sig_g], 3)
+        self._sig_spinning = np.repeat([math.hypot(self._sig_a, p.accel_vibration_sigma),
+                                        math.hypot(self._sig_g, p.gyro_vibration_sigma)], 3)
         self._noisy = any(
             x > 0
             for x in (p.gyro_noise_density, p.accel_noise_density, p.gyro_bias_rw, p.accel_bias_rw,
@@ -142,25 +154,20 @@ class ImuModel:
 
     def take(self, motors_spinning: bool) -> tuple[np.ndarray, np.ndarray]:
         """The completed sample ``(accel_b, gyro_b)``; resets the integrators."""
-        T = self.period_s
         a6 = self.acc6
-        accel = a6[0:3] / T
-        gyro = a6[3:6] / T
+        out = a6 / self.period_s  # accel (0:3), gyro (3:6)
         a6[:] = 0.0
         self._n = 0
         if not self._noisy:
-            return accel, gyro
-        p = self.profile
-        sa = self._sig_a
-        sg = self._sig_g
-        if motors_spinning:
-            sa = math.hypot(sa, p.accel_vibration_sigma)
-            sg = math.hypot(sg, p.gyro_vibration_sigma)
-        accel = accel + self.accel_bias + sa * self._noise.next3()
-        gyro = gyro + self.gyro_bias + sg * self._noise.next3()
-        self.accel_bias = self.accel_bias + self._rw_a * self._noise.next3()
-        self.gyro_bias[:] = self.gyro_bias + self._rw_g * self._noise.next3()  # in place: the kernel reads it
-        return accel, gyro
+            return out[0:3], out[3:6]
+        # draws: accel noise, gyro noise, accel bias step, gyro bias step
+        nz = self._noise.next_rows(4)
+        out[0:3] += self.accel_bias
+        out[3:6] += self.gyro_bias
+        out += (self._sig_spinning if motors_spinning else self._sig_still) * nz[0:2].ravel()
+        self.accel_bias = self.accel_bias + self._rw_a * nz[2]
+        self.gyro_bias[:] = self.gyro_bias + self._rw_g * nz[3]  # in place: the kernel reads it
+        return out[0:3], out[3:6]
 
 
 class EstimateModel:
@@ -193,6 +200,35 @@ class EstimateModel:
             return self._zeros(n)
         return self._rng.standard_normal((n, 3)) * self.rate_sigma
 
+    def noise_blocks(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """``att_noise_block(n), rate_noise_block(n)`` (the same draws, in one call when both are noisy)."""
+        if self.att_sigma_rad != 0.0 and self.rate_sigma != 0.0:
+            z = self._rng.standard_normal((2 * n, 3))
+            return z[:n] * self.att_sigma_rad, z[n:] * self.rate_sigma
+        return self.att_noise_block(n), self.rate_noise_block(n)
+
+    def estimate(self, x: np.ndarray, gyro_bias: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Position, velocity, attitude and rates as the autopilot estimates them from the true state ``x``
+        (position, velocity, quaternion, rates: the first 13 entries of the kernel's X); the same draws, in the
+        same order, as :meth:`position`, :meth:`velocity`, :meth:`attitude`, :meth:`rates`."""
+        if (self.pos_sigma_m == 0.0 or self.vel_sigma_m_s == 0.0 or self.att_sigma_rad == 0.0
+                or self.rate_sigma == 0.0):
+            return self.position(x[0:3]), self.velocity(x[3:6]), self.attitude(x[6:10]), self.rates(x[10:13], gyro_bias)
+        nz = self._noise.next_rows(4)
+        pos = x[0:3] + self.pos_sigma_m * nz[0]
+        vel = x[3:6] + self.vel_sigma_m_s * nz[1]
+        return pos, vel, self._rotated(x[6:10], nz[2]), x[10:13] + gyro_bias + self.rate_sigma * nz[3]
+
+    def _rotated(self, q: np.ndarray, n: np.ndarray) -> np.ndarray:
+        """q ⊗ [1, e] with e = n sigma / 2 (a small body-frame rotation), renormalised."""
+        e0, e1, e2 = (n * (self.att_sigma_rad / 2.0)).tolist()
+        w, x, y, z = q.tolist()
+        r = np.array([w - x * e0 - y * e1 - z * e2,
+                      x + w * e0 + y * e2 - z * e1,
+                      y + w * e1 - x * e2 + z * e0,
+                      z + w * e2 + x * e1 - y * e0])
+        return r / np.linalg.norm(r)
+
     def _zeros(self, n: int) -> np.ndarray:
         if self._zero.shape[0] < n:
             self._zero = np.zeros((n, 3))
@@ -201,14 +237,7 @@ class EstimateModel:
     def attitude(self, q: np.ndarray) -> np.ndarray:
         if self.att_sigma_rad == 0.0:
             return q.copy()
-        e = self._noise.next3() * (self.att_sigma_rad / 2.0)
-        w, x, y, z = q
-        # q ⊗ [1, e] (small body-frame rotation), renormalised
-        r = np.array([w - x * e[0] - y * e[1] - z * e[2],
-                      x + w * e[0] + y * e[2] - z * e[1],
-                      y + w * e[1] - x * e[2] + z * e[0],
-                      z + w * e[2] + x * e[1] - y * e[0]])
-        return r / np.linalg.norm(r)
+        return self._rotated(q, self._noise.next3())
 
     def rates(self, w_b: np.ndarray, gyro_bias: np.ndarray) -> np.ndarray:
         if self.rate_sigma == 0.0 and not gyro_bias.any():

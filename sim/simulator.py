@@ -226,13 +226,7 @@ class Simulator:
         if em.noiseless and not self.imu.noisy:
             x = X[:13].copy()  # one copy, four views: the estimate is the truth
             return EstimatedState(self.t_s, x[0:3], x[3:6], x[6:10], x[10:13])
-        return EstimatedState(
-            t_s=self.t_s,
-            pos_ned=em.position(X[layout.X_POS : layout.X_POS + 3]),
-            vel_ned=em.velocity(X[layout.X_VEL : layout.X_VEL + 3]),
-            q_ned_b=em.attitude(X[layout.X_Q : layout.X_Q + 4]),
-            rates_b=em.rates(X[layout.X_W : layout.X_W + 3], self.imu.gyro_bias),
-        )
+        return EstimatedState(self.t_s, *em.estimate(X, self.imu.gyro_bias))
 
     def _run_actions(self) -> None:
         t = self.t_s
@@ -328,9 +322,7 @@ class Simulator:
         if self.step_index % self._wind_every == 0:
             self.wind_ned[:] = self.wind.update()
         n = self._block_len(max_steps)
-        em = self.estimate_model
-        att = em.att_noise_block(n)
-        rate = em.rate_noise_block(n)
+        att, rate = self.estimate_model.noise_blocks(n)
         truth = self.truth
         if truth is not None:
             rows, row0 = truth.block(n)

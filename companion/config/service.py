@@ -28,7 +28,15 @@ from companion.config.paths import resolve_named
 from companion.config.vehicle import load_vehicle_file
 from companion.core.control.controller import AfterReflex, ControllerParams, InteractionMode, ReactionKind
 from companion.core.control.envelope import EnvelopeParams
-from companion.core.estimation import EstimatorKind, EstimatorParams, GatingParams, InputModel
+from companion.core.estimation import (
+    CalibrationApply,
+    CalibrationParams,
+    EstimatorKind,
+    EstimatorParams,
+    GatingParams,
+    InputModel,
+    ThrustLearningParams,
+)
 from companion.core.pipeline import PipelineConfig
 from companion.core.supervision.supervisor import SupervisorParams
 from companion.core.vehicle import VehicleParams
@@ -220,6 +228,13 @@ class GatingSection(_Strict):
     backwards_tol_s: float = Field(_GP.backwards_tol_s, ge=0, le=10)
 
 
+class CalibrationSection(_Strict):
+    # the thrust model learned in flight (docs/ESTIMATION.md): "auto" applies a confident fit, "report" only
+    # reports it
+    apply: CalibrationApply = _EP.calibration.apply
+    learn: bool = _EP.calibration.learning.enabled
+
+
 class EstimatorSection(_Strict):
     kind: EstimatorKind = EstimatorKind.HYBRID
     k_force_rad_s: float = Field(3.0, gt=0, le=1000)  # K_I^f
@@ -231,9 +246,11 @@ class EstimatorSection(_Strict):
     lever_arm: bool | None = None  # none: compensate iff the vehicle's IMU is off the centre of mass
     warmup_s: float | None = Field(None, ge=0, le=60)  # none: five time constants of the slower gain
     gating: GatingSection = Field(default_factory=GatingSection)
+    calibration: CalibrationSection = Field(default_factory=CalibrationSection)
 
     def to_params(self) -> EstimatorParams:
         g = self.gating
+        c = self.calibration
         return EstimatorParams(
             k_i_force_rad_s=self.k_force_rad_s, k_i_torque_rad_s=self.k_torque_rad_s,
             input_model=self.input_model, motor_lag=self.motor_lag, drag=self.drag,
@@ -241,6 +258,7 @@ class EstimatorSection(_Strict):
             gating=GatingParams(max_age_attitude_s=g.max_age_attitude_s, max_age_input_s=g.max_age_input_s,
                                 max_age_position_s=g.max_age_position_s, max_gap_s=g.max_gap_s,
                                 backwards_tol_s=g.backwards_tol_s),
+            calibration=CalibrationParams(apply=c.apply, learning=ThrustLearningParams(enabled=c.learn)),
         )
 
 
@@ -273,6 +291,10 @@ class SupervisorSection(_Strict):
     landing_max_tilt_deg: float = Field(_SP.landing_max_tilt_deg, gt=0, le=90)
     landing_max_lateral_frac: float = Field(_SP.landing_max_lateral_frac, gt=0, le=10)
     warmup_s: float = Field(_SP.warmup_s, ge=0, le=60)
+    collision_weight_frac: float = Field(_SP.collision_weight_frac, ge=0, lt=1)
+    contact_weight_frac: float = Field(_SP.contact_weight_frac, ge=0, lt=1)
+    collision_noise_ratio: float = _pos(_SP.collision_noise_ratio, 100)
+    noise_tau_s: float = _pos(_SP.noise_tau_s, 3600)
 
     @field_validator("f_c_n", mode="before")
     @classmethod

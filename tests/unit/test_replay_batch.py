@@ -221,3 +221,31 @@ def test_calibrator_continues_across_segments() -> None:
     again = estimate_batch(EstimatorKind.HYBRID, vehicle, params, seg.inputs, calibrator=cal)
     assert again.calibration_status is cal.status
     assert [e.t_s for e in again.calibration] == [e.t_s for e in first.calibration]
+
+
+def test_tlog_frames_are_pymavlinks(sim_tlog: Path, tmp_path: Path) -> None:
+    from pymavlink import mavutil
+
+    from companion.link._mav import MAVLink
+    from companion.replay.tlog import iter_tlog_frames
+
+    def with_mavutil(p: Path) -> list:
+        conn = mavutil.mavlink_connection(str(p), dialect="common", robust_parsing=True)
+        out = []
+        while (m := conn.recv_msg()) is not None:
+            if m.get_type() != "BAD_DATA" and not m.get_type().startswith("UNKNOWN"):
+                out.append(m.get_msgbuf())
+        conn.close()
+        return out
+
+    raw = sim_tlog.read_bytes()
+    bad = tmp_path / "garbage.tlog"
+    bad.write_bytes(raw[: len(raw) // 2] + bytes(range(256)) * 4 + raw[len(raw) // 2 : -7])
+    for p in (sim_tlog, bad):
+        # GIVEN a .tlog (and one with garbage inside and a cut last frame) WHEN framed by the replay's reader
+        ours = [m for m in iter_tlog_frames(p.read_bytes(), MAVLink(None))]
+        # THEN the same messages as pymavlink's own tlog reader, byte for byte (garbage can pass for a frame of
+        # an unknown message to both), and the bad stretches counted
+        assert [m.get_msgbuf() for m in ours if m is not None and not m.get_type().startswith("UNKNOWN")] == \
+            with_mavutil(p)
+        assert (None in ours) == (p is bad)

@@ -1,8 +1,8 @@
 """Impacts beyond the paper's Fig. 7: oblique, frictional, on every airframe, walls, ceilings and boxes.
 
 One run: the vehicle, already at speed, flies into one surface whose normal is ``angle_deg`` off the
-direction of flight, with Coulomb coefficient ``friction``; the run goes on for
-``AFTER_IMPACT_S`` after the first touch so that rebounds and cartwheels are scored too. Every truth
+direction of flight, with Coulomb coefficient ``friction``; impacts up to ``AFTER_IMPACT_S`` after the
+first touch are scored, so that rebounds and cartwheels count too (the run lasts ``SETTLE_S`` longer). Every truth
 contact episode with the surface at >= 0.3 m/s (``sim/truth.py``: its first point, normal and
 time) must be reported as its own collision event: matched one to one, in time order, to the first
 unused event from one IMU period before to five periods (+10 ms) after it. Scored per impact: the
@@ -40,7 +40,8 @@ IMUS = (("ideal", 1000.0), ("icm42688", 250.0))
 SHIPPED_AIRFRAMES = ("paper-quad", "hummingbird", "hexa-x")
 HEAVY_AIRFRAME = "x500-3kg"  # issue 13's ~3 kg airframe (configs/vehicles/x500-3kg.toml), swept when present
 APPROACH_GAP_M = 0.3  # normal distance from the leading tip to the surface at the start
-AFTER_IMPACT_S = 0.6
+AFTER_IMPACT_S = 0.6  # truth impacts are scored up to this long after the first touch ...
+SETTLE_S = 0.3  # ... and the run goes on this much longer, so that the last one's pulse ends (its event)
 AZIMUTH_JITTER_DEG = 10.0
 MATCH_LATE_PERIODS = 5
 MATCH_LATE_EXTRA_S = 0.01
@@ -125,7 +126,7 @@ def impact_scenario(airframe: str, surface: str, angle_deg: float, friction: flo
         obstacle.update({"type": "plane", "point_ned_m": list(p0), "normal_ned": list(n)})
     sc = {
         "name": f"impact-{airframe}-{surface}-{angle_deg:g}-{friction:g}", "vehicle": airframe,
-        "duration_s": t_end + 0.1, "seed": seed,
+        "duration_s": t_end + SETTLE_S, "seed": seed,
         "initial": {"state": "hover", "pos_ned_m": list(x0), "vel_ned_m_s": list(v0)},
         "reference": {"waypoints": [
             {"t_s": 0.0, "pos_ned_m": list(x0), "vel_ned_m_s": list(v0)},
@@ -145,7 +146,8 @@ def run_impacts(airframe: str, surface: str, angle_deg: float, friction: float, 
                 seed: int, normal_speed_m_s: float = NORMAL_SPEEDS_M_S[0],
                 config: PipelineConfig | None = None) -> list[ImpactScore]:
     """One run, every truth impact >= 0.3 m/s scored."""
-    spec, _ = impact_scenario(airframe, surface, angle_deg, friction, imu, imu_rate_hz, seed, normal_speed_m_s)
+    spec, t_hit = impact_scenario(airframe, surface, angle_deg, friction, imu, imu_rate_hz, seed, normal_speed_m_s)
+    t_score_end = t_hit + AFTER_IMPACT_S
     sc = parse_scenario(spec)
     cfg = config or PipelineConfig(estimator_params=EstimatorParams(k_i_force_rad_s=3.0, k_i_torque_rad_s=12.0))
     h = Harness(sc, cfg)
@@ -157,8 +159,8 @@ def run_impacts(airframe: str, surface: str, angle_deg: float, friction: float, 
         done += h.step(n_max - done)
     h.sim.finish()
     period = 1.0 / imu_rate_hz
-    eps = sorted((e for e in h.sim.episodes if e.obstacle == "surface" and e.impact_speed_m_s >= IMPACT_MIN_SPEED_M_S),
-                 key=lambda e: e.t_start_s)
+    eps = sorted((e for e in h.sim.episodes if e.obstacle == "surface" and e.impact_speed_m_s >= IMPACT_MIN_SPEED_M_S
+                  and e.t_start_s <= t_score_end), key=lambda e: e.t_start_s)
     used: set[int] = set()
     out: list[ImpactScore] = []
     for k, ep in enumerate(eps):

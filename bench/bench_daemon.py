@@ -287,7 +287,7 @@ async def run_echo(hz: float, window_s: float, tmp: Path, seed: int) -> dict[str
 # ---------------------------------------------------------- daemon, latency
 async def run_daemon_latency(hz: float, window_s: float, tmp: Path, seed: int) -> dict[str, Any]:
     from companion.config.service import load_service_config
-    from companion.runtime.app import Daemon
+    from companion.runtime.app import Daemon, settle_gc
 
     port = free_udp_port()
     overrides = [f"link.url=udpin:127.0.0.1:{port}", f"streams.imu_hz={hz:g}", f"streams.attitude_hz={hz:g}",
@@ -310,6 +310,7 @@ async def run_daemon_latency(hz: float, window_s: float, tmp: Path, seed: int) -
             gc_ms[info["generation"]].append((time.perf_counter() - gc_t0[0]) * 1e3)
 
     daemon = Daemon(cfg, on_setpoint=on_setpoint)
+    settle_gc()  # as ``companion run`` does after start-up
     gc.callbacks.append(on_gc)
     task = asyncio.get_running_loop().create_task(daemon.run(), name="daemon")
     await asyncio.sleep(0.3)  # the link opens

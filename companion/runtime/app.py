@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import logging
 import math
@@ -560,18 +561,27 @@ class Daemon:
             return None
         return (*att.q_ned_b, *att.pos_ned)
 
+    def _imu_gap_limit_s(self) -> float:
+        return max(IMU_GAP_PERIODS * self._imu_wall_period_s, self.ss.stale_timeout_s)
+
     def _arm_imu_watchdog(self) -> None:
-        """A timer that fires when the next IMU sample is late by IMU_GAP_PERIODS periods (wall)."""
-        if self._imu_timer is not None:
-            self._imu_timer.cancel()
-        loop = self._loop
-        if loop is None:
+        """The IMU gap watchdog: fires when no IMU sample has arrived for IMU_GAP_PERIODS periods (wall).
+        One timer, moved on lazily: a sample only notes its arrival (``_last_imu_wall``); the timer, when it
+        fires, waits out what is left of the limit after the latest sample (no timer made and cancelled per
+        sample in the loop)."""
+        if self._imu_timer is None and self._loop is not None:
+            self._imu_timer = self._loop.call_later(self._imu_gap_limit_s(), self._check_imu_gap)
+
+    def _check_imu_gap(self) -> None:
+        self._imu_timer = None
+        limit = self._imu_gap_limit_s()
+        left = limit - (time.monotonic() - self._last_imu_wall)
+        if left > 0.0 and self._loop is not None:
+            self._imu_timer = self._loop.call_later(left, self._check_imu_gap)
             return
-        limit = max(IMU_GAP_PERIODS * self._imu_wall_period_s, self.ss.stale_timeout_s)
-        self._imu_timer = loop.call_later(limit, self._on_imu_gap, limit)
+        self._on_imu_gap(limit)
 
     def _on_imu_gap(self, limit_s: float) -> None:
-        self._imu_timer = None
         if self._autopilot_present:
             self._inhibit(FaultKind.STALE_INPUT, f"no IMU sample for {limit_s * 1e3:.0f} ms: reflexes inhibited")
 
@@ -1060,6 +1070,16 @@ class Daemon:
             self._write_status(self.status())
 
 
+def settle_gc() -> None:
+    """After start-up: collect once, then move every object alive now (modules, configuration, the daemon)
+    out of the collector's reach (``gc.freeze``), so that a full collection in flight scans only what the
+    flight allocates, not the start-up's hundreds of thousands of objects (a pause of tens of ms)."""
+    gc.collect()
+    gc.freeze()
+
+
 def run_daemon(cfg: ServiceConfig, *, status_stream: TextIO | None = None) -> int:
-    return asyncio.run(Daemon(cfg, status_stream=status_stream).run())
+    daemon = Daemon(cfg, status_stream=status_stream)
+    settle_gc()
+    return asyncio.run(daemon.run())
 

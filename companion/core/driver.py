@@ -10,6 +10,10 @@ and sends what it returns. The driver
 - runs a control tick every ``1 / rate_hz`` of *vehicle* time, or at once when a
   collision is pending (a collision pre-empts the schedule: the reflex's first
   setpoint leaves with the IMU sample that detected it);
+- hands the reflex the estimated force's impulse from the collision's onset to
+  that tick (the detection comes one IMU period or more after the onset: what the
+  impedance reflex's target dynamics would have integrated meanwhile, so that its
+  glide does not depend on the IMU rate);
 - assembles the :class:`VehicleState` from the pipeline's latest local position,
   extrapolated to the tick's time with its velocity (the position stream is
   slower than the IMU);
@@ -29,8 +33,9 @@ called directly by a driver with its own schedule.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from companion.core.control.command import SetpointCommand
 from companion.core.control.controller import (
@@ -51,6 +56,11 @@ from companion.core.vehicle import VehicleParams
 PRESTREAM_S = 1.1  # PX4: setpoints for more than 1 s before OFFBOARD is accepted
 POSITION_MAX_EXTRAPOLATION_S = 0.5  # older positions are used as they are (the stream has stalled)
 CLIMB_RATE_GAIN_1_S = 1.0  # climb-rate form: vertical position error (m) to climb rate (m/s)
+# the onset impulse: the estimates of at most this long before the reflex's tick (a detection is due within
+# a few IMU periods of the onset; a reflex that could not start for longer begins from what it finds)
+ONSET_IMPULSE_WINDOW_S = 0.05
+ONSET_IMPULSE_MAX_STEP_S = 0.02  # no integration across a longer gap between estimates
+_HISTORY_SAMPLES = 64  # latched estimates kept for it (0.05 s of a 1 kHz stream fits)
 
 ReferenceSource = Callable[[float], Reference | None]
 
@@ -99,6 +109,8 @@ class Driver:
         self._pending: list[Collision] = []
         self._t_stream0: float | None = None
         self._pos: tuple[float, Vec3, Vec3] | None = None  # t, pos, vel
+        # (t, f_hat_ned) of the latest valid estimates, for the onset impulse
+        self._f_hist: deque[tuple[float, Vec3]] = deque(maxlen=_HISTORY_SAMPLES)
         self.last: DriverTick | None = None
 
     # ---------------------------------------------------------------- inputs
@@ -114,6 +126,7 @@ class Driver:
             self._f_hat = e.force_ned
             self._m_hat_z = e.torque_ned[2]
             self._m_hat_b = e.torque_b
+            self._f_hist.append((e.t_s, e.force_ned))
         if out.per_sample is not None:
             self._att = out.per_sample.q_ned_b
         pos = out.position
@@ -155,7 +168,7 @@ class Driver:
         self._next_t = nxt if nxt > t_s else t_s + self.period_s
         ctrl = self.controller
         for c in self._pending:
-            ctrl.collide(c, s)
+            ctrl.collide(replace(c, impulse_ned=self.onset_impulse(c.t_s, t_s)), s)
         self._pending = []
         dt = t_s - self._last_t if self._last_t is not None else self.period_s
         if not dt > 0.0:
@@ -177,6 +190,26 @@ class Driver:
         tick = DriverTick(cmd, out, want, out.transitions)
         self.last = tick
         return tick
+
+    def onset_impulse(self, t_onset_s: float, t_s: float) -> Vec3:
+        """The integral of the latched force estimate (N s, NED) from the estimate before the onset sample (the
+        pulse may lie anywhere in the onset sample's interval) to ``t_s``: trapezoid rule between estimates,
+        none across a gap longer than ONSET_IMPULSE_MAX_STEP_S, at most ONSET_IMPULSE_WINDOW_S before ``t_s``."""
+        t0 = max(t_onset_s, t_s - ONSET_IMPULSE_WINDOW_S)
+        ix = iy = iz = 0.0
+        prev: tuple[float, Vec3] | None = None
+        for t, f in self._f_hist:
+            if t > t_s + 1e-9:
+                break
+            if prev is not None and t >= t0 - 1e-9:
+                h = t - prev[0]
+                if 0.0 < h <= ONSET_IMPULSE_MAX_STEP_S:
+                    pf = prev[1]
+                    ix += 0.5 * h * (pf[0] + f[0])
+                    iy += 0.5 * h * (pf[1] + f[1])
+                    iz += 0.5 * h * (pf[2] + f[2])
+            prev = (t, f)
+        return (ix, iy, iz)
 
     # --------------------------------------------------------------- control
     def set_interaction_reference(self, pos_ned: Vec3, yaw_rad: float | None, t_s: float, *,

@@ -170,6 +170,10 @@ class Collision:
     t_s: float
     normal_ned: Vec3  # out of the surface
     plane_point_ned: Vec3 | None = None
+    # the estimated external force's impulse (N s, NED) from the collision's onset to the reflex's first tick
+    # (the detection needs the sample after the pulse): the impedance reflex's target dynamics, had they
+    # started at the onset, would have integrated it; companion.core.driver.Driver fills it in
+    impulse_ned: Vec3 = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -206,6 +210,7 @@ class InteractionController:
         self.second_collisions = 0
         self._ref = Reference((0.0, 0.0, 0.0))
         self._reflex_t0 = -1.0
+        self._imp_v0: tuple[float, float] = (0.0, 0.0)  # impedance reflex: the onset impulse's target velocity
         self._still_since = -1.0
         self._hold_ref: Reference | None = None
         self._ref_target: Reference | None = None  # a commanded interaction reference, approached by _glide
@@ -255,6 +260,10 @@ class InteractionController:
             self._ref = Reference(r, yaw_rad=s.yaw_rad)
         else:  # IMPEDANCE: damping around the collision point; altitude kept by a z stiffness
             self._ref = Reference(r, yaw_rad=s.yaw_rad)
+            # the velocity m_v e'' + D_v e' = K_r f_e gives the impulse between the onset and now: the reference
+            # velocity of the target dynamics, decaying with D_v / m_v (_reflex_force)
+            g = self.p.k_r / self.p.m_v_kg
+            self._imp_v0 = (g * c.impulse_ned[0], g * c.impulse_ned[1])
         self._go(s.t_s, ControlState.REFLEX, Reason.SECOND_COLLISION if second else Reason.COLLISION)
 
     def _floor(self, p: Vec3) -> Vec3:
@@ -443,7 +452,12 @@ class InteractionController:
             d = (p.impedance_damping_n_s_m, p.impedance_damping_n_s_m, mv * p.kd_1_s[2])
             k = (0.0, 0.0, mv * p.kp_1_s2[2])
             zref = self._floor(self._ref.pos_ned)
-            ref = Reference(zref, (0.0, 0.0, 0.0), yaw_rad=self._ref.yaw_rad)
+            # the onset impulse I (x, y) as a damping reference v_d = (K_r I / m_v) e^{-(D_v/m_v)(t - t0)}, without
+            # its acceleration: m_v e'' + D_v (e' - v_d) = K_r f_e then moves by K_r I / D_v more, as the target
+            # dynamics started at the onset would have (with a_d = v_d' the law would not change at all: v_d
+            # is their free motion)
+            decay = math.exp(-p.impedance_damping_n_s_m / mv * (s.t_s - self._reflex_t0))
+            ref = Reference(zref, (self._imp_v0[0] * decay, self._imp_v0[1] * decay, 0.0), yaw_rad=self._ref.yaw_rad)
             self._ref = ref
             f = impedance_force(m, mv, d, k, ref, s.pos_ned, s.vel_ned, (f_hat[0], f_hat[1], 0.0), p.k_r)
             fd = self._drag_ned(s)

@@ -223,28 +223,40 @@ def per_sample_params(pipe: Pipeline) -> EstimatorParams:
     return replace(p, calibration=replace(p.calibration, enabled=False))
 
 
+def estimate_segments(kind: EstimatorKind, vehicle: VehicleParams, params: EstimatorParams,
+                      segments: list[Segment]) -> list[BatchResult]:
+    """One estimator over every segment, its calibrator carried across them (status, landed reference), as
+    a streaming estimator's is across the reset at a reboot."""
+    calib = ThrustScaleCalibrator(params.calibration, vehicle.mass_kg, params.thrust_scale) \
+        if params.calibration.enabled else None
+    out = []
+    for i, seg in enumerate(segments):
+        if i and calib is not None:
+            calib.reset_phase()
+        out.append(estimate_batch(kind, vehicle, params, seg.inputs, calibrator=calib))
+    return out
+
+
 def run_batch(vehicle: VehicleParams, config: PipelineConfig, segments: list[Segment],
-              progress: Callable[[float], None] | None = None, n_total: int = 0) -> RunResult:
+              progress: Callable[[float], None] | None = None, n_total: int = 0,
+              user_results: list[BatchResult] | None = None) -> RunResult:
+    """The pipeline over the segments. ``user_results``: the user estimator's results over them, if already
+    computed with ``config``'s kind and parameters (:func:`estimate_segments`)."""
     pipe = Pipeline(vehicle, config)
-    kind = config.estimator
     up = config.estimator_params
     rp = per_sample_params(pipe)
-    calib = ThrustScaleCalibrator(up.calibration, vehicle.mass_kg, up.thrust_scale) if up.calibration.enabled \
-        else None
+    users = user_results if user_results is not None else estimate_segments(config.estimator, vehicle, up, segments)
     events: list[Event] = []
     rows: list[FloatArray] = []
-    det: list[tuple[float, float, float]] = []
+    det: list[FloatArray] = []
     cal: list[CalibrationEvent] = []
     stats: list[EstimatorStats] = []
     status = "unknown"
     running = False
     n_seen = 0
-    for i, seg in enumerate(segments):
+    for i, (seg, user) in enumerate(zip(segments, users)):
         if i:  # an autopilot reboot: Pipeline.reset
             pipe.reset()
-            if calib is not None:
-                calib.reset_phase()
-        user = estimate_batch(kind, vehicle, up, seg.inputs, calibrator=calib)
         raw = estimate_batch(EstimatorKind.HYBRID, vehicle, rp, seg.inputs)
         _check_late_motors(seg, user, raw)
         st = user.stats
@@ -257,8 +269,8 @@ def run_batch(vehicle: VehicleParams, config: PipelineConfig, segments: list[Seg
         ok = user.valid
         rows.append(np.column_stack([user.t_s[ok], user.force_ned[ok], user.torque_ned[ok]]))
         n_seen = _supervise(pipe, raw, seg, events, det, progress, n_seen, n_total)
-    return RunResult(events, np.vstack(rows) if rows else np.zeros((0, 7)), np.array(det, dtype=float).reshape(-1, 3),
-                     cal, _sum_stats(stats), status)
+    return RunResult(events, np.vstack(rows) if rows else np.zeros((0, 7)),
+                     np.vstack(det) if det else np.zeros((0, 3)), cal, _sum_stats(stats), status)
 
 
 def _check_late_motors(seg: Segment, *results: BatchResult) -> None:
@@ -275,7 +287,7 @@ def _check_late_motors(seg: Segment, *results: BatchResult) -> None:
 
 
 def _supervise(pipe: Pipeline, raw: BatchResult, seg: Segment, events: list[Event],
-               det: list[tuple[float, float, float]], progress: Callable[[float], None] | None, n_seen: int,
+               det: list[FloatArray], progress: Callable[[float], None] | None, n_seen: int,
                n_total: int) -> int:
     """Pipeline.step's supervisor call for every per-sample estimate that is valid with dt > 0."""
     assert raw.dt_s is not None and raw.q_ned_b is not None
@@ -294,10 +306,13 @@ def _supervise(pipe: Pipeline, raw: BatchResult, seg: Segment, events: list[Even
     pts = seg.pos_t_s.tolist()
     sv = pipe.supervisor
     step = sv.step
-    filt = sv.filters
     phases = sv.phases
-    airborne = FlightPhase.AIRBORNE
-    add = det.append
+    signal: list[tuple[float, float, float]] = []  # after each step: the band-passed force (18) and the phase
+    airborne: list[bool] = []
+    add_sig, add_air = signal.append, airborne.append
+    sup_type = type(sv)
+    band_passed = sup_type.detection_signal_ned.fget  # type: ignore[attr-defined]
+    is_air = FlightPhase.AIRBORNE
     extend = events.extend
     for k, (ti, dti, fi, mi, qi, j) in enumerate(zip(t, dt, f, m, q, pj)):
         if j >= 0:
@@ -306,13 +321,13 @@ def _supervise(pipe: Pipeline, raw: BatchResult, seg: Segment, events: list[Even
             ev = step(ti, dti, fi, mi, qi, None, None, None)
         if ev:
             extend(ev)
-        fd = filt.f_det
-        fb = filt.f_base
-        add((ti, max(abs(fd[0] - fb[0]), abs(fd[1] - fb[1]), abs(fd[2] - fb[2])),
-             1.0 if phases.phase is airborne else 0.0))
+        add_sig(band_passed(sv))
+        add_air(phases.phase is is_air)
         if progress is not None and k % PROGRESS_EVERY == 0 and n_total:
             progress(min(0.99, (n_seen + k) / n_total))
     sv.drain_detections()
+    sig = np.abs(np.array(signal, dtype=float)).max(axis=1)  # max_i |s_i|, what (18) compares with f_c
+    det.append(np.column_stack([raw.t_s[idx], sig, np.array(airborne, dtype=float)]))
     return n_seen + len(t)
 
 

@@ -31,8 +31,7 @@ from companion.core.estimation import (
     GatingParams,
     make_estimator,
 )
-from companion.core.estimation.batch import estimate_batch
-from companion.core.estimation.calibration import ThrustScaleCalibrator
+from companion.core.estimation.batch import BatchResult
 from companion.core.pipeline import Pipeline, PipelineConfig
 from companion.core.samples import (
     AttitudeSample,
@@ -51,6 +50,7 @@ from companion.replay.batchrun import (
     NotBatchable,
     RunResult,
     Segment,
+    estimate_segments,
     run_batch,
     segments_from_aligned,
     segments_from_tlog,
@@ -313,12 +313,21 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
     calib: dict[str, Any] = {"prior_thrust_scale": _r(prior), "prior_source": prior_src}
     n_total = len(data.imu)
 
+    user_cache: dict[float, list[BatchResult]] = {}  # batch: the user estimator's results by thrust scale
+
+    def user_results(scale: float) -> list[BatchResult]:
+        assert segments is not None
+        if scale not in user_cache:
+            user_cache[scale] = estimate_segments(est_kind, vehicle, replace(base_params, thrust_scale=scale),
+                                                  segments)
+        return user_cache[scale]
+
     def run(scale: float) -> RunResult:
         nonlocal segments, engine
         pc = PipelineConfig(est_kind, replace(base_params, thrust_scale=scale), sup)
         if segments is not None:
             try:
-                return run_batch(vehicle, pc, segments, progress, n_total)
+                return run_batch(vehicle, pc, segments, progress, n_total, user_results(scale))
             except NotBatchable as e:
                 segments = None
                 engine = f"streaming ({e})"
@@ -341,8 +350,7 @@ def replay_data(p: Path, got: LogData | TlogSamples, opts: ReplayOptions,
         # streaming: the whole replay at the prior. Batch: only its user estimator (the same calibrator events:
         # they do not depend on the supervisor), and the pipeline once the scale is settled
         first = run(prior) if segments is None else None
-        evs = first.calibration if first is not None else _calibration_pass(
-            vehicle, replace(base_params, thrust_scale=prior), samples, segments, est_kind)
+        evs = first.calibration if first is not None else [e for r in user_results(prior) for e in r.calibration]
         hover = [c for c in evs if c.kind is CalibrationKind.THRUST_SCALE]
         landed = [c for c in evs if c.kind is CalibrationKind.ACCEL_OFFSET]
         calib["landed_windows"] = len(landed)
@@ -462,13 +470,7 @@ def _calibration_pass(vehicle: VehicleParams, params: EstimatorParams,
                       kind: EstimatorKind = EstimatorKind.HYBRID) -> list[CalibrationEvent]:
     """The calibrator's events of an estimator over the log (batch form when the log allows it)."""
     if segments is not None:
-        cal = ThrustScaleCalibrator(params.calibration, vehicle.mass_kg, params.thrust_scale)
-        out: list[CalibrationEvent] = []
-        for i, seg in enumerate(segments):
-            if i:
-                cal.reset_phase()
-            out.extend(estimate_batch(kind, vehicle, params, seg.inputs, calibrator=cal).calibration)
-        return out
+        return [e for r in estimate_segments(kind, vehicle, params, segments) for e in r.calibration]
     est = make_estimator(kind, vehicle, params)
     evs: list[CalibrationEvent] = []
     n = 0

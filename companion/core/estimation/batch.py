@@ -36,7 +36,7 @@ from companion.core.estimation.inputs import allocations, motor_commands_batch, 
 from companion.core.estimation.outputs import CalibrationEvent, EstimatorStats
 from companion.core.estimation.params import EstimatorParams
 from companion.core.estimation.streaming import _CALIB_PERIOD_S
-from companion.core.frames import G_M_S2, FloatArray, quat_to_rot_batch, rot_f
+from companion.core.frames import G_M_S2, FloatArray, quat_to_rot_batch
 from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs, ThrustSetpoint
 from companion.core.vehicle import VehicleParams
 
@@ -690,7 +690,7 @@ class _CalibFeed:
         ts = T[b0:b1][idx].tolist()
         a = a_cm[idx].tolist()
         g = gyro[idx].tolist()
-        qs = q[idx].tolist()
+        Rs = quat_to_rot_batch(q[idx]).reshape(-1, 9).tolist()  # frames.rot_f's arithmetic, vectorised
         th = thrust[idx].tolist()
         if vel is not None:
             v = vel[idx].tolist()
@@ -698,10 +698,9 @@ class _CalibFeed:
         else:
             v = [[0.0, 0.0, 0.0]] * len(idx)
             fresh = [False] * len(idx)
-        for (_, acc), ti, ai, gi, qi, thi, vi, fr in zip(picks, ts, a, g, qs, th, v, fresh):
+        for (_, acc), ti, ai, gi, Ri, thi, vi, fr in zip(picks, ts, a, g, Rs, th, v, fresh):
             speed2 = vi[0] * vi[0] + vi[1] * vi[1] + vi[2] * vi[2] if fr else None
-            cal.update(ti, acc, (ai[0], ai[1], ai[2]), (gi[0], gi[1], gi[2]), rot_f((qi[0], qi[1], qi[2], qi[3])),
-                       thi, speed2)
+            cal.update(ti, acc, (ai[0], ai[1], ai[2]), (gi[0], gi[1], gi[2]), tuple(Ri), thi, speed2)
         if cal.events:
             self.events.extend(cal.events)
             cal.events.clear()

@@ -11,7 +11,9 @@ The autopilot's state estimate (attitude, rates, position, velocity) is the
 truth plus white noise of the profile's size; the simulated autopilot flies on
 it and the MAVLink endpoint reports it.
 
-All randomness from one seeded ``numpy.random.Generator``, drawn in blocks.
+All randomness from one seeded ``numpy.random.Generator``, drawn in blocks. The arithmetic of a sample
+and of an estimate is compiled (``sim.kernel.sensors``) and runs at the end of each kernel block; these
+classes hold the constants and serve the draws.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim.kernel import sensors as sensors_kernel
 from sim.scenario import Estimate, ImuProfileName
 
 
@@ -73,6 +76,10 @@ IMU_PROFILES: dict[ImuProfileName, ImuProfile] = {
         velocity_noise_m_s=0.05,
     ),
 }
+
+
+_NO_NOISE4 = np.zeros((4, 3))
+_NO_ROWS = np.zeros((0, 3))
 
 
 class NoiseBlock:
@@ -134,13 +141,35 @@ class ImuModel:
     def noisy(self) -> bool:
         return self._noisy
 
-    def use_buffers(self, acc6: np.ndarray, gyro_bias: np.ndarray) -> None:
-        """Keep the sample accumulator and the gyro bias in the given arrays (views of the simulator's packed
-        kernel state, which reads the bias and adds to the accumulator), starting from their current values."""
+    def use_buffers(self, acc6: np.ndarray, gyro_bias: np.ndarray, accel_bias: np.ndarray) -> None:
+        """Keep the sample accumulator and the biases in the given arrays (views of the simulator's packed
+        kernel state, where the kernel integrates, takes the sample and walks the biases), starting from their
+        current values."""
         acc6[:] = self.acc6
         gyro_bias[:] = self.gyro_bias
+        accel_bias[:] = self.accel_bias
         self.acc6 = acc6
         self.gyro_bias = gyro_bias
+        self.accel_bias = accel_bias
+
+    def kernel_constants(self, S: np.ndarray) -> None:
+        """This model's constants into the kernel's sensor block ``S`` (``sim.kernel.sensors.S_*``)."""
+        K = sensors_kernel
+        S[K.S_IMU_PERIOD] = self.period_s
+        S[K.S_IMU_NOISY] = 1.0 if self._noisy else 0.0
+        S[K.S_IMU_RW_A] = self._rw_a
+        S[K.S_IMU_RW_G] = self._rw_g
+        S[K.S_IMU_SIG_STILL : K.S_IMU_SIG_STILL + 6] = self._sig_still
+        S[K.S_IMU_SIG_SPIN : K.S_IMU_SIG_SPIN + 6] = self._sig_spinning
+
+    def completes_with(self, n_steps: int) -> bool:
+        """Does the sample under way complete after ``n_steps`` more physics steps?"""
+        return self._n + n_steps >= self.steps_per_sample
+
+    def noise_rows(self) -> np.ndarray:
+        """The draws of one sample: accel noise, gyro noise, accel bias step, gyro bias step (zeros and no
+        draw for a noiseless profile)."""
+        return self._noise.next_rows(4) if self._noisy else _NO_NOISE4
 
     @property
     def pending_steps(self) -> int:
@@ -148,26 +177,13 @@ class ImuModel:
         return self._n
 
     def add_steps(self, n_steps: int) -> bool:
-        """``n_steps`` more steps have been integrated into ``acc6`` (by the kernel); True when complete."""
+        """``n_steps`` more steps have been integrated into ``acc6`` (by the kernel); True when that completed
+        the sample (the kernel took it, see :meth:`completes_with`), which starts the next."""
         self._n += n_steps
-        return self._n >= self.steps_per_sample
-
-    def take(self, motors_spinning: bool) -> tuple[np.ndarray, np.ndarray]:
-        """The completed sample ``(accel_b, gyro_b)``; resets the integrators."""
-        a6 = self.acc6
-        out = a6 / self.period_s  # accel (0:3), gyro (3:6)
-        a6[:] = 0.0
-        self._n = 0
-        if not self._noisy:
-            return out[0:3], out[3:6]
-        # draws: accel noise, gyro noise, accel bias step, gyro bias step
-        nz = self._noise.next_rows(4)
-        out[0:3] += self.accel_bias
-        out[3:6] += self.gyro_bias
-        out += (self._sig_spinning if motors_spinning else self._sig_still) * nz[0:2].ravel()
-        self.accel_bias = self.accel_bias + self._rw_a * nz[2]
-        self.gyro_bias[:] = self.gyro_bias + self._rw_g * nz[3]  # in place: the kernel reads it
-        return out[0:3], out[3:6]
+        if self._n >= self.steps_per_sample:
+            self._n = 0
+            return True
+        return False
 
 
 class EstimateModel:
@@ -185,8 +201,6 @@ class EstimateModel:
         self._noise = NoiseBlock(rng)
         self._rng = rng
         self._zero = np.zeros((32, 3))
-        self.noiseless = self.att_sigma_rad == 0.0 and self.pos_sigma_m == 0.0 and self.vel_sigma_m_s == 0.0 \
-            and self.rate_sigma == 0.0
 
     def att_noise_block(self, n: int) -> np.ndarray:
         """Small-rotation vectors (rad) for the attitude loop's estimate at each of ``n`` steps."""
@@ -207,49 +221,33 @@ class EstimateModel:
             return z[:n] * self.att_sigma_rad, z[n:] * self.rate_sigma
         return self.att_noise_block(n), self.rate_noise_block(n)
 
-    def estimate(self, x: np.ndarray, gyro_bias: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Position, velocity, attitude and rates as the autopilot estimates them from the true state ``x``
-        (position, velocity, quaternion, rates: the first 13 entries of the kernel's X); the same draws, in the
-        same order, as :meth:`position`, :meth:`velocity`, :meth:`attitude`, :meth:`rates`."""
-        if (self.pos_sigma_m == 0.0 or self.vel_sigma_m_s == 0.0 or self.att_sigma_rad == 0.0
-                or self.rate_sigma == 0.0):
-            return self.position(x[0:3]), self.velocity(x[3:6]), self.attitude(x[6:10]), self.rates(x[10:13], gyro_bias)
-        nz = self._noise.next_rows(4)
-        pos = x[0:3] + self.pos_sigma_m * nz[0]
-        vel = x[3:6] + self.vel_sigma_m_s * nz[1]
-        return pos, vel, self._rotated(x[6:10], nz[2]), x[10:13] + gyro_bias + self.rate_sigma * nz[3]
+    def kernel_constants(self, S: np.ndarray) -> None:
+        """This model's sigmas into the kernel's sensor block ``S`` (``sim.kernel.sensors.S_*``)."""
+        K = sensors_kernel
+        S[K.S_EST_POS] = self.pos_sigma_m
+        S[K.S_EST_VEL] = self.vel_sigma_m_s
+        S[K.S_EST_ATT_HALF] = self.att_sigma_rad / 2.0
+        S[K.S_EST_RATE] = self.rate_sigma
 
-    def _rotated(self, q: np.ndarray, n: np.ndarray) -> np.ndarray:
-        """q ⊗ [1, e] with e = n sigma / 2 (a small body-frame rotation), renormalised."""
-        e0, e1, e2 = (n * (self.att_sigma_rad / 2.0)).tolist()
-        w, x, y, z = q.tolist()
-        r = np.array([w - x * e0 - y * e1 - z * e2,
-                      x + w * e0 + y * e2 - z * e1,
-                      y + w * e1 - x * e2 + z * e0,
-                      z + w * e2 + x * e1 - y * e0])
-        return r / np.linalg.norm(r)
+    def plan(self, gyro_bias: np.ndarray) -> int:
+        """Which parts of the next estimate take a row of noise (``sim.kernel.sensors.EST_*``): those with a
+        nonzero sigma; the rates also when the gyro has a bias (which they then carry)."""
+        K = sensors_kernel
+        plan = K.EST_POS if self.pos_sigma_m != 0.0 else 0
+        if self.vel_sigma_m_s != 0.0:
+            plan |= K.EST_VEL
+        if self.att_sigma_rad != 0.0:
+            plan |= K.EST_ATT
+        if self.rate_sigma != 0.0 or gyro_bias.any():
+            plan |= K.EST_RATES
+        return plan
+
+    def noise_rows(self, plan: int) -> np.ndarray:
+        """The draws of one estimate with this plan, one row per part that takes noise, in X's order."""
+        k = bin(plan).count("1")
+        return self._noise.next_rows(k) if k else _NO_ROWS
 
     def _zeros(self, n: int) -> np.ndarray:
         if self._zero.shape[0] < n:
             self._zero = np.zeros((n, 3))
         return self._zero
-
-    def attitude(self, q: np.ndarray) -> np.ndarray:
-        if self.att_sigma_rad == 0.0:
-            return q.copy()
-        return self._rotated(q, self._noise.next3())
-
-    def rates(self, w_b: np.ndarray, gyro_bias: np.ndarray) -> np.ndarray:
-        if self.rate_sigma == 0.0 and not gyro_bias.any():
-            return w_b.copy()
-        return w_b + gyro_bias + self.rate_sigma * self._noise.next3()
-
-    def position(self, p: np.ndarray) -> np.ndarray:
-        if self.pos_sigma_m == 0.0:
-            return p.copy()
-        return p + self.pos_sigma_m * self._noise.next3()
-
-    def velocity(self, v: np.ndarray) -> np.ndarray:
-        if self.vel_sigma_m_s == 0.0:
-            return v.copy()
-        return v + self.vel_sigma_m_s * self._noise.next3()

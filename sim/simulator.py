@@ -23,6 +23,7 @@ from companion.core.vehicle import VehicleParams
 from sim.autopilot import Autopilot, EstimatedState, FlightMode
 from sim.kernel import autopilot as autopilot_kernel
 from sim.kernel import contacts, integrator, layout, packing
+from sim.kernel import sensors as sensors_kernel
 from sim.materials import Material, material
 from sim.scenario import ActionKind, InitialState, Scenario
 from sim.sensors import IMU_PROFILES, EstimateModel, ImuModel
@@ -35,6 +36,7 @@ log = logging.getLogger(__name__)
 EPISODE_MERGE_GAP_S = 0.010  # contacts with one obstacle closer than this in time are one episode
 MAX_BLOCK_STEPS = 20
 WIND_RATE_HZ = 100.0
+NO_IMU_NOISE = np.zeros((4, 3))  # the noise rows of a block whose IMU sample does not complete
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,6 +131,7 @@ class Simulator:
         self.wind = WindModel(scenario.wind, 1.0 / WIND_RATE_HZ, rng_wind)
         self._wind_every = max(1, round(1.0 / (WIND_RATE_HZ * self.dt_s)))
         self.wind_ned = self.wind.mean_ned.copy()
+        self._pack()
         self.trajectory = WaypointTrajectory(scenario.reference.waypoints, scenario.reference.yaw_deg)
         self.autopilot = Autopilot(v, scenario.autopilot, self.trajectory)
         self.est = self._estimate()
@@ -140,7 +143,6 @@ class Simulator:
                 self.autopilot.mode = FlightMode.MISSION
         self._actions = sorted(scenario.reference.actions, key=lambda a: a.t_s) if scenario.autostart else []
         self._next_action = 0
-        self._pack()
 
         self.truth = TruthRecorder(n, capacity=int(scenario.duration_s / self.dt_s) + 2) if record_truth else None
         self.episodes: list[ContactEpisode] = []
@@ -161,20 +163,21 @@ class Simulator:
         self.model[packing.M_N_ROTORS] = n_rot
         self.model[packing.M_N_POINTS] = n_pts
         self.model[packing.M_N_OBSTACLES] = n_obs
-        views = packing.unpack_model(self.model)
+        *views, self._sensor_constants = packing.unpack_model(self.model)
         for view, a in zip(views, (self.P, self.inertia, self.inertia_inv, self.rotor_pos, self.spin, self.Minv,
                                    self.pts, self.O), strict=True):
             view[...] = a
         self.P, self.inertia, self.inertia_inv, self.rotor_pos, self.spin, self.Minv, self.pts, self.O = views
+        self.imu.kernel_constants(self._sensor_constants)
+        self.estimate_model.kernel_constants(self._sensor_constants)
         self.state = np.zeros(packing.state_offsets(n_rot, n_pts, n_obs)[-1])
-        views = packing.unpack_state(self.model, self.state)
+        *views, acc6, gyro_bias, accel_bias, self._imu_sample, self._est = packing.unpack_state(self.model, self.state)
         for view, a in zip(views, (self.X, self.CS, self.E, self.C, self.f_app_ned, self.m_app_b, self.wind_ned,
-                                   self.Y, self.omega_cmd, self.m_cmd_b, self.imu.acc6, self.imu.gyro_bias),
-                           strict=True):
+                                   self.Y, self.omega_cmd, self.m_cmd_b), strict=True):
             view[...] = a
-        (self.X, self.CS, self.E, self.C, self.f_app_ned, self.m_app_b, self.wind_ned, self.Y, self.omega_cmd,
-         self.m_cmd_b, acc6, gyro_bias) = views
-        self.imu.use_buffers(acc6, gyro_bias)
+        self.X, self.CS, self.E, self.C, self.f_app_ned, self.m_app_b, self.wind_ned, self.Y, self.omega_cmd, \
+            self.m_cmd_b = views
+        self.imu.use_buffers(acc6, gyro_bias, accel_bias)
 
     # ----------------------------------------------------------------- world rows
     @staticmethod
@@ -221,12 +224,15 @@ class Simulator:
         return self.step_index * self.dt_s
 
     def _estimate(self) -> EstimatedState:
-        X = self.X
-        em = self.estimate_model
-        if em.noiseless and not self.imu.noisy:
-            x = X[:13].copy()  # one copy, four views: the estimate is the truth
-            return EstimatedState(self.t_s, x[0:3], x[3:6], x[6:10], x[10:13])
-        return EstimatedState(self.t_s, *em.estimate(X, self.imu.gyro_bias))
+        """The autopilot's estimate now (the compiled estimate, as at the end of every block)."""
+        plan = self.estimate_model.plan(self.imu.gyro_bias)
+        sensors_kernel.estimate(self._sensor_constants, self.X, self.imu.gyro_bias, plan,
+                                self.estimate_model.noise_rows(plan), self._est)
+        return self._last_estimate()
+
+    def _last_estimate(self) -> EstimatedState:
+        e = self._est.copy()  # one copy, four views
+        return EstimatedState(self.t_s, e[0:3], e[3:6], e[6:10], e[10:13])
 
     def _run_actions(self) -> None:
         t = self.t_s
@@ -322,17 +328,28 @@ class Simulator:
         if self.step_index % self._wind_every == 0:
             self.wind_ned[:] = self.wind.update()
         n = self._block_len(max_steps)
-        att, rate = self.estimate_model.noise_blocks(n)
+        em = self.estimate_model
+        imu = self.imu
+        att, rate = em.noise_blocks(n)
+        # the draws of the block's tail: the estimate's (after the attitude loop's, as always) and, when the
+        # IMU sample completes with this block, the sample's
+        plan = em.plan(imu.gyro_bias)
+        est_rows = em.noise_rows(plan)
+        tail = plan
+        imu_rows = NO_IMU_NOISE
+        if imu.completes_with(n):
+            tail |= integrator.TAIL_IMU_SAMPLE
+            imu_rows = imu.noise_rows()
         truth = self.truth
         if truth is not None:
             rows, row0 = truth.block(n)
         else:
             rows, row0 = self._scratch_rows(n), 0
-        imu = self.imu
         cmd = self._cmd_hist if self._cmd_hist.shape[0] >= n else np.zeros((n, self.vehicle.n_rotors))
         self._cmd_hist = cmd
         # the kernel adds this block's IMU integrals straight into the IMU model's accumulator
-        max_sub = integrator.run_block(self.model, self.state, t0, self.dt_s, n, att, rate, rows, row0, cmd)
+        max_sub = integrator.run_block(self.model, self.state, t0, self.dt_s, n, att, rate, rows, row0, cmd,
+                                       imu_rows, est_rows, tail)
         self.step_index += n
         if truth is not None:
             truth.commit(n)
@@ -345,13 +362,12 @@ class Simulator:
         t1 = self.t_s
         self.close_episodes(t1)
         if imu.add_steps(n):
-            spinning = bool(self.X[layout.X_ROT] > 1.0)
-            accel, gyro = imu.take(spinning)
-            sample = SimImuSample(t1, accel, gyro)
+            s = self._imu_sample.copy()
+            sample = SimImuSample(t1, s[0:3], s[3:6])
             self.last_imu = sample
             for f in self.imu_listeners:
                 f(sample)
-        self.est = self._estimate()
+        self.est = self._last_estimate()
         return n
 
     def _scratch_rows(self, n: int) -> np.ndarray:

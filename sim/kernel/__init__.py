@@ -23,7 +23,7 @@ import hashlib
 from pathlib import Path
 from types import ModuleType
 
-from sim.kernel import autopilot, contacts, integrator, layout, packing, rotation, vehicle
+from sim.kernel import autopilot, contacts, integrator, layout, packing, rotation, sensors, vehicle
 
 _HERE = Path(__file__).resolve().parent
 _STAMP_NAME = "kernel-sources.sha256"
@@ -56,4 +56,4 @@ def _flush_stale_caches(modules: tuple[ModuleType, ...]) -> None:
         stamp.write_text(digest + "\n")
 
 
-_flush_stale_caches((autopilot, contacts, integrator, layout, packing, rotation, vehicle))
+_flush_stale_caches((autopilot, contacts, integrator, layout, packing, rotation, sensors, vehicle))

@@ -40,8 +40,11 @@ from sim.kernel.layout import (
 )
 from sim.kernel.packing import unpack_model, unpack_state
 from sim.kernel.rotation import mat3_vec_into, noisy_quat, quat_integrate
+from sim.kernel.sensors import estimate, imu_sample
 from sim.kernel.vehicle import DERIV_SCRATCH_LEN, rigid_body_derivatives, specific_force_at_imu
 
+TAIL_IMU_SAMPLE = 16  # run_block's tail: the IMU sample completes with this block
+TAIL_EST_PLAN = 15  # run_block's tail: the estimate's draw plan (sim.kernel.sensors.EST_*)
 STEP_SCRATCH_LEN = 36  # floats of scratch a physics step needs besides the derivatives
 
 
@@ -190,16 +193,22 @@ def run_block(
     truth: np.ndarray,
     row0: int,
     cmd_hist: np.ndarray,
+    imu_noise: np.ndarray,
+    est_noise: np.ndarray,
+    tail: int,
 ) -> int:
     """``nsteps`` physics steps with the control vector held, except the attitude loop's inputs: the
     autopilot's attitude and rate estimates are the truth plus the given noise at every step.
 
     ``model`` and ``state`` are the packed arrays of ``sim.kernel.packing``. Writes one truth row per step
     (``truth[row0 + k]``), adds the IMU integrals to the state's IMU accumulator and the commanded rotor
-    speeds to ``cmd_hist``; returns the largest sub-step count used.
+    speeds to ``cmd_hist``; returns the largest sub-step count used. At the end, with ``TAIL_IMU_SAMPLE`` in
+    ``tail``, the IMU sample (noise rows ``imu_noise``) into the state's sample, and always the autopilot's
+    estimate, with the draw plan in ``tail``'s low bits (``sim.kernel.sensors.EST_*``, rows ``est_noise``).
     """
-    P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O = unpack_model(model)
-    X, CS, E, C, f_app_ned, m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias = unpack_state(model, state)
+    P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, S = unpack_model(model)
+    (X, CS, E, C, f_app_ned, m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias, accel_bias, sample,
+     est) = unpack_state(model, state)
     n = rotor_pos.shape[0]
     qe = np.empty(4)
     R = np.empty((3, 3))
@@ -233,4 +242,7 @@ def run_block(
         ns = int(Y[Y_NSUB])
         if ns > max_sub:
             max_sub = ns
+    if tail & TAIL_IMU_SAMPLE:
+        imu_sample(S, X, imu_acc, accel_bias, gyro_bias, imu_noise, sample)
+    estimate(S, X, gyro_bias, tail & TAIL_EST_PLAN, est_noise, est)
     return max_sub

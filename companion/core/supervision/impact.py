@@ -32,6 +32,9 @@ ONSET_SHARE = 0.5  # of f_c: the sample before the detection belongs to the impa
 HULL_MISS_MAX_M = 0.05  # the line of action passing farther from the hull: isolation failed (confidence 0)
 CONFIDENCE_SIGNAL_SCALE = 3.0  # x max(f_c): a detection signal this strong gives confidence 1 - 1/e
 PULSE_END_FRAC = 0.05  # of the peak: the pulse has ended after two samples below it
+# of the peak: a fresh impact after a pulse sample below this is a new one (a standing force, e.g. drag lost
+# against the frozen baseline, can keep a pulse above PULSE_END_FRAC)
+PULSE_SPLIT_FRAC = 0.25
 
 RawSample = tuple[float, Vec3, Vec3, Quat]  # (t_s, force_ned, torque_b, q_ned_b) of one supervisor sample
 HISTORY_SAMPLES = 4  # attitudes and velocities kept from before the current sample (pre-impact state)
@@ -201,11 +204,13 @@ class ImpactTracker:
 
     # --------------------------------------------------------------- follow
     def split(self, t_s: float, dt_s: float, fresh_ratio: float, out: list[Event]) -> CollisionEvent | None:
-        """A new impact in the tail of the one being followed (its pulse already below ``PULSE_END_FRAC`` of
-        its peak, and the per-sample force crossing ``FRESH_IMPACT_RATIO`` x f_c again): the followed one ends
-        here, its CollisionEvent appended and returned, so that the new one starts as its own impact."""
+        """A new impact in the tail of the one being followed (its last pulse sample below ``PULSE_SPLIT_FRAC``
+        of its peak, and the per-sample force crossing ``FRESH_IMPACT_RATIO`` x f_c again): the followed one
+        ends here, its CollisionEvent appended and returned, so that the new one starts as its own impact."""
         imp = self.impact
-        if imp is None or not imp.emitted or imp.below_since < 0.0 or fresh_ratio < FRESH_IMPACT_RATIO:
+        if imp is None or not imp.emitted or fresh_ratio < FRESH_IMPACT_RATIO or not imp.pulse:
+            return None
+        if imp.below_since < 0.0 and imp.pulse[-1] >= PULSE_SPLIT_FRAC * max(imp.pulse):
             return None
         ev = self._classify(imp, dt_s)
         out.append(ev)

@@ -46,6 +46,12 @@ PER_SAMPLE_GAIN_RAD_S = 1.0e6  # 1 - exp(-K dt) == 1 for any dt above 40 us
 # constants of its detection filter (SupervisorParams.k_detect_rad_s), which has then settled on the new force
 MODEL_CHANGE_SETTLE_TAU = 5.0
 MODEL_RAMP_PERIOD_S = 0.01  # while a model is applied over its ramp, both estimators are updated this often
+# The supervisor's take-off detection needs the ground's load to fall below a fraction of the weight: a thrust
+# model wrong by more than that keeps it "landed" in flight. The learner's gate also counts as flying a vehicle
+# this far above its resting height, or one whose autopilot says it is in the air.
+LEARN_AIRBORNE_HEIGHT_M = 0.5
+LEARN_GROUND_CLEARANCE_M = 0.3  # and nothing is learnt closer than this to the resting height (ground effect, gear)
+LEARN_GATE_PERIOD_S = 0.1  # the height rule is checked this often
 IMPACT_ACCEL_LIMIT_M_S2 = 5.0e4
 
 
@@ -142,6 +148,9 @@ class Pipeline:
         self._phase_seen = FlightPhase.UNKNOWN
         self._flight_t = -math.inf  # take-off (or the first airborne sample): the start of a flight
         self._contact_own = False  # a contact of the flight's own (not a bias present from its start)
+        self._flying = False  # the learner's idea of airborne (the supervisor's, or the height / autopilot rule)
+        self._z_rest: float | None = None  # NED z where the supervisor last found the vehicle landed
+        self._gate_t = -math.inf  # the last periodic gate check
         self._model_restart_t = math.inf
         self._ramp = None
         if self._calib is not None:
@@ -169,10 +178,25 @@ class Pipeline:
         a calibration matter, learned through (docs/ESTIMATION.md)."""
         sup = self.supervisor
         phase = sup.phase
+        self._gate_t = t_s
+        pos = self._pos
         if phase is not self._phase_seen:
             if phase is FlightPhase.AIRBORNE:
                 self._flight_t = t_s
+            elif phase is FlightPhase.LANDED:
+                self._z_rest = pos.pos_ned[2] if pos is not None else None
             self._phase_seen = phase
+        z0 = self._z_rest
+        if z0 is None and phase is FlightPhase.LANDED and pos is not None:
+            z0 = self._z_rest = pos.pos_ned[2]
+        height = z0 - pos.pos_ned[2] if pos is not None and z0 is not None else None  # None: not known
+        flying = phase is FlightPhase.AIRBORNE and (height is None or height > LEARN_GROUND_CLEARANCE_M)
+        if not flying and phase is FlightPhase.LANDED:
+            flying = self.landed_state is LandedState.IN_AIR or (height is not None
+                                                                  and height > LEARN_AIRBORNE_HEIGHT_M)
+            if flying and not self._flying:
+                self._flight_t = t_s
+        self._flying = flying
         for ev in events:
             if ev.type is EventType.TAKEOFF:
                 self._flight_t = ev.t_s
@@ -181,7 +205,7 @@ class Pipeline:
         if not sup.in_contact:
             self._contact_own = False
         assert self._calib is not None
-        self._calib.learning_gate = phase is FlightPhase.AIRBORNE and not self._contact_own
+        self._calib.learning_gate = flying and not self._contact_own
 
     def reset(self) -> None:
         """Forget everything (an autopilot reboot: its clock starts again); the configuration stays."""
@@ -250,14 +274,16 @@ class Pipeline:
                 events = sup.step(raw.t_s, raw.dt_s, raw.force_ned, raw.torque_b, raw.q_ned_b, None, None, None)
         calib = self._calib
         if calib is not None:
-            if events or sup.phase is not self._phase_seen:
+            if events or sup.phase is not self._phase_seen or imu.t_s - self._gate_t >= LEARN_GATE_PERIOD_S:
                 self._update_learning_gate(imu.t_s, events)
             fit = calib.due
-            if fit is not None and self._apply and self._ramp is None:
+            if fit is not None and self._apply and self._ramp is None and self._flying:
                 # the learned rotor model, applied to both estimators over a ramp (logged and reported by the
                 # calibrator): a step would be a force step to the supervisor's detection filter
                 calib.model_applied(imu.t_s, fit, self.estimator.modelled_thrust_n, self._ramp_s)
                 self._ramp = (imu.t_s, self.estimator.thrust_model, (fit.scale, fit.fac), -math.inf)
+                self._model_restart_t = math.inf
+                sup.thrust_model_changing()
             if self._ramp is not None:
                 self._ramp_step(imu.t_s)
             elif imu.t_s >= self._model_restart_t:

@@ -214,5 +214,7 @@ def _markdown(table: dict, landed: dict, costs: dict) -> list[str]:
           "the estimators are compared fairly.",
           "- Benchmarks of the streaming and batch forms against pymavlink's decoding of the same input are in "
           "docs/PERFORMANCE.md (`bench/bench_estimator.py`).", "",
-          "Reproduce: `.venv/bin/companion report estimation --out docs`."]
-    return L
+          "Reproduce: `.venv/bin/companion report estimation --out docs`.", ""]
+    from companion.evaluate.thrust_model_report import ESTIMATION_SECTION
+
+    return L + ESTIMATION_SECTION.splitlines()

@@ -258,3 +258,62 @@ def markdown(scale_rows: list[dict[str, Any]], curve_rows: list[dict[str, Any]],
           f"no contact on any airframe: **{'yes' if ok_contacts else 'no'}**.", "",
           f"{len(scale_rows) + len(curve_rows)} flights, {wall_s:.0f} s wall.", ""]
     return "\n".join(L)
+
+
+# The learner's documentation in docs/ESTIMATION.md (``companion report estimation`` writes it after its results).
+ESTIMATION_SECTION = """## Thrust model learned in flight
+
+A wrong rotor model puts a body-z force proportional to thrust into every estimate: true thrust
+`T = s T_model` reads as an external `-(s - 1) T_model` along body z (docs/THEORY.md, "Rotor output map and
+input wrench"). In hover it is a standing force that a supervisor takes for a contact that never ends, and that
+hides a real push. Two parts of `companion/core/estimation` deal with it:
+
+- **The hover / landed check** (`calibration.py`): a 2 s hover window (still, level, thrust near the weight)
+  gives the relative scale `(-m a_z + c) / T_model`, a 1 s landed window the accelerometer's body-z offset `c`
+  (`thrust_scale` and `accel_offset` calibration events).
+- **The learner** (`thrust_learning.py`): the curve itself, thrust against normalised output, identified from
+  ordinary flight. Each rotor is modelled as the vehicle file's `T_i = T_max_rot scale (fac s_i^2 + (1 - fac) s_i)`
+  (PX4's THR_MDL_FAC, ArduPilot's MOT_THST_EXPO; `rotor_map.py`), i.e. linear in `(c2, c1) = scale (fac, 1 - fac)`
+  with the regressors `sum s_i^2`, `sum s_i`; the measurement is `T = -m a_z + f_drag_z + c` (body z, centre of
+  mass). Both sides are low-passed alike (0.1 s) and fitted by recursive least squares in information form with
+  exponential forgetting (60 s), each sample weighted as one independent sample per filter time constant; the
+  vehicle file's curve is a prior that is never forgotten (1-sigma 0.2 on the scale, 0.1 on the factor), so a
+  direction the flight has not excited (hover only: the shape) stays at the file's value instead of winding
+  up. The fit comes with its 1-sigma (scale, factor, and the thrust predicted at the operating point) and its
+  residual. It runs on the calibrator's 100 Hz sub-sampled stream of the user estimator (its drag model and
+  lever arm), off the per-sample path; the outputs behind the modelled, lagged rotor speeds are recovered
+  through the curve in use.
+
+**When it learns.** The pipeline opens the learner's gate while the supervisor says airborne and no contact
+*of the flight's own* is open; samples also need a modelled thrust of 0.5–2.5 x the weight and a tilt under
+0.8 rad, and the first 0.5 s after the gate opens are skipped. A contact that opens within 1.5 s
+(`standing_s`) of the flight's start (the take-off, or the first airborne sample of a flight that starts in
+the air) is a bias present from the start, a calibration matter (a thrust-model error, a payload): the learner
+learns through it. A bare `StreamingEstimator` keeps the gate closed (it cannot know contacts) and only runs
+the hover / landed check.
+
+**What is reported.** `thrust_model` calibration events: the first confident fit, then one every 10 s while
+learning, with `thrust_scale`, `thrust_model_factor`, `scale_sigma`, `fac_sigma`, `residual_n`, and status
+`thrust_scale_error` when the learned curve differs from the one in use by more than `scale_tolerance` (3 %)
+somewhere on the outputs in use (0.7–1.3 x the recent mean output).
+
+**What is applied: an explicit, logged, configurable policy** (`CalibrationParams.apply`, the daemon's
+`[estimator.calibration] apply`, docs/CONFIG.md):
+
+- `auto` (the default): a fit that is confident (1-sigma of the thrust at the operating point at most 1 %,
+  at least 1 s of data) and differs from the model in use by more than 2 % on the outputs in use is applied
+  by the pipeline to both estimators (the motor map's THR_MDL_FAC and the allocation's scale,
+  `StreamingEstimator.set_thrust_model`), at most every 2 s, over a 1 s ramp (a step would be a force step to
+  the collision detector); it is logged (INFO) and reported (`thrust_model_applied`). 50 ms after the ramp
+  the supervisor's slow filters and wind estimate restart from its detection filter, as after a take-off,
+  so the bias that went away is not taken for a force (`Supervisor.thrust_model_changed`);
+- `report`: nothing is applied; the vehicle file's model and `thrust_scale` stay. The replay uses `report`:
+  it calibrates its own way (docs/REPLAY.md).
+
+**Limits.** A payload present from the take-off is learned into the model (it is a standing bias, and along
+body z in hover it looks exactly like one); a push that starts within `standing_s` of the take-off and lasts
+is learned too. The shape is identified only over the outputs flown: the thrust near full output is the prior's
+extrapolation. With a thrust-setpoint input model there are no per-rotor outputs: only the hover / landed check
+runs. Results against the simulator's truth: docs/SUPERVISION.md, "Standing bias, the thrust model learned in
+flight, thresholds that follow the vehicle".
+"""

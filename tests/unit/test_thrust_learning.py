@@ -144,3 +144,54 @@ def test_estimator_applies_a_thrust_model_to_its_allocation() -> None:
         est.set_thrust_model(0.0, 0.3)
     with pytest.raises(ValueError, match="factor"):
         est.set_thrust_model(1.0, 1.5)
+
+
+def test_simulated_hover_with_a_thrust_error_is_calibrated_then_a_push_is_a_contact() -> None:
+    # GIVEN a hover in the simulator with rotors 10 % stronger than the vehicle file says, and a 1 N push later
+    from companion.core.supervision.events import EventType
+    from companion.evaluate.harness import Harness
+    from sim.scenario import parse_scenario
+
+    sc = parse_scenario({
+        "name": "thrust-error-push", "duration_s": 9.0, "seed": 2,
+        "initial": {"state": "hover", "pos_ned_m": [0.0, 0.0, -1.5]}, "physics": {"thrust_scale": 1.1},
+        "imu": {"profile": "icm42688", "rate_hz": 250.0},
+        "applied": [{"t_start_s": 5.5, "t_end_s": 8.5, "force_ned_n": [1.0, 0.0, 0.0], "ramp_s": 0.2}],
+    })
+    h = Harness(sc)
+    cal: list = []
+    h.output_listeners.append(lambda o: cal.extend(o.calibration))
+    res = h.run()
+    # THEN the error is reported within seconds and applied, with the scale right to 2 %
+    found = [c for c in cal if c.kind is CalibrationKind.THRUST_MODEL and c.status.value == "thrust_scale_error"]
+    assert found and found[0].t_s < 3.0
+    applied = [c for c in cal if c.kind is CalibrationKind.THRUST_MODEL_APPLIED]
+    assert applied and applied[0].thrust_scale == pytest.approx(1.1, rel=0.02)
+    assert h.pipeline.estimator.thrust_model[0] == pytest.approx(1.1, rel=0.02)
+    # AND afterwards the push is a contact, the only one, and nothing is a collision
+    contacts = [e for e in res.events if e.type is EventType.CONTACT_START]
+    assert len(contacts) == 1 and 5.5 <= contacts[0].t_s <= 6.5
+    assert not any(e.type is EventType.COLLISION for e in res.events)
+
+
+def test_report_policy_leaves_the_model_alone() -> None:
+    from dataclasses import replace
+
+    from companion.core.estimation import CalibrationApply
+    from companion.core.pipeline import PipelineConfig
+    from companion.evaluate.harness import Harness
+    from sim.scenario import parse_scenario
+
+    sc = parse_scenario({"name": "thrust-error", "duration_s": 4.0, "seed": 2,
+                         "initial": {"state": "hover", "pos_ned_m": [0.0, 0.0, -1.5]},
+                         "physics": {"thrust_scale": 1.1}})
+    pc = PipelineConfig()
+    ep = pc.estimator_params
+    pc = replace(pc, estimator_params=replace(ep, calibration=replace(ep.calibration, apply=CalibrationApply.REPORT)))
+    h = Harness(sc, pc)
+    cal: list = []
+    h.output_listeners.append(lambda o: cal.extend(o.calibration))
+    h.run()
+    assert any(c.kind is CalibrationKind.THRUST_MODEL for c in cal)
+    assert not any(c.kind is CalibrationKind.THRUST_MODEL_APPLIED for c in cal)
+    assert h.pipeline.estimator.thrust_model == (1.0, 0.0)

@@ -167,9 +167,15 @@ class Supervisor:
         self.impacts.reset()
         self.contacts.reset()
         self.aero.reset()
+        self._model_changing = False
 
     def drain_detections(self) -> list[Detection]:
         return self.impacts.drain_detections()
+
+    def thrust_model_changing(self) -> None:
+        """A learned thrust model is being applied (over a ramp): the per-sample force moves by the bias it
+        removes, which is no contact; contacts are not evaluated until :meth:`thrust_model_changed`."""
+        self._model_changing = True
 
     def thrust_model_changed(self) -> None:
         """The per-sample force's thrust model changed (a learned model applied, docs/ESTIMATION.md): the slow
@@ -177,6 +183,7 @@ class Supervisor:
         bias it removed is not taken for a force (call once the detection filter has settled on the new one)."""
         self.filters.restart_from_detection()
         self.aero.restart()
+        self._model_changing = False
 
     # --------------------------------------------------------------- main step
     def step(self, t_s: float, dt_s: float, force_ned: Vec3, torque_b: Vec3, q_ned_b: Quat,
@@ -273,6 +280,8 @@ class Supervisor:
             if ev is not None and math.isfinite(ev.plane_point_ned[0]):
                 self.map.add(ev.t_s, ev.plane_point_ned, ev.plane_normal_ned, ev.surface_class.value,
                              ev.normal_uncertainty_deg)
+        if self._model_changing:
+            return  # the force moves by a bias being removed (thrust_model_changing)
         # ---- sustained contact, apart from the wind: only quiet samples teach the wind estimate
         q_last = self._q_last()
         aero = self.aero

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -102,10 +103,11 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     rows: list[dict[str, Any]] = []
     con = Console(stderr=True)
     cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    pool = _start_pool(min(args.workers, len(jobs))) if args.workers > 1 and len(jobs) > 1 else None
     with Progress(*cols, console=con, transient=False) as prog:
         task = prog.add_task("replay", total=len(jobs))
-        if args.workers > 1 and len(jobs) > 1:
-            with ProcessPoolExecutor(max_workers=min(args.workers, len(jobs))) as ex:
+        if pool is not None:
+            with pool as ex:
                 futs = {ex.submit(run_one, lp, out, options, args.plot): i for i, (lp, out) in enumerate(jobs)}
                 done: dict[int, dict[str, Any]] = {}
                 for f in as_completed(futs):
@@ -137,6 +139,30 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         print(f"companion replay: nothing usable: {reason}", file=sys.stderr)
         return 1
     return 0
+
+
+def _ready() -> int:
+    return os.getpid()
+
+
+def _start_pool(workers: int) -> ProcessPoolExecutor:
+    """A started pool of ``workers`` processes. Where processes fork, the readers and the pipeline are imported
+    here first (numpy, scipy, pyulog, pymavlink: ~1 s per process otherwise) and the workers are started
+    before the progress bar's thread exists, so each inherits them instead of importing them again."""
+    import multiprocessing
+
+    ctx = None
+    if "fork" in multiprocessing.get_all_start_methods():
+        import companion.replay.dataflash
+        import companion.replay.driver
+        import companion.replay.outputs
+        import companion.replay.tlog
+        import companion.replay.ulog  # noqa: F401
+
+        ctx = multiprocessing.get_context("fork")
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+    list(pool.map(_ready, range(workers)))  # every worker up now
+    return pool
 
 
 def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:

@@ -8,13 +8,14 @@ A compiled call then takes two arrays instead of twenty: numba's dispatch checks
 type, about 0.13 µs per array, which at one call per 1 kHz IMU sample was a tenth of the step.
 
 The model starts with a header (rotors, contact points, obstacles); the offsets of every part follow
-from it, computed by one function that the simulator (for its numpy views) and the kernel both use.
+from it. The functions here are ``register_jitable``: compiled into the kernel, and plain Python (numpy
+views) for the simulator, with no compiled signature of their own to load at start-up.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba.extending import register_jitable
 
 from sim.kernel.autopilot import C_LEN
 from sim.kernel.contacts import E_LEN, O_LEN
@@ -30,7 +31,7 @@ IMU_ACC_LEN = 6  # integrals of specific force (0:3) and body rate (3:6) over th
 EST_LEN = 13  # the autopilot's estimate: position, velocity, quaternion, rates (X's first 13 entries)
 
 
-@njit(cache=True)
+@register_jitable
 def model_offsets(n_rot: int, n_pts: int, n_obs: int) -> tuple[int, int, int, int, int, int, int, int, int, int]:
     """Offsets of P, inertia, its inverse, rotor positions, spins, mixer, contact points, obstacles, sensor
     constants; length."""
@@ -47,7 +48,7 @@ def model_offsets(n_rot: int, n_pts: int, n_obs: int) -> tuple[int, int, int, in
     return o_p, o_i, o_iinv, o_rot, o_spin, o_minv, o_pts, o_obs, o_sens, end
 
 
-@njit(cache=True)
+@register_jitable
 def state_offsets(
     n_rot: int, n_pts: int, n_obs: int
 ) -> tuple[int, int, int, int, int, int, int, int, int, int, int, int, int, int, int, int]:
@@ -73,7 +74,7 @@ def state_offsets(
             end)
 
 
-@njit(cache=True)
+@register_jitable
 def unpack_model(model: np.ndarray):  # type: ignore[no-untyped-def]
     """Views of the model: P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, S."""
     n_rot = int(model[M_N_ROTORS])
@@ -85,7 +86,7 @@ def unpack_model(model: np.ndarray):  # type: ignore[no-untyped-def]
             model[o_pts:o_obs].reshape((n_pts, 3)), model[o_obs:o_sens].reshape((n_obs, O_LEN)), model[o_sens:end])
 
 
-@njit(cache=True)
+@register_jitable
 def unpack_state(model: np.ndarray, state: np.ndarray):  # type: ignore[no-untyped-def]
     """Views of the state: X, CS, E, C, f_app_ned, m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias,
     accel_bias, imu_sample, estimate."""

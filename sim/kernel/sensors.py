@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 from numba import njit
+from numba.extending import register_jitable
 
 from sim.kernel.layout import X_ROT
 
@@ -63,12 +64,13 @@ def imu_sample(S: np.ndarray, X: np.ndarray, acc6: np.ndarray, accel_bias: np.nd
         gyro_bias[i] = gyro_bias[i] + rw_g * noise[3, i]
 
 
-@njit(cache=True)
+@register_jitable
 def estimate(S: np.ndarray, X: np.ndarray, gyro_bias: np.ndarray, plan: int, noise: np.ndarray,
              out13: np.ndarray) -> None:
     """The autopilot's estimate of position, velocity, attitude and rates into ``out13`` (X's layout).
     ``plan``: the ``EST_*`` parts that take a row of ``noise`` (in that order); the others are the truth
-    (the rates with the gyro bias when they draw)."""
+    (the rates with the gyro bias when they draw). Compiled into the kernel's block; the simulator's first
+    estimate runs it as Python (the same arithmetic: numpy's norm is the same BLAS dot)."""
     k = 0
     if plan & EST_POS:
         for i in range(3):

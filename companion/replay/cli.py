@@ -141,7 +141,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def _ready() -> int:
+def _ready(_: int) -> int:
     return os.getpid()
 
 

@@ -19,7 +19,9 @@ rotors that differ from the vehicle file the companion uses (``physics.thrust_sc
 
 from __future__ import annotations
 
+import datetime as _dt
 import math
+import platform
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
@@ -184,12 +186,15 @@ def curve_job(args: tuple[str, str]) -> dict[str, Any]:
     contacts = [e.t_s for e in ev if e.type is EventType.CONTACT_START]
     applied = [c for c in r.calibration if c.kind is CalibrationKind.THRUST_MODEL_APPLIED]
     model = r.harness.pipeline.estimator.thrust_model
+    sup = r.harness.pipeline.supervisor
     return {
         "vehicle": vehicle, "apply": apply, "fac_file": fac_file, "fac_true": fac_true,
         "scale_true": CURVE_SCALE, "scale_used": model[0], "fac_used": model[1], "applications": len(applied),
         "early_max": e_max, "early_rms": e_rms, "late_max": l_max, "late_rms": l_rms,
         "contacts": len(contacts), "contacts_after_landing": sum(1 for t in contacts if landing and t >= landing[0]),
         "collisions": sum(e.type is EventType.COLLISION for e in ev),
+        "weight_n": sup.mg, "f_c_floor_n": max(sup.f_c_n), "f_c_n": max(sup.noise.f_c_n),
+        "sigma_n": max(sup.noise.sigma_ned), "f_contact_n": sup.f_contact_n,
     }
 
 
@@ -256,7 +261,20 @@ def markdown(scale_rows: list[dict[str, Any]], curve_rows: list[dict[str, Any]],
     ok_contacts = all(r["contacts"] == 0 for r in auto)
     L += ["", f"Learned, every airframe under {ERROR_BAR_FRAC:.0%} after a minute: **{'yes' if ok_err else 'no'}**; "
           f"no contact on any airframe: **{'yes' if ok_contacts else 'no'}**.", "",
-          f"{len(scale_rows) + len(curve_rows)} flights, {wall_s:.0f} s wall.", ""]
+          "### Thresholds that follow the vehicle", "",
+          "The configured thresholds (`f_c_n` 0.6 N, `f_contact_n` 0.4 N) raised to the vehicle's weight "
+          "(`collision_weight_frac` 3 %, `contact_weight_frac` 2 %) and `f_c` to 5 x the RMS of the band-passed "
+          "force measured on quiet airborne samples (companion/core/supervision/thresholds.py); the contact "
+          "tracker raises its bar further with its own measured spread (the wind's). At the end of each learned "
+          "flight above:", "",
+          "| airframe | weight N | f_c from the weight N | measured RMS N | f_c in force N | f_contact N |",
+          "|---|---|---|---|---|---|"]
+    for r in auto:
+        L.append(f"| {r['vehicle']} | {r['weight_n']:.2f} | {r['f_c_floor_n']:.2f} | {r['sigma_n']:.3f} | "
+                 f"{r['f_c_n']:.2f} | {r['f_contact_n']:.2f} |")
+    L += ["",
+          f"{len(scale_rows) + len(curve_rows)} flights, {wall_s:.0f} s wall on {platform.machine()}, Python "
+          f"{platform.python_version()}, {_dt.datetime.now(_dt.UTC):%Y-%m-%d %H:%M} UTC.", ""]
     return "\n".join(L)
 
 

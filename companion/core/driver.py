@@ -163,9 +163,12 @@ class Driver:
         s = self.state(t_s)
         if s is None:
             return None
-        # anchored schedule: the mean rate is rate_hz even when the IMU period does not divide the control period
-        nxt = self._next_t + self.period_s
-        self._next_t = nxt if nxt > t_s else t_s + self.period_s
+        # anchored schedule: the mean rate is rate_hz even when the IMU period does not divide the control period;
+        # a tick a collision pre-empts comes in addition (the one due next still comes when due: the reflex's
+        # first setpoint is not held for longer than a period)
+        if t_s + 1e-9 >= self._next_t:
+            nxt = self._next_t + self.period_s
+            self._next_t = nxt if nxt > t_s else t_s + self.period_s
         ctrl = self.controller
         for c in self._pending:
             ctrl.collide(replace(c, impulse_ned=self.onset_impulse(c.t_s, t_s)), s)

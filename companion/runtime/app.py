@@ -623,8 +623,26 @@ class Daemon:
 
     # =========================================================== control
     def _on_tick(self, tick: DriverTick) -> None:
-        for tr in tick.transitions:
-            self._on_transition(tr)
+        # the reflex's setpoint and its mode request leave first; the transitions' events (journal, status
+        # stream, log: file and pipe writes, several ms on a loaded machine) after them, queued behind the
+        # mode request's task (call_soon keeps the order, and both run before the next datagram is read).
+        # Their payloads are taken now: the driver may hand back below.
+        events = [ev for ev in (self._transition_event(tr) for tr in tick.transitions) if ev is not None]
+        try:
+            self._act(tick)
+        finally:
+            if events:
+                if self._loop is not None:
+                    self._loop.call_soon(self._emit_all, events)
+                else:
+                    self._emit_all(events)
+
+    def _emit_all(self, events: list[ReflexEvent]) -> None:
+        for ev in events:
+            self._emit(ev)
+
+    def _act(self, tick: DriverTick) -> None:
+        """Send the tick's setpoint; hand control back or ask for it."""
         cmd = tick.command
         self._last_cmd = cmd
         ardupilot = self.autopilot_kind is AutopilotKind.ARDUPILOT
@@ -668,14 +686,15 @@ class Daemon:
             return False
         return not self.pipeline.supervisor.landed
 
-    def _on_transition(self, tr: Transition) -> None:
+    def _transition_event(self, tr: Transition) -> ReflexEvent | None:
         pos = self.driver.state(tr.t_s)
         p = pos.pos_ned if pos is not None else (math.nan, math.nan, math.nan)
         reaction = self.params.reaction.value
         if tr.new is ControlState.REFLEX:
-            self._emit(ReflexEvent(tr.t_s, reaction, tr.new.value, tr.reason.value, p))
-        elif tr.old is ControlState.REFLEX:
-            self._emit(ReflexEvent(tr.t_s, reaction, tr.new.value, tr.reason.value, p, EventType.REFLEX_END))
+            return ReflexEvent(tr.t_s, reaction, tr.new.value, tr.reason.value, p)
+        if tr.old is ControlState.REFLEX:
+            return ReflexEvent(tr.t_s, reaction, tr.new.value, tr.reason.value, p, EventType.REFLEX_END)
+        return None
 
     def _takeover_mode(self) -> int:
         if self.autopilot_kind is AutopilotKind.ARDUPILOT:

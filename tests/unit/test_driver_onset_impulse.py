@@ -1,5 +1,6 @@
-"""The driver hands a reflex the force impulse between the collision's onset and its first tick, so that the
-impedance reflex's glide does not depend on the IMU rate (companion/core/driver.py)."""
+"""How the driver starts a reflex (companion/core/driver.py): it hands the reflex the force impulse between the
+collision's onset and its first tick, so that the impedance reflex's glide does not depend on the IMU rate, and
+the pre-empting tick does not delay the next one."""
 
 from __future__ import annotations
 
@@ -78,3 +79,17 @@ def test_the_impedance_glide_hardly_depends_on_the_imu_rate() -> None:
         rest.append(cl.evaluation.sim.truth.data[-1, 1:4].copy())
     # THEN the ~2.8 m glides end within 2 cm (3.6 cm apart before the onset impulse: 1.2 cm per ms of period)
     assert np.linalg.norm(rest[0] - rest[1]) < 0.02, rest
+
+
+def test_a_pre_empting_tick_does_not_delay_the_next_scheduled_one(vehicle) -> None:  # type: ignore[no-untyped-def]
+    # GIVEN two drivers on one 250 Hz stream with a 100 Hz control rate, a detection between two scheduled ticks
+    # in one of them
+    samples = [0.004 * k for k in range(1, 400)]
+    plain = Driver(vehicle, ControllerParams(reaction=ReactionKind.STOP))
+    ticks_plain = [t for t in samples if plain.on_output(output(t)) is not None]
+    t_det = next(t for t in samples if t > 1.0 and t not in ticks_plain)
+    det = Detection(t_det, (-1.0, 0.0, 0.0), (1.0, 0.0, -1.0), (0.27, 0.0, 0.0))
+    hit = Driver(vehicle, ControllerParams(reaction=ReactionKind.STOP))
+    ticks_hit = [t for t in samples if hit.on_output(output(t, detections=[det] if t == t_det else [])) is not None]
+    # THEN the reflex's tick comes in addition to the schedule, which stays as it was
+    assert sorted(ticks_hit) == sorted([*ticks_plain, t_det])

@@ -129,7 +129,7 @@ def test_landed_force_is_minus_weight(roll_deg: float, how: str) -> None:
 def test_motor_output_model_reproduces_the_control_wrench() -> None:
     # GIVEN random outputs WHEN mapped (output -> Omega -> u = Omega^2 -> B u) THEN equal to an independent calc
     rng = np.random.default_rng(3)
-    for name in ("paper-quad", "hexa-x", "hummingbird"):
+    for name in ("paper-quad", "hexa-x", "hummingbird", "x500-3kg"):
         veh = load_vehicle(name)
         ch = InputChannel(motor_allocation(veh), veh.tau_up_s, veh.tau_down_s, lag=False, max_pending=8)
         mm = MotorMap(veh)

@@ -63,7 +63,7 @@ def test_stopped_saturated_and_idle() -> None:
 
 
 def test_hover_output_holds_the_weight() -> None:
-    for name in ("paper-quad", "hummingbird", "hexa-x"):
+    for name in ("paper-quad", "hummingbird", "hexa-x", "x500-3kg"):
         v = load_vehicle(name)
         u = v.hover_thrust_norm
         fac = v.thrust_model_factor

@@ -22,7 +22,7 @@ def _qhull_faces(v: np.ndarray) -> np.ndarray:
     return np.array(faces)
 
 
-@pytest.mark.parametrize("name", ["paper-quad", "hummingbird", "hexa-x"])
+@pytest.mark.parametrize("name", ["paper-quad", "hummingbird", "hexa-x", "x500-3kg"])
 def test_hull_is_qhulls(name: str) -> None:
     v = np.array(tomllib.loads((VEHICLES / f"{name}.toml").read_text())["hull"]["vertices_b_m"], dtype=float)
     hull = hull_from_vertices(v)

@@ -5,14 +5,22 @@ machines are shared and noisy). Three parts:
 
 1. Our real-time factor (simulated s per wall s) on a 60 s hover-and-collision scenario at 1 kHz physics
    (hover, fly at 1 m/s into a polycarbonate plane, the default autopilot keeps pushing, ICM-42688 IMU at
-   250 Hz), and on the shipped ``hover`` and ``wall`` scenarios, through ``sim.runner.run_headless`` (the
-   numba kernel is compiled before the timing starts).
+   1 kHz and, separately, at 250 Hz), and on the shipped ``hover`` and ``wall`` scenarios, through
+   ``sim.runner.run_headless`` (the numba kernel is compiled before the timing starts). With
+   ``--old-tree DIR`` (e.g. ``git archive REV sim companion configs bench | tar -x -C DIR``) the same
+   scenarios also run on that tree, each run of either tree in its own child process, interleaved, and
+   the ratio of real-time factors is reported.
 2. RotorPy (PyPI ``rotorpy``, the ``bench`` extra) hovering its Hummingbird at 1 m with its SE3 controller
    at 1 kHz: wall time of ``rotorpy.simulate.simulate`` only (objects built and one short warm-up run
    before the timing). RotorPy is slow, so by default it flies a shorter span; a real-time factor does not
    depend on the span, and the 60 s wall time is extrapolated linearly (reported as such).
 3. Our cost per physics step (median, microseconds) in free flight and in contact, with the sub-steps
    counted, split into the compiled kernel and the Python around it.
+
+4. With ``--startup``: the start-up of ``companion sim --scenario hover`` (interpreter, imports, numba's
+   initialisation and cache loads, scenario and simulator set-up), measured as the difference between two
+   run lengths: start-up = T(d1) - d1 (T(d2) - T(d1)) / (d2 - d1), from the fastest of N runs of each
+   (wall and CPU time of the child), and the largest imports by ``python -X importtime``.
 
 Repetitions are interleaved (ours, RotorPy, ours, ...) so that a slow patch of the machine hits both.
 A machine reference that needs only scipy (one ``solve_ivp`` RK45 1 ms step of a rigid-body ODE) is
@@ -21,6 +29,7 @@ measured in the same run too, so a run without RotorPy still has a baseline.
 Usage (from the repository root)::
 
     .venv/bin/python bench/bench_sim.py [--repeats 3] [--rotorpy-span 5] [--json out.json] [--profile]
+        [--old-tree DIR] [--startup [--startup-runs 5]]
 """
 
 from __future__ import annotations
@@ -59,7 +68,7 @@ ROTORPY_WARMUP_S = 0.05  # first calls pay scipy's and RotorPy's lazy set-up; no
 
 
 # --------------------------------------------------------------------------------------------- scenarios
-def collision_scenario(duration_s: float, hover_s: float) -> Scenario:
+def collision_data(duration_s: float, hover_s: float, imu_rate_hz: float = 250.0) -> dict[str, Any]:
     """Hover ``hover_s``, then fly +x at 1 m/s into a polycarbonate plane; the last waypoint lies behind it."""
     z = -ALTITUDE_M
     t1 = hover_s
@@ -80,10 +89,35 @@ def collision_scenario(duration_s: float, hover_s: float) -> Scenario:
         ]},
         "obstacles": [{"name": "wall", "type": "plane", "point_ned_m": [WALL_X_M, 0.0, 0.0],
                        "normal_ned": [-1.0, 0.0, 0.0], "material": "polycarbonate"}],
-        "imu": {"profile": "icm42688", "rate_hz": 250.0},
+        "imu": {"profile": "icm42688", "rate_hz": imu_rate_hz},
         "physics": {"rate_hz": PHYSICS_RATE_HZ},
     }
-    return parse_scenario(data, source="bench_sim.collision_scenario")
+    return data
+
+
+def collision_scenario(duration_s: float, hover_s: float, imu_rate_hz: float = 250.0) -> Scenario:
+    return parse_scenario(collision_data(duration_s, hover_s, imu_rate_hz), source="bench_sim.collision_scenario")
+
+
+# a run in a child process on a given tree: the scenario as data (or a shipped name), its headless run's summary
+_CHILD = """
+import json, sys
+spec = json.loads(sys.argv[1])
+from sim.runner import run_headless
+from sim.scenario import load_scenario, parse_scenario
+sc = parse_scenario(spec["data"], source="bench") if "data" in spec else load_scenario(spec["name"])
+_, s = run_headless(sc)
+print(json.dumps({"rtf": s.real_time_factor, "wall_s": s.wall_time_s, "sim_time_s": s.sim_time_s,
+                  "steps": s.steps, "max_substeps": s.max_substeps, "contact_episodes": len(s.episodes)}))
+"""
+
+
+def run_in_child(tree: Path, spec: dict[str, Any]) -> dict[str, Any]:
+    """One headless run of ``spec`` on the checkout at ``tree``, in a fresh interpreter."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    out = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(spec)], capture_output=True, text=True,
+                         check=True, cwd=tree, env=env, timeout=3600)
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 # ------------------------------------------------------------------------------------------------ stats
@@ -293,6 +327,49 @@ def profile_hover(top: int = 15) -> tuple[str, list[dict[str, Any]]]:
     return buf.getvalue(), rows
 
 
+# ------------------------------------------------------------------------------------------ part 4: start-up
+def _timed_child(argv: list[str], cwd: Path) -> tuple[float, float]:
+    """Wall and CPU (user + system) time of one child process."""
+    r0 = os.times()
+    t0 = time.perf_counter()
+    subprocess.run(argv, check=True, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600,
+                   env={**os.environ, "MAVLINK20": "1"})
+    wall = time.perf_counter() - t0
+    r1 = os.times()
+    return wall, (r1.children_user - r0.children_user) + (r1.children_system - r0.children_system)
+
+
+def startup(tree: Path, runs: int, d1: float, d2: float) -> dict[str, Any]:
+    """Start-up of ``companion sim --scenario hover`` from two run lengths (the fastest of ``runs`` each, the
+    lengths interleaved), wall and CPU; and the largest cumulative imports of one run."""
+    cmd = [sys.executable, "-m", "companion.cli", "sim", "--scenario", "hover", "--duration"]
+    _timed_child([*cmd, f"{d1:g}"], tree)  # warm the OS file cache and numba's cache
+    t: dict[float, list[tuple[float, float]]] = {d1: [], d2: []}
+    for _ in range(runs):
+        for d in (d1, d2):
+            t[d].append(_timed_child([*cmd, f"{d:g}"], tree))
+    out: dict[str, Any] = {"d1_s": d1, "d2_s": d2, "runs": runs}
+    for k, name in ((0, "wall"), (1, "cpu")):
+        a = min(x[k] for x in t[d1])
+        b = min(x[k] for x in t[d2])
+        out[name] = {"t_d1_s": a, "t_d2_s": b, "per_sim_s": (b - a) / (d2 - d1),
+                     "startup_s": a - d1 * (b - a) / (d2 - d1)}
+    env = {**os.environ, "MAVLINK20": "1"}
+    r = subprocess.run([sys.executable, "-X", "importtime", *cmd[1:], "0.01"], cwd=tree, env=env,
+                       capture_output=True, text=True, check=True, timeout=600)
+    imports = []  # (module, depth, self us, cumulative us); depth 0: imported by the entry point itself
+    for line in r.stderr.splitlines():
+        parts = line.split("|")
+        if len(parts) == 3 and parts[1].strip().isdigit():
+            name = parts[2].rstrip()
+            depth = (len(name) - len(name.lstrip()) - 1) // 2
+            imports.append((name.strip(), depth, int(parts[0].split(":")[1]), int(parts[1])))
+    top = sorted((x for x in imports if x[1] <= 1), key=lambda x: -x[3])[:12]
+    out["imports_top"] = [{"module": m, "depth": d, "self_ms": s / 1e3, "cumulative_ms": c / 1e3}
+                          for m, d, s, c in top]
+    return out
+
+
 # ---------------------------------------------------------------------------------------------- machine
 def machine_info() -> dict[str, Any]:
     model, cores = None, None
@@ -373,6 +450,13 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--no-rotorpy", action="store_true", help="skip RotorPy")
     ap.add_argument("--no-step-costs", action="store_true", help="skip the per-step timing (part 3)")
     ap.add_argument("--profile", action="store_true", help="print a cProfile summary of one shipped hover run")
+    ap.add_argument("--old-tree", type=Path, metavar="DIR",
+                    help="also run our scenarios on this checkout (both trees in child processes, interleaved)")
+    ap.add_argument("--imu-rates", default="1000,250",
+                    help="IMU rates (Hz) of the collision scenario, comma-separated")
+    ap.add_argument("--startup", action="store_true", help="measure the start-up of companion sim (part 4)")
+    ap.add_argument("--startup-runs", type=int, default=5, help="runs of each length for --startup")
+    ap.add_argument("--startup-lengths", default="1,21", help="the two run lengths (s) for --startup")
     ap.add_argument("--json", type=Path, metavar="FILE", help="write the results as JSON")
     ap.add_argument("--plain", action="store_true", help="plain-text tables instead of rich")
     a = ap.parse_args(argv)
@@ -382,6 +466,19 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         ap.error("--hover-time must be positive and leave >= 5 s for the flight into the plane")
     if not 0 < a.rotorpy_span <= a.duration:
         ap.error("--rotorpy-span must be in (0, --duration]")
+    try:
+        a.imu_rates = [float(x) for x in a.imu_rates.split(",")]
+        a.startup_lengths = [float(x) for x in a.startup_lengths.split(",")]
+    except ValueError:
+        ap.error("--imu-rates and --startup-lengths are comma-separated numbers")
+    if not a.imu_rates or any(not 50.0 <= r <= PHYSICS_RATE_HZ for r in a.imu_rates):
+        ap.error(f"--imu-rates must lie in [50, {PHYSICS_RATE_HZ:g}] Hz")
+    if len(a.startup_lengths) != 2 or not 0 < a.startup_lengths[0] < a.startup_lengths[1]:
+        ap.error("--startup-lengths: two lengths d1 < d2, both positive")
+    if a.startup_runs < 1:
+        ap.error("--startup-runs must be >= 1")
+    if a.old_tree is not None and not (a.old_tree / "sim").is_dir():
+        ap.error(f"--old-tree {a.old_tree}: no sim/ package there")
     return a
 
 
@@ -390,9 +487,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Printer(a.plain)
     started = datetime.now(UTC)
     load0 = os.getloadavg()
-    collision = collision_scenario(a.duration, a.hover_time)
-    scenarios = {"collision-60s" if a.duration == 60.0 else f"collision-{a.duration:g}s": collision,
-                 "hover": load_scenario("hover"), "wall": load_scenario("wall")}
+    specs: dict[str, dict[str, Any]] = {
+        f"collision-{a.duration:g}s, IMU {r:g} Hz": {"data": collision_data(a.duration, a.hover_time, r)}
+        for r in a.imu_rates}
+    specs.update({"hover": {"name": "hover"}, "wall": {"name": "wall"}})
+    scenarios = {k: parse_scenario(s["data"], source="bench_sim") if "data" in s else load_scenario(s["name"])
+                 for k, s in specs.items()}
+    collision = next(iter(scenarios.values()))
+    repo = Path(__file__).resolve().parents[1]
 
     rp: RotorPyHover | None = None
     rp_note = "skipped (--no-rotorpy)"
@@ -406,10 +508,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     out.text(f"measuring: {a.repeats} interleaved repeats of {', '.join(scenarios)}"
              + (f" and RotorPy hover ({a.rotorpy_span:g} s each)" if rp else ""))
     ours: dict[str, list[dict[str, Any]]] = {k: [] for k in scenarios}
+    old: dict[str, list[dict[str, Any]]] = {k: [] for k in scenarios}
     theirs: list[dict[str, Any]] = []
+    if a.old_tree is not None:  # compile / load both trees' kernels before the timing
+        run_in_child(repo, {**specs["hover"]})
+        run_in_child(a.old_tree, {**specs["hover"]})
     for _ in range(a.repeats):
         for name, sc in scenarios.items():
-            ours[name].append(run_ours(sc))
+            if a.old_tree is None:
+                ours[name].append(run_ours(sc))
+            else:
+                ours[name].append(run_in_child(repo, specs[name]))
+                old[name].append(run_in_child(a.old_tree, specs[name]))
         if rp is not None:
             theirs.append(rp.run(a.rotorpy_span))
     ref_us = machine_reference_us()
@@ -420,7 +530,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                *(argv if argv is not None else sys.argv[1:])]),
         "machine": machine_info(), "load_avg_1_5_15_start": load0,
         "params": {"repeats": a.repeats, "physics_rate_hz": PHYSICS_RATE_HZ, "collision_duration_s": a.duration,
-                   "hover_time_s": a.hover_time, "rotorpy_span_s": a.rotorpy_span if rp else None},
+                   "hover_time_s": a.hover_time, "rotorpy_span_s": a.rotorpy_span if rp else None,
+                   "imu_rates_hz": a.imu_rates, "old_tree": str(a.old_tree) if a.old_tree else None},
         "ours": {}, "rotorpy": None, "ratios": {},
         "machine_reference": {"what": "scipy solve_ivp RK45, one 1 ms step of a 17-state quadrotor ODE in numpy",
                               "us_median": ref_us},
@@ -455,13 +566,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name in ours:
         us_step = 1e6 / (results["ours"][name]["rtf"]["median"] * PHYSICS_RATE_HZ)
         results["ratios"][f"{name}: reference solve_ivp step / our physics step"] = ref_us / us_step
+    if a.old_tree is not None:
+        results["old_tree"] = {}
+        for name, runs in old.items():
+            rtf = spread([r["rtf"] for r in runs])
+            results["old_tree"][name] = {"rtf": rtf, "runs": runs}
+            rows.append([f"old tree: {name}", fmt(runs[0]["sim_time_s"], 1), fmt(rtf["median"], 1),
+                         fmt(rtf["min"], 1), fmt(rtf["max"], 1), f"{1e6 / (rtf['median'] * PHYSICS_RATE_HZ):.1f}",
+                         str(max(r["max_substeps"] for r in runs)), str(runs[0]["contact_episodes"])])
+            pair = [o["rtf"] / t["rtf"] for o, t in zip(ours[name], runs)]
+            results["ratios"][f"{name}: ours / old tree"] = {
+                "of_medians": results["ours"][name]["rtf"]["median"] / rtf["median"],
+                **{f"paired_{k}": v for k, v in spread(pair).items()}}
 
     out.table(f"Real-time factor at {PHYSICS_RATE_HZ:g} Hz physics ({a.repeats} repeats)",
               ["run", "sim s", "RTF median", "min", "max", "µs/step", "max sub", "contacts"], rows)
     ratio_rows = [[k, fmt(v["of_medians"], 1), fmt(v["paired_min"], 1), fmt(v["paired_max"], 1)]
                   for k, v in results["ratios"].items() if isinstance(v, dict)]
     if ratio_rows:
-        out.table("Ratio of real-time factors, ours / RotorPy (same run)",
+        out.table("Ratio of real-time factors (same run)",
                   ["ours / baseline", "of medians", "paired min", "paired max"], ratio_rows)
     else:
         out.text(f"no RotorPy ratio: {rp_note}")
@@ -487,6 +610,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         if "kernel_fit_us" in sc:
             f = sc["kernel_fit_us"]
             out.text(f"kernel fit over all steps: {f['per_step']:.1f} µs + {f['per_substep']:.2f} µs × sub-steps")
+
+    if a.startup:
+        su = startup(repo, a.startup_runs, *a.startup_lengths)
+        results["startup"] = {"ours": su}
+        srows = [["ours", fmt(su["wall"]["startup_s"], 3), fmt(su["cpu"]["startup_s"], 3),
+                  fmt(su["wall"]["t_d1_s"], 3), fmt(su["wall"]["t_d2_s"], 3)]]
+        if a.old_tree is not None:
+            so = startup(a.old_tree, a.startup_runs, *a.startup_lengths)
+            results["startup"]["old_tree"] = so
+            srows.append(["old tree", fmt(so["wall"]["startup_s"], 3), fmt(so["cpu"]["startup_s"], 3),
+                          fmt(so["wall"]["t_d1_s"], 3), fmt(so["wall"]["t_d2_s"], 3)])
+        d1, d2 = a.startup_lengths
+        out.table(f"Start-up of companion sim --scenario hover (T({d1:g} s), T({d2:g} s): fastest of "
+                  f"{a.startup_runs})", ["tree", "start-up wall s", "start-up CPU s", f"T({d1:g} s)",
+                                         f"T({d2:g} s)"], srows)
+        out.table("Largest imports (python -X importtime, one run of ours)", ["module", "cumulative ms", "self ms"],
+                  [[("  " * r["depth"]) + r["module"], fmt(r["cumulative_ms"], 1), fmt(r["self_ms"], 1)]
+                   for r in su["imports_top"]])
 
     if a.profile:
         _, prof_rows = profile_hover()

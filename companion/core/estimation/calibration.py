@@ -1,4 +1,4 @@
-"""Thrust-scale check from hover (and landed) phases; reports, never silently absorbs.
+"""Thrust-scale check from hover (and landed) phases, and the in-flight thrust-model learner; reports, applies nothing.
 
 A wrong thrust model ``T_true = s T_model`` puts a body-z force offset
 ``f_raw_b_z = m a_b_z + T_model = -(s - 1) T_model`` into the hybrid force

@@ -90,13 +90,16 @@ make_wrench_estimate = _fast_factory(WrenchEstimate)
 
 @dataclass(frozen=True, slots=True)
 class CalibrationEvent:
-    """A completed calibration window (reported, never silently applied).
+    """A completed calibration window, or a thrust-model fit and its application (docs/ESTIMATION.md).
 
     THRUST_SCALE: ``thrust_scale`` is the factor the modelled thrust must be
     multiplied by (true = scale x model), absolute, i.e. already including
     ``applied_scale``; ``relative_scale`` is the part still missing.
     ACCEL_OFFSET: ``accel_offset_n`` is ``m`` times the body-z accelerometer
     offset seen at rest (subtracted from later hover windows).
+    THRUST_MODEL / THRUST_MODEL_APPLIED: the learner's curve, ``thrust_scale`` x the
+    file's thrust on ``thrust_model_factor``; ``duration_s`` is the data fitted,
+    ``applied_scale`` the scale in use before it; ``force_offset_b_z_n`` is NaN.
     """
 
     t_s: float

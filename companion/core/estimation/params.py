@@ -183,8 +183,9 @@ class EstimatorParams:
     ``k_i_force_rad_s`` / ``k_i_torque_rad_s`` are the paper's ``K_I^f`` /
     ``K_I^m`` (rad/s, the inverse time constants of the estimate's first-order
     response). ``thrust_scale`` multiplies the modelled control wrench
-    (true = scale x model); the calibration only reports a scale, applying one
-    is this explicit choice. ``lever_arm=None`` compensates the IMU's offset
+    (true = scale x model): the starting model. The estimator itself applies
+    nothing it learns; the pipeline replaces the model in flight under
+    ``calibration.apply`` (docs/ESTIMATION.md). ``lever_arm=None`` compensates the IMU's offset
     from the centre of mass iff ``vehicle.imu_pos_b`` is non-zero.
     ``warmup_s=None`` means five time constants of the slower gain.
     """

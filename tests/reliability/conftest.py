@@ -28,3 +28,9 @@ def soak(config: pytest.Config) -> bool:
 def fuzz_frames(request: pytest.FixtureRequest) -> int:
     """How many fuzzed frames the direct-feed fuzz sends (10^5, or 10^6 in soak mode)."""
     return SOAK_FRAMES if soak(request.config) else CI_FRAMES
+
+
+@pytest.fixture
+def long_mode(request: pytest.FixtureRequest) -> bool:
+    """True in soak mode (``--long`` / ``COMPANION_SOAK=1``): the full sweeps instead of the CI sets."""
+    return soak(request.config)

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from pymavlink import mavutil
 
 from companion.core.control.controller import ReactionKind
 from companion.demo.orchestrate import DemoResult, DemoRun, DemoSpec
@@ -27,6 +28,8 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(240),
 NORMAL_TOL_DEG = 2.0  # the supervisor's straight-impact normal at a 250 Hz IMU: mean 0.06°, max 0.54° (SUPERVISION.md)
 POINT_TOL_M = 0.02
 REST_TOL_M = 0.03
+IMPEDANCE_REST_TOL_M = 0.05
+IMPEDANCE_PROMPT_TAKEOVER_S = 0.005  # the simulator applied DO_SET_MODE within this of the reflex's first tick
 
 
 def run(tmp_path: Path, spec: DemoSpec) -> DemoResult:
@@ -46,6 +49,21 @@ def final_position(res: DemoResult) -> np.ndarray:
         rows = list(csv.DictReader(f))
     last = rows[-1]
     return np.array([float(last[k]) for k in ("pos_ned_x", "pos_ned_y", "pos_ned_z")])
+
+
+def takeover_lag_s(res: DemoResult, reflex_t_s: float) -> float:
+    """When the simulator took the daemon's first DO_SET_MODE after ``reflex_t_s`` (its tlog stamps what it
+    receives on its own clock), minus ``reflex_t_s``; inf if it never did."""
+    m = mavutil.mavlink_connection(str(res.out_dir / "sim.tlog"))
+    offset = None  # tlog stamp - vehicle time, from the first HIGHRES_IMU it sent
+    while (msg := m.recv_match(blocking=False)) is not None:
+        kind = msg.get_type()
+        if kind == "HIGHRES_IMU" and offset is None:
+            offset = msg._timestamp - msg.time_usec * 1e-6
+        elif (kind == "COMMAND_LONG" and msg.command == mavutil.mavlink.MAV_CMD_DO_SET_MODE and offset is not None
+              and msg._timestamp - offset >= reflex_t_s - 1e-6):
+            return float(msg._timestamp - offset - reflex_t_s)
+    return math.inf
 
 
 def angle_deg(a: Any, b: Any) -> float:
@@ -88,16 +106,23 @@ def test_px4_wall_reflex_over_mavlink_matches_the_in_process_run(tmp_path: Path,
     # THEN one collision at the truth's first impact, the reflex, no second impact, control handed back
     check_wall_collision(res, reaction)
     # AND the vehicle comes to rest where the driver flying the simulator in one process brings it
+    # (the in-process run has a 1 kHz IMU, the daemon 250 Hz interval means over MAVLink)
     rest = final_position(res)
     ref = in_process_rest("wall", reaction)
-    tol = REST_TOL_M
+    tol, why = REST_TOL_M, ""
     if reaction == "impedance":
-        # the impedance reflex glides ~3 m on the force it integrates (K_r f_hat / d_v, d_v = 0.25 N s/m); over
-        # MAVLink (250 Hz interval means, the mode switch's round trip) it comes to rest 4-7 % short of the
-        # in-process run (measured 11-14 cm): a known gap, bounded here at 10 % of the glide
-        travel = float(np.linalg.norm(ref - np.array(truth_contacts(res)[0]["point_ned"]) + [0.27, 0.0, 0.0]))
-        tol = max(tol, 0.10 * travel)
-    assert np.linalg.norm(rest - ref) < tol, (rest, ref, tol)
+        # the impedance reflex glides ~2.8 m on the force it integrates (no stiffness: every timing difference
+        # stays in its rest point). The driver hands it the impulse from the onset to its first tick (no IMU-rate
+        # dependence left) and the daemon's mode request leaves with its first setpoint: measured 0.1-1 cm from
+        # the in-process run, 3.3 cm once, on this loaded 2-core machine. When the simulator applied the mode
+        # switch late (it steps in catch-up batches after being descheduled, and reads no input meanwhile: the
+        # machine's load, not the companion) the glide is ~0.6 cm shorter per ms of delay: bounded at 10 % then.
+        lag = takeover_lag_s(res, reflex_t_s=res.of_type("reflex")[0]["t_s"])
+        tol = IMPEDANCE_REST_TOL_M
+        if lag > IMPEDANCE_PROMPT_TAKEOVER_S:
+            travel = float(np.linalg.norm(ref - np.array(truth_contacts(res)[0]["point_ned"]) + [0.27, 0.0, 0.0]))
+            tol, why = 0.10 * travel, f"mode switch applied {lag * 1e3:.1f} ms after the reflex"
+    assert np.linalg.norm(rest - ref) < tol, (rest, ref, tol, why)
     assert res.last_status is not None and res.last_status["stats"]["unsafe_setpoints"] == 0
 
 

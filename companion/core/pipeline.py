@@ -46,12 +46,8 @@ PER_SAMPLE_GAIN_RAD_S = 1.0e6  # 1 - exp(-K dt) == 1 for any dt above 40 us
 # constants of its detection filter (SupervisorParams.k_detect_rad_s), which has then settled on the new force
 MODEL_CHANGE_SETTLE_TAU = 5.0
 MODEL_RAMP_PERIOD_S = 0.01  # while a model is applied over its ramp, both estimators are updated this often
-# The supervisor's take-off detection needs the ground's load to fall below a fraction of the weight: a thrust
-# model wrong by more than that keeps it "landed" in flight. The learner's gate also counts as flying a vehicle
-# this far above its resting height, or one whose autopilot says it is in the air.
-LEARN_AIRBORNE_HEIGHT_M = 0.5
-LEARN_GROUND_CLEARANCE_M = 0.3  # and nothing is learnt closer than this to the resting height (ground effect, gear)
-LEARN_GATE_PERIOD_S = 0.1  # the height rule is checked this often
+LEARN_GROUND_CLEARANCE_M = 0.3  # nothing is learnt closer than this to the resting height (ground effect, gear)
+LEARN_GATE_PERIOD_S = 0.1  # the clearance is checked this often
 IMPACT_ACCEL_LIMIT_M_S2 = 5.0e4
 
 
@@ -148,8 +144,7 @@ class Pipeline:
         self._phase_seen = FlightPhase.UNKNOWN
         self._flight_t = -math.inf  # take-off (or the first airborne sample): the start of a flight
         self._contact_own = False  # a contact of the flight's own (not a bias present from its start)
-        self._flying = False  # the learner's idea of airborne (the supervisor's, or the height / autopilot rule)
-        self._z_rest: float | None = None  # NED z where the supervisor last found the vehicle landed
+        self._flying = False  # airborne and clear of the ground: the learner may learn
         self._gate_t = -math.inf  # the last periodic gate check
         self._model_restart_t = math.inf
         self._ramp = None
@@ -183,19 +178,11 @@ class Pipeline:
         if phase is not self._phase_seen:
             if phase is FlightPhase.AIRBORNE:
                 self._flight_t = t_s
-            elif phase is FlightPhase.LANDED:
-                self._z_rest = pos.pos_ned[2] if pos is not None else None
             self._phase_seen = phase
-        z0 = self._z_rest
-        if z0 is None and phase is FlightPhase.LANDED and pos is not None:
-            z0 = self._z_rest = pos.pos_ned[2]
-        height = z0 - pos.pos_ned[2] if pos is not None and z0 is not None else None  # None: not known
-        flying = phase is FlightPhase.AIRBORNE and (height is None or height > LEARN_GROUND_CLEARANCE_M)
-        if not flying and phase is FlightPhase.LANDED:
-            flying = self.landed_state is LandedState.IN_AIR or (height is not None
-                                                                  and height > LEARN_AIRBORNE_HEIGHT_M)
-            if flying and not self._flying:
-                self._flight_t = t_s
+        z0 = sup.phases.z_rest
+        # height above where it was last found resting (unknown: a flight that started in the air)
+        clear = pos is None or z0 is None or z0 - pos.pos_ned[2] > LEARN_GROUND_CLEARANCE_M
+        flying = phase is FlightPhase.AIRBORNE and clear
         self._flying = flying
         for ev in events:
             if ev.type is EventType.TAKEOFF:

@@ -35,6 +35,11 @@ LANDING_STILL_SPEED_M_S = 0.2  # vertical speed below which a touchdown may be c
 # It was tuned as a per-sample filter (0.99 z + 0.01 z_new) at the 1 kHz IMU rate: the same time constant
 # (-1 ms / ln 0.99 = 99.5 ms) keeps that behaviour at 1 kHz and makes it the same in seconds at other rates.
 GROUND_HEIGHT_TAU_S = 1e-3 / -math.log(0.99)
+# This far above where it was last found resting, a vehicle the ground still seems to carry is flying: its
+# thrust model is wrong by more than the take-off load fraction of the weight (the estimate shows a standing
+# upward force; docs/ESTIMATION.md, "Thrust model learned in flight"). The ground cannot hold it up from there;
+# the rule needs the apparent load below INITIAL_LANDED_LOAD_FRAC (the rotors carry some of the weight).
+TAKEOFF_CERTAIN_CLIMB_M = 0.5
 
 
 class FlightPhase(Enum):
@@ -67,6 +72,7 @@ class PhaseTracker:
     def reset(self) -> None:
         self.phase = FlightPhase.UNKNOWN
         self.z_ground: float | None = None  # resting height (NED z, m); None: never seen landed
+        self.z_rest: float | None = None  # where it was last found resting (set once per landing, not tracked)
         self._takeoff_t = -1.0
         self._touch_t = -1.0
         self._touch_last_loaded = -1.0
@@ -78,7 +84,7 @@ class PhaseTracker:
         if -f_det_ned[2] > INITIAL_LANDED_LOAD_FRAC * self.mg:
             self.phase = FlightPhase.LANDED
             if pos_ned is not None:
-                self.z_ground = pos_ned[2]
+                self.z_ground = self.z_rest = pos_ned[2]
         else:
             self.phase = FlightPhase.AIRBORNE
 
@@ -86,6 +92,19 @@ class PhaseTracker:
     def step_landed(self, t_s: float, dt_s: float, f_det_ned: Vec3, pos_ned: Vec3 | None) -> TakeoffEvent | None:
         """One sample on the ground; the TakeoffEvent when the take-off is confirmed (then AIRBORNE)."""
         load = -f_det_ned[2]
+        if pos_ned is not None:
+            if self.z_rest is None:
+                self.z_rest = pos_ned[2]
+            elif self.z_rest - pos_ned[2] > TAKEOFF_CERTAIN_CLIMB_M and load < INITIAL_LANDED_LOAD_FRAC * self.mg:
+                # (a hand carrying a disarmed vehicle holds all its weight: not this)
+                log.warning("t=%.3f take-off found by height: %.2f m up with the ground still carrying %.0f %% of "
+                            "the weight (a wrong thrust model?)", t_s, self.z_rest - pos_ned[2],
+                            100.0 * load / self.mg)
+                t0 = self._takeoff_t if self._takeoff_t >= 0.0 else t_s
+                self.phase = FlightPhase.AIRBORNE
+                self._takeoff_t = -1.0
+                self._touch_t = -1.0
+                return TakeoffEvent(t0, t_s, self.settings)
         if load < self.takeoff_load_frac * self.mg:
             if self._takeoff_t < 0.0:
                 self._takeoff_t = t_s
@@ -152,5 +171,5 @@ class PhaseTracker:
         self.phase = FlightPhase.LANDED
         self._touch_t = -1.0
         if pos_ned is not None:
-            self.z_ground = pos_ned[2]
+            self.z_ground = self.z_rest = pos_ned[2]
         return True

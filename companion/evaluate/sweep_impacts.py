@@ -76,6 +76,22 @@ class ImpactScore:
     first: bool  # the run's first impact
 
 
+@dataclass(frozen=True, slots=True)
+class MapScore:
+    """The contact map after one run: its most-touched surface against the true plane."""
+
+    airframe: str
+    surface: str
+    angle_deg: float
+    friction: float
+    imu: str
+    seed: int
+    hits: int
+    normal_source: str  # impulse | line | points (contact_map.py)
+    normal_error_deg: float  # the map's normal for that surface
+    impulse_normal_error_deg: float  # the mean of its collisions' normals (what the map had without the points)
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / float(np.linalg.norm(v))
 
@@ -146,6 +162,13 @@ def run_impacts(airframe: str, surface: str, angle_deg: float, friction: float, 
                 seed: int, normal_speed_m_s: float = NORMAL_SPEEDS_M_S[0],
                 config: PipelineConfig | None = None) -> list[ImpactScore]:
     """One run, every truth impact >= 0.3 m/s scored."""
+    return run_with_map(airframe, surface, angle_deg, friction, imu, imu_rate_hz, seed, normal_speed_m_s, config)[0]
+
+
+def run_with_map(airframe: str, surface: str, angle_deg: float, friction: float, imu: str, imu_rate_hz: float,
+                 seed: int, normal_speed_m_s: float = NORMAL_SPEEDS_M_S[0],
+                 config: PipelineConfig | None = None) -> tuple[list[ImpactScore], MapScore | None]:
+    """One run: every truth impact >= 0.3 m/s scored, and the contact map's plane (None: nothing mapped)."""
     spec, t_hit = impact_scenario(airframe, surface, angle_deg, friction, imu, imu_rate_hz, seed, normal_speed_m_s)
     t_score_end = t_hit + AFTER_IMPACT_S
     sc = parse_scenario(spec)
@@ -159,6 +182,15 @@ def run_impacts(airframe: str, surface: str, angle_deg: float, friction: float, 
         done += h.step(n_max - done)
     h.sim.finish()
     period = 1.0 / imu_rate_hz
+    surfaces = h.pipeline.supervisor.map.surfaces
+    mapped = None
+    truth_eps = [e for e in h.sim.episodes if e.obstacle == "surface"]
+    if surfaces and truth_eps:
+        top = max(surfaces, key=lambda x: x.hits)
+        n_surf = np.asarray(truth_eps[0].surface_normal_ned, dtype=float)
+        imp_n = top.impulse_normal_ned if top.impulse_normal_ned is not None else top.normal_ned
+        mapped = MapScore(airframe, surface, angle_deg, friction, imu, seed, top.hits, top.normal_source,
+                          _angle_deg(n_surf, np.asarray(top.normal_ned)), _angle_deg(n_surf, np.asarray(imp_n)))
     eps = sorted((e for e in h.sim.episodes if e.obstacle == "surface" and e.impact_speed_m_s >= IMPACT_MIN_SPEED_M_S
                   and e.t_start_s <= t_score_end), key=lambda e: e.t_start_s)
     used: set[int] = set()
@@ -184,7 +216,7 @@ def run_impacts(airframe: str, surface: str, angle_deg: float, friction: float, 
         perr = float(np.linalg.norm(np.asarray(ev.contact_point_b) - np.asarray(ep.point_b)))
         out.append(ImpactScore(airframe, surface, angle_deg, friction, imu, seed, ep.impact_speed_m_s, ep.t_start_s,
                                True, err, raw, unc, bool(err <= unc), perr, k == 0))
-    return out
+    return out, mapped
 
 
 Job = tuple[str, str, float, float, str, float, int, float]
@@ -198,8 +230,8 @@ def jobs(seeds: int, frames: tuple[str, ...] | None = None) -> list[Job]:
             for seed in range(seeds)]
 
 
-def job(args: Job) -> list[ImpactScore]:
-    return run_impacts(*args)
+def job(args: Job) -> tuple[list[ImpactScore], MapScore | None]:
+    return run_with_map(*args)
 
 
 def summarise(scores: list[ImpactScore], keys: tuple[str, ...]) -> list[dict[str, Any]]:

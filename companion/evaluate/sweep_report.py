@@ -19,6 +19,7 @@ from companion.evaluate.sweep_impacts import (
     NORMAL_SPEEDS_M_S,
     SURFACES,
     ImpactScore,
+    MapScore,
     airframes,
     job,
     jobs,
@@ -54,7 +55,9 @@ def build_sweep_section(out_dir: Path, workers: int) -> str:
     js = jobs(SWEEP_SEEDS, frames)
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=workers) as ex:
-        scores: list[ImpactScore] = [s for run in ex.map(job, js, chunksize=4) for s in run]
+        runs = list(ex.map(job, js, chunksize=4))
+    scores: list[ImpactScore] = [s for run, _ in runs for s in run]
+    maps: list[MapScore] = [m for _, m in runs if m is not None]
     wall_s = time.perf_counter() - t0
     fig_dir = out_dir / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -98,6 +101,19 @@ def build_sweep_section(out_dir: Path, workers: int) -> str:
     L += _table(summarise(scores, ("imu", "airframe", "surface")), ("imu", "airframe", "surface"))
     L += ["", "By angle and friction (all airframes and surfaces):", ""]
     L += _table(summarise(scores, ("imu", "angle_deg", "friction")), ("imu", "angle_deg", "friction"))
+    L += ["", "The contact map after each run (its most-touched surface; touches in NED from the autopilot's "
+          "position): the normal from the touch points where they span a plane (`points`), perpendicular to "
+          "the line of two or more (`line`), else the mean of the collisions' normals (`impulse`).", "",
+          "| imu | friction | normal source | runs | median hits | median map normal error ° | "
+          "median impulse-mean error ° |", "|---|---|---|---|---|---|---|"]
+    for imu, _ in IMUS:
+        for mu in FRICTIONS:
+            for src in ("points", "line", "impulse"):
+                ms = [m for m in maps if m.imu == imu and m.friction == mu and m.normal_source == src]
+                if ms:
+                    L.append(f"| {imu} | {mu:g} | {src} | {len(ms)} | {np.median([m.hits for m in ms]):.0f} | "
+                             f"{np.median([m.normal_error_deg for m in ms]):.1f} | "
+                             f"{np.median([m.impulse_normal_error_deg for m in ms]):.1f} |")
     first = [s for s in det if s.first]
     later = [s for s in det if not s.first]
     L += ["", f"First impacts of a run: {len(first)} matched of {sum(1 for s in scores if s.first)}; later ones "

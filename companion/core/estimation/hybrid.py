@@ -263,7 +263,8 @@ class HybridEstimator(StreamingEstimator):
         ch = self._motors
         assert ch is not None  # _fused
         cp = ch.pending
-        ts = ch.held_t if not cp or cp[0][0] > t else ch.time_at(t)
+        # InputChannel.time_at, with its usual cases inline: nothing new, or one new sample (the stream at the IMU rate)
+        ts = ch.held_t if not cp or cp[0][0] > t else cp[0][0] if len(cp) == 1 else ch.time_at(t)
         if not 0.0 <= t - ts <= self._age_in:
             r = self._reject(RejectReason.STALE_INPUT)
             return r, o._reject(RejectReason.STALE_INPUT)
@@ -347,7 +348,8 @@ class HybridEstimator(StreamingEstimator):
         ch = self._motors
         assert ch is not None  # _fused
         cp = ch.pending
-        ts = ch.held_t if not cp or cp[0][0] > t else ch.time_at(t)
+        # InputChannel.time_at, with its usual cases inline: nothing new, or one new sample (the stream at the IMU rate)
+        ts = ch.held_t if not cp or cp[0][0] > t else cp[0][0] if len(cp) == 1 else ch.time_at(t)
         if not 0.0 <= t - ts <= self._age_in:
             return self._reject(RejectReason.STALE_INPUT)
         pos = self._pos

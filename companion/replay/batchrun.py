@@ -44,7 +44,7 @@ from companion.replay.streams import Aligned
 
 IntArray = npt.NDArray[np.int64]
 _GAP_CODE = REASONS.index(RejectReason.GAP)
-PROGRESS_EVERY = 4000  # supervisor samples between progress reports
+SUPERVISE_CHUNK = 8192  # supervisor samples per chunk (converted to tuples together; a progress report each)
 
 
 @dataclass(frozen=True, slots=True)
@@ -289,46 +289,46 @@ def _check_late_motors(seg: Segment, *results: BatchResult) -> None:
 def _supervise(pipe: Pipeline, raw: BatchResult, seg: Segment, events: list[Event],
                det: list[FloatArray], progress: Callable[[float], None] | None, n_seen: int,
                n_total: int) -> int:
-    """Pipeline.step's supervisor call for every per-sample estimate that is valid with dt > 0."""
+    """Pipeline.step's supervisor call for every per-sample estimate that is valid with dt > 0, in chunks of
+    SUPERVISE_CHUNK samples (the per-sample tuples of one chunk at a time: bounded memory on long logs)."""
     assert raw.dt_s is not None and raw.q_ned_b is not None
-    use = raw.valid & (raw.dt_s > 0.0)
-    idx = np.flatnonzero(use)
-    if idx.size == 0:
-        return n_seen
-    t = raw.t_s[idx].tolist()
-    dt = raw.dt_s[idx].tolist()
-    f = list(zip(*raw.force_ned[idx].T.tolist()))
-    m = list(zip(*raw.torque_b[idx].T.tolist()))
-    q = list(zip(*raw.q_ned_b[idx].T.tolist()))
-    pj = seg.pos_idx[idx].tolist()
+    idx_all = np.flatnonzero(raw.valid & (raw.dt_s > 0.0))
     ptup = list(zip(*seg.pos_ned.T.tolist())) if seg.pos_t_s.size else []
     vtup = list(zip(*seg.vel_ned.T.tolist())) if seg.pos_t_s.size else []
     pts = seg.pos_t_s.tolist()
     sv = pipe.supervisor
     step = sv.step
     phases = sv.phases
-    signal: list[tuple[float, float, float]] = []  # after each step: the band-passed force (18) and the phase
-    airborne: list[bool] = []
-    add_sig, add_air = signal.append, airborne.append
-    sup_type = type(sv)
-    band_passed = sup_type.detection_signal_ned.fget  # type: ignore[attr-defined]
+    band_passed = type(sv).detection_signal_ned.fget  # type: ignore[attr-defined]
     is_air = FlightPhase.AIRBORNE
     extend = events.extend
-    for k, (ti, dti, fi, mi, qi, j) in enumerate(zip(t, dt, f, m, q, pj)):
-        if j >= 0:
-            ev = step(ti, dti, fi, mi, qi, ptup[j], vtup[j], pts[j])
-        else:
-            ev = step(ti, dti, fi, mi, qi, None, None, None)
-        if ev:
-            extend(ev)
-        add_sig(band_passed(sv))
-        add_air(phases.phase is is_air)
-        if progress is not None and k % PROGRESS_EVERY == 0 and n_total:
-            progress(min(0.99, (n_seen + k) / n_total))
-    sv.drain_detections()
-    sig = np.abs(np.array(signal, dtype=float)).max(axis=1)  # max_i |s_i|, what (18) compares with f_c
-    det.append(np.column_stack([raw.t_s[idx], sig, np.array(airborne, dtype=float)]))
-    return n_seen + len(t)
+    for c0 in range(0, idx_all.size, SUPERVISE_CHUNK):
+        idx = idx_all[c0 : c0 + SUPERVISE_CHUNK]
+        t = raw.t_s[idx].tolist()
+        dt = raw.dt_s[idx].tolist()
+        f = list(zip(*raw.force_ned[idx].T.tolist()))
+        m = list(zip(*raw.torque_b[idx].T.tolist()))
+        q = list(zip(*raw.q_ned_b[idx].T.tolist()))
+        pj = seg.pos_idx[idx].tolist()
+        signal: list[tuple[float, float, float]] = []  # after each step: the band-passed force (18), the phase
+        airborne: list[bool] = []
+        add_sig, add_air = signal.append, airborne.append
+        for ti, dti, fi, mi, qi, j in zip(t, dt, f, m, q, pj):
+            if j >= 0:
+                ev = step(ti, dti, fi, mi, qi, ptup[j], vtup[j], pts[j])
+            else:
+                ev = step(ti, dti, fi, mi, qi, None, None, None)
+            if ev:
+                extend(ev)
+            add_sig(band_passed(sv))
+            add_air(phases.phase is is_air)
+        sv.drain_detections()  # as Pipeline.step does (a replay starts no reflex)
+        sig = np.abs(np.array(signal, dtype=float)).max(axis=1)  # max_i |s_i|, what (18) compares with f_c
+        det.append(np.column_stack([raw.t_s[idx], sig, np.array(airborne, dtype=float)]))
+        n_seen += len(t)
+        if progress is not None and n_total:
+            progress(min(0.99, n_seen / n_total))
+    return n_seen
 
 
 def _sum_stats(stats: list[EstimatorStats]) -> EstimatorStats:

@@ -249,3 +249,31 @@ def test_tlog_frames_are_pymavlinks(sim_tlog: Path, tmp_path: Path) -> None:
         assert [m.get_msgbuf() for m in ours if m is not None and not m.get_type().startswith("UNKNOWN")] == \
             with_mavutil(p)
         assert (None in ours) == (p is bad)
+
+
+def test_late_motor_output_after_a_rejected_imu_sample_falls_back(sim_tlog: Path) -> None:
+    # GIVEN an IMU sample both estimators reject (out of range) with a motor-output sample that arrived after it,
+    # stamped at its time (late): the streaming estimator applies it from its last accepted step, not from there
+    vehicle = load_vehicle("paper-quad")
+    tl = read_tlog(sim_tlog, vehicle)
+    out: list[object] = []
+    pending: MotorOutputs | None = None
+    for s in tl.samples:
+        if isinstance(s, MotorOutputs) and abs(s.t_s - 2.5) < 5e-4:
+            pending = s
+            continue
+        if isinstance(s, ImuSample) and pending is not None and s.t_s >= pending.t_s:
+            out.append(ImuSample(s.t_s, (1e6, 0.0, 0.0), s.gyro_b))
+            out.append(pending)
+            pending = None
+            continue
+        out.append(s)
+    assert pending is None
+    res = replay_data(sim_tlog, TlogSamples(tl.path, out, tl.data), ReplayOptions(vehicle="paper-quad"))
+    ref = replay_data(sim_tlog, TlogSamples(tl.path, out, tl.data), ReplayOptions(vehicle="paper-quad",
+                                                                                 engine="streaming"))
+    # THEN the batch engine notices after its estimates and the log replays through the streaming pipeline
+    assert res.ok
+    assert res.summary["engine"] == "streaming (a motor-output sample arrived late after a rejected IMU sample)"
+    assert [e.type for e in res.events] == [e.type for e in ref.events]
+    assert res.summary["samples"]["rejected_steps"].get("out_of_range", 0) >= 1

@@ -17,6 +17,7 @@ from typing import Any
 
 import pytest
 
+from companion.core.supervision.detection import CollisionDetector
 from tests.integration.daemon_support import is_, start_daemon, stop_daemon
 from tests.integration.sim_mavlink_support import SimProcess
 from tests.reliability.landings import HARD_M_S, LAND_SPEEDS_M_S, FlightSpec, fly, scenario_toml, specs
@@ -27,12 +28,6 @@ SOFT_M_S = 0.6  # touchdowns at most this fast are soft (HARD_M_S and faster: ha
 TOUCHDOWN_SPEED_TOL = 0.25  # the simulated autopilot descends at its land speed to touchdown (+ what gravity adds)
 
 
-# found by these tests (docs/RELIABILITY.md, F7): strict, so the fix turns them into failures to remove the mark
-TOUCHDOWN_REGRESSION = pytest.mark.xfail(
-    strict=True, reason="F7: since 31efcaf a touchdown is taken for a collision (a Detection ~45 ms after it, "
-                        "normal pointing down) and the stop reflex fires on most landings")
-
-
 def _record(name: str, data: Any) -> None:
     out_dir = os.environ.get("COMPANION_RELIABILITY_OUT")
     if out_dir:
@@ -40,7 +35,28 @@ def _record(name: str, data: Any) -> None:
         (Path(out_dir) / f"{name}.json").write_text(json.dumps(data, indent=1) + "\n")
 
 
-@TOUCHDOWN_REGRESSION
+def test_a_touchdown_bounce_is_no_fresh_impact_until_the_detector_rearms() -> None:
+    """F7: the baseline follows the ground's force during a touchdown; after the bounce the per-sample force
+    less the baseline stood above 3 f_c and crossed it again and again (noise): each crossing a collision."""
+    rearm_s = 0.1
+    det = CollisionDetector(rearm_s)
+    assert not det.update(0.0, 0.1, False, 0.2)
+    det.on_ground_reaction()  # touchdown samples (not passed to update)
+    # the bounce: the band-passed and the per-sample force stand above the thresholds, crossing 3 f_c repeatedly
+    t = 0.01
+    for fresh in (3.8, 2.4, 3.3, 2.9, 3.6, 2.0, 3.1):
+        assert not det.update(t, 2.9, False, fresh), t
+        t += 0.002
+    # quiet for rearm_s: armed again; an impact is found by (18), and a second one right after it on the
+    # per-sample force (the fresh crossing works again once re-armed)
+    for _ in range(60):
+        assert not det.update(t, 0.1, False, 0.2)
+        t += 0.002
+    assert det.armed and det.update(t, 1.5, False, 40.0)
+    assert not det.update(t + 0.002, 2.0, False, 1.0)
+    assert det.update(t + 0.004, 2.0, False, 40.0)
+
+
 def test_landings_and_takeoffs_with_reflexes_armed_fire_no_reflex(long_mode: bool) -> None:
     flights = specs(LONG_FLIGHTS if long_mode else CI_FLIGHTS)
     results = [fly(f) for f in flights]
@@ -76,7 +92,6 @@ LIVE = [FlightSpec(seed=901, vehicle="paper-quad", imu="icm42688", imu_rate_hz=2
 @pytest.mark.timeout(180)
 @pytest.mark.xdist_group("live-daemon")
 @pytest.mark.parametrize("flight", LIVE, ids=["soft", "hard"])
-@TOUCHDOWN_REGRESSION
 def test_takeoff_and_landing_over_mavlink_fire_no_reflex(tmp_path: Path, flight: FlightSpec) -> None:
     path = tmp_path / "flight.toml"
     path.write_text(scenario_toml(flight))

@@ -33,7 +33,8 @@ def threshold_ratio(s_ned: Vec3, f_c_n: tuple[float, float, float]) -> float:
 class CollisionDetector:
     """The hysteresis of (18): armed / disarmed, re-armed after ``rearm_s`` of quiet."""
 
-    __slots__ = ("_below_since", "_fresh_prev", "_last_detect_t", "armed", "rearm_s", "retrigger_ratio")
+    __slots__ = ("_below_since", "_fresh_prev", "_ground_hold", "_last_detect_t", "armed", "rearm_s",
+                 "retrigger_ratio")
 
     def __init__(self, rearm_s: float, retrigger_ratio: float = math.inf) -> None:
         self.rearm_s = rearm_s
@@ -45,19 +46,30 @@ class CollisionDetector:
         self._below_since = -1.0
         self._last_detect_t = -math.inf
         self._fresh_prev = math.inf  # no crossing counts before a sample below the threshold was seen
+        self._ground_hold = False  # after a ground reaction: no fresh crossing until re-armed
+
+    def on_ground_reaction(self) -> None:
+        """A sample taken for the ground's reaction (a touchdown, not passed to :meth:`update`). The baseline
+        follows the ground's force meanwhile, so when the vehicle bounces off, the per-sample force less the
+        baseline stands above ``FRESH_IMPACT_RATIO`` x ``f_c`` for as long as the baseline takes to settle: no
+        fresh crossing counts until the detector has re-armed (a quiet ``rearm_s``)."""
+        self.armed = False
+        self._ground_hold = True
 
     def update(self, t_s: float, ratio: float, busy: bool, fresh_ratio: float = 0.0) -> bool:
         """One airborne sample with the threshold ratio of (18); True: a new collision starts here.
 
         ``busy``: an impact is still being measured (no new one starts). ``fresh_ratio``: the per-sample
         force less the baseline, over ``f_c`` (max over the axes)."""
-        fresh = fresh_ratio >= FRESH_IMPACT_RATIO and self._fresh_prev < FRESH_IMPACT_RATIO
+        fresh = (fresh_ratio >= FRESH_IMPACT_RATIO and self._fresh_prev < FRESH_IMPACT_RATIO
+                 and not self._ground_hold)
         self._fresh_prev = fresh_ratio
         if ratio < REARM_RATIO:
             if self._below_since < 0.0:
                 self._below_since = t_s
             if not self.armed and t_s - self._below_since >= self.rearm_s:
                 self.armed = True
+                self._ground_hold = False
         else:
             self._below_since = -1.0
         # a strong new impact while a contact still chatters (never quiet long enough to re-arm)

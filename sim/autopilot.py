@@ -128,6 +128,9 @@ class Autopilot:
                  ground_z_ned: float = 0.0) -> None:
         self.vehicle = vehicle
         self.gains = gains
+        # the vehicle's derived figures, once (VehicleParams computes them on every access)
+        self._weight_n = vehicle.weight_n
+        self._thrust_max_n = vehicle.thrust_max_n
         self.trajectory = trajectory
         self.kp = np.array(gains.kp)
         self.kd = np.array(gains.kd)
@@ -269,7 +272,7 @@ class Autopilot:
         self.landed = False
         self._hold_here(est)
         self.mode = FlightMode.HOLD
-        self._thrust_n = self.vehicle.weight_n
+        self._thrust_n = self._weight_n
 
     # ----------------------------------------------------------------- control
     def next_event_t_s(self, t_s: float) -> float:
@@ -314,8 +317,8 @@ class Autopilot:
                     C[C_MODE] = MODE_IDLE  # stays on the ground, motors at idle
                     return
                 thrust_n = self._climb_rate_thrust(est, dt, sp.climb_rate_m_s)
-            C[C_THRUST] = min(max(thrust_n, 0.0), self.vehicle.thrust_max_n)
-            if self.landed and thrust_n > 0.6 * self.vehicle.weight_n:
+            C[C_THRUST] = min(max(thrust_n, 0.0), self._thrust_max_n)
+            if self.landed and thrust_n > 0.6 * self._weight_n:
                 self.landed = False
             return
         if (self.mode is FlightMode.TAKEOFF and self.takeoff_profile is not None and self.landed
@@ -398,8 +401,8 @@ class Autopilot:
                                self.r_d, self.v_d, self.a_d, est.pos_ned, est.vel_ned, est.q_ned_b, self._q_d)
         if self.mode is FlightMode.LAND and self.landed:
             T = 0.0
-        self._thrust_n = min(max(T, 0.0), self.vehicle.thrust_max_n)
-        if self.landed and self.mode is not FlightMode.LAND and self._thrust_n > 0.9 * self.vehicle.weight_n:
+        self._thrust_n = min(max(T, 0.0), self._thrust_max_n)
+        if self.landed and self.mode is not FlightMode.LAND and self._thrust_n > 0.9 * self._weight_n:
             self.landed = False
 
     def _update_land_detector(self, est: EstimatedState, dt: float) -> None:
@@ -412,7 +415,7 @@ class Autopilot:
             return
         w = est.rates_b
         still = abs(est.vel_ned[2]) < 0.25 and math.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2) < math.radians(20)
-        low_thrust = self._thrust_n < 0.7 * self.vehicle.weight_n or self.mode is FlightMode.LAND
+        low_thrust = self._thrust_n < 0.7 * self._weight_n or self.mode is FlightMode.LAND
         if near_ground and still and low_thrust and self.mode in (FlightMode.LAND, FlightMode.HOLD,
                                                                    FlightMode.POSITION, FlightMode.OFFBOARD):
             # in LAND the controller keeps pushing down: require the reference to be below the vehicle

@@ -80,6 +80,7 @@ IMU_PROFILES: dict[ImuProfileName, ImuProfile] = {
 
 _NO_NOISE4 = np.zeros((4, 3))
 _NO_ROWS = np.zeros((0, 3))
+_ROWS_OF_PLAN = [bin(p).count("1") for p in range(16)]  # rows of noise an estimate's draw plan takes
 
 
 class NoiseBlock:
@@ -201,6 +202,9 @@ class EstimateModel:
         self._noise = NoiseBlock(rng)
         self._rng = rng
         self._zero = np.zeros((32, 3))
+        # the estimate's draw plan is fixed unless the rates draw only because of a gyro bias that may appear
+        bias_may_change = profile.gyro_turn_on_sigma > 0.0 or profile.gyro_bias_rw > 0.0
+        self._fixed_plan = self._plan(np.zeros(3)) if self.rate_sigma != 0.0 or not bias_may_change else -1
 
     def att_noise_block(self, n: int) -> np.ndarray:
         """Small-rotation vectors (rad) for the attitude loop's estimate at each of ``n`` steps."""
@@ -232,6 +236,9 @@ class EstimateModel:
     def plan(self, gyro_bias: np.ndarray) -> int:
         """Which parts of the next estimate take a row of noise (``sim.kernel.sensors.EST_*``): those with a
         nonzero sigma; the rates also when the gyro has a bias (which they then carry)."""
+        return self._fixed_plan if self._fixed_plan >= 0 else self._plan(gyro_bias)
+
+    def _plan(self, gyro_bias: np.ndarray) -> int:
         K = sensors_kernel
         plan = K.EST_POS if self.pos_sigma_m != 0.0 else 0
         if self.vel_sigma_m_s != 0.0:
@@ -244,7 +251,7 @@ class EstimateModel:
 
     def noise_rows(self, plan: int) -> np.ndarray:
         """The draws of one estimate with this plan, one row per part that takes noise, in X's order."""
-        k = bin(plan).count("1")
+        k = _ROWS_OF_PLAN[plan]
         return self._noise.next_rows(k) if k else _NO_ROWS
 
     def _zeros(self, n: int) -> np.ndarray:

@@ -321,10 +321,12 @@ class Simulator:
         """
         for hook in self.pre_step_hooks:
             hook(self)
-        t0 = self.t_s
-        self._run_actions()
+        t0 = self.step_index * self.dt_s
+        if self._next_action < len(self._actions):
+            self._run_actions()
         self.autopilot.update(self.est, self.C)
-        self._applied_wrench(t0)
+        if self.scenario.applied:
+            self._applied_wrench(t0)
         if self.step_index % self._wind_every == 0:
             self.wind_ned[:] = self.wind.update()
         n = self._block_len(max_steps)

@@ -14,7 +14,7 @@ import numpy as np
 from numba import njit
 
 from sim.kernel.layout import P_ATT_C, P_KW, P_OMEGA_MAX, P_OMEGA_MIN
-from sim.kernel.rotation import mat3_vec, quat_to_rot, rot_to_quat
+from sim.kernel.rotation import mat3_vec_into, quat_to_rot, rot_to_quat
 
 # ---- control vector C
 C_MODE = 0  # see MODE_*
@@ -38,54 +38,75 @@ MODE_IDLE = 3  # armed on the ground: motors at idle
 POS_THRUST_MIN_FRAC = 0.1
 
 
+ATT_SCRATCH_LEN = 9  # floats of scratch attitude_control needs (besides two 3x3)
+
+
 @njit(cache=True)
 def attitude_control(
-    P: np.ndarray, inertia: np.ndarray, C: np.ndarray, m_out: np.ndarray
+    P: np.ndarray, inertia: np.ndarray, C: np.ndarray, m_out: np.ndarray, R: np.ndarray, Rd: np.ndarray,
+    W: np.ndarray
 ) -> None:
-    """Paper (6): m_b = I(-K_w w - c e) + w x (I w), e = 1/2 vee(R_d^T R - R^T R_d)."""
-    R = np.empty((3, 3))
-    Rd = np.empty((3, 3))
+    """Paper (6): m_b = I(-K_w w - c e) + w x (I w), e = 1/2 vee(R_d^T R - R^T R_d).
+
+    ``R``, ``Rd`` (3x3) and ``W`` (``ATT_SCRATCH_LEN``) are scratch."""
     quat_to_rot(C[C_EST_Q : C_EST_Q + 4], R)
     w = C[C_EST_W : C_EST_W + 3]
-    e = np.zeros(3)
+    e0 = 0.0
+    e1 = 0.0
+    e2 = 0.0
     mode = int(C[C_MODE])
-    wref = np.zeros(3)
+    wr0 = 0.0
+    wr1 = 0.0
+    wr2 = 0.0
     if mode == MODE_ATTITUDE:
         quat_to_rot(C[C_QD : C_QD + 4], Rd)
-        E = np.empty((3, 3))
-        for i in range(3):
-            for j in range(3):
-                a = 0.0
-                b = 0.0
-                for k in range(3):
-                    a += Rd[k, i] * R[k, j]
-                    b += R[k, i] * Rd[k, j]
-                E[i, j] = a - b
-        e[0] = 0.5 * E[2, 1]
-        e[1] = 0.5 * E[0, 2]
-        e[2] = 0.5 * E[1, 0]
+        # the three entries of E = R_d^T R - R^T R_d that vee() takes: E[2, 1], E[0, 2], E[1, 0]
+        a = 0.0
+        b = 0.0
+        for k in range(3):
+            a += Rd[k, 2] * R[k, 1]
+            b += R[k, 2] * Rd[k, 1]
+        e0 = 0.5 * (a - b)
+        a = 0.0
+        b = 0.0
+        for k in range(3):
+            a += Rd[k, 0] * R[k, 2]
+            b += R[k, 0] * Rd[k, 2]
+        e1 = 0.5 * (a - b)
+        a = 0.0
+        b = 0.0
+        for k in range(3):
+            a += Rd[k, 1] * R[k, 0]
+            b += R[k, 1] * Rd[k, 0]
+        e2 = 0.5 * (a - b)
     else:
-        for i in range(3):
-            wref[i] = C[C_WD + i]
+        wr0 = C[C_WD]
+        wr1 = C[C_WD + 1]
+        wr2 = C[C_WD + 2]
     c = P[P_ATT_C] if mode == MODE_ATTITUDE else 0.0
-    alpha = np.empty(3)
-    for i in range(3):
-        alpha[i] = -P[P_KW + i] * (w[i] - wref[i]) - c * e[i]
-    Iw = mat3_vec(inertia, w)
-    Ia = mat3_vec(inertia, alpha)
+    alpha = W[0:3]
+    alpha[0] = -P[P_KW] * (w[0] - wr0) - c * e0
+    alpha[1] = -P[P_KW + 1] * (w[1] - wr1) - c * e1
+    alpha[2] = -P[P_KW + 2] * (w[2] - wr2) - c * e2
+    Iw = W[3:6]
+    Ia = W[6:9]
+    mat3_vec_into(inertia, w, Iw)
+    mat3_vec_into(inertia, alpha, Ia)
     m_out[0] = Ia[0] + (w[1] * Iw[2] - w[2] * Iw[1])
     m_out[1] = Ia[1] + (w[2] * Iw[0] - w[0] * Iw[2])
     m_out[2] = Ia[2] + (w[0] * Iw[1] - w[1] * Iw[0])
 
 
 @njit(cache=True)
-def mix(P: np.ndarray, Minv: np.ndarray, thrust_n: float, m_b: np.ndarray, omega_cmd: np.ndarray) -> None:
-    """u = Minv [T, m_x, m_y, m_z], yaw given up first when a motor saturates, then clamped."""
+def mix(P: np.ndarray, Minv: np.ndarray, thrust_n: float, m_b: np.ndarray, omega_cmd: np.ndarray,
+        W: np.ndarray) -> None:
+    """u = Minv [T, m_x, m_y, m_z], yaw given up first when a motor saturates, then clamped (``W``: scratch
+    of two floats per rotor)."""
     n = Minv.shape[0]
     umin = P[P_OMEGA_MIN] ** 2
     umax = P[P_OMEGA_MAX] ** 2
-    base = np.empty(n)
-    yaw = np.empty(n)
+    base = W[0:n]
+    yaw = W[n : 2 * n]
     for i in range(n):
         base[i] = Minv[i, 0] * thrust_n + Minv[i, 1] * m_b[0] + Minv[i, 2] * m_b[1]
         yaw[i] = Minv[i, 3] * m_b[2]

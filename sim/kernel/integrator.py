@@ -17,7 +17,17 @@ import math
 import numpy as np
 from numba import njit
 
-from sim.kernel.autopilot import C_EST_Q, C_EST_W, C_MODE, C_THRUST, MODE_IDLE, MODE_OFF, attitude_control, mix
+from sim.kernel.autopilot import (
+    ATT_SCRATCH_LEN,
+    C_EST_Q,
+    C_EST_W,
+    C_MODE,
+    C_THRUST,
+    MODE_IDLE,
+    MODE_OFF,
+    attitude_control,
+    mix,
+)
 from sim.kernel.contacts import substeps_needed
 from sim.kernel.layout import (
     P_MOTOR_LAG,
@@ -49,6 +59,12 @@ STEP_SCRATCH_LEN = 36  # floats of scratch a physics step needs besides the deri
 
 
 @njit(cache=True)
+def step_scratch_len(n_rotors: int) -> int:
+    """Floats of scratch ``step`` needs: its own, the derivatives', the attitude controller's or the mixer's."""
+    return STEP_SCRATCH_LEN + DERIV_SCRATCH_LEN + max(ATT_SCRATCH_LEN, 2 * n_rotors)
+
+
+@njit(cache=True)
 def step(
     P: np.ndarray,
     inertia: np.ndarray,
@@ -71,12 +87,13 @@ def step(
     omega_cmd: np.ndarray,
     m_cmd_b: np.ndarray,
     R: np.ndarray,
+    R2: np.ndarray,
     W: np.ndarray,
 ) -> None:
     """Advance the world by ``dt``: attitude control, mixing, motors, dynamics, contacts.
 
-    ``R`` (3x3) and ``W`` (``STEP_SCRATCH_LEN + DERIV_SCRATCH_LEN`` floats) are scratch: the sub-steps
-    allocate nothing."""
+    ``R``, ``R2`` (3x3) and ``W`` (``step_scratch_len(n_rotors)`` floats) are scratch: a step allocates
+    nothing."""
     n = rotor_pos.shape[0]
     mode = int(C[C_MODE])
     if mode == MODE_OFF:
@@ -88,8 +105,9 @@ def step(
             omega_cmd[i] = P[P_OMEGA_MIN]
         m_cmd_b[:] = 0.0
     else:
-        attitude_control(P, inertia, C, m_cmd_b)
-        mix(P, Minv, C[C_THRUST], m_cmd_b, omega_cmd)
+        WA = W[STEP_SCRATCH_LEN + DERIV_SCRATCH_LEN :]
+        attitude_control(P, inertia, C, m_cmd_b, R, R2, WA)
+        mix(P, Minv, C[C_THRUST], m_cmd_b, omega_cmd, WA)
 
     for a in range(Y_LEN):
         Y[a] = 0.0
@@ -114,6 +132,11 @@ def step(
                            t0, 0.0, False, acc, wdot, fext, mext, fdrag, fcon, R, WD)
     specific_force_at_imu(P, X, acc, wdot, sf, R)
     lag = P[P_MOTOR_LAG] > 0.5
+    # the motors' exact lag factors over one sub-step (h is the same for all of them)
+    tau_up = P[P_TAU_UP]
+    tau_dn = P[P_TAU_DN]
+    lag_up = math.exp(-h / tau_up) if tau_up > 0.0 else 0.0
+    lag_dn = math.exp(-h / tau_dn) if tau_dn > 0.0 else 0.0
     t = t0
     for _s in range(nsub):
         # trapezoid accumulation, first half
@@ -136,9 +159,9 @@ def step(
             om = X[X_ROT + i]
             tgt = omega_cmd[i]
             if lag:
-                tau_m = P[P_TAU_UP] if tgt > om else P[P_TAU_DN]
-                if tau_m > 0.0:
-                    X[X_ROT + i] = tgt + (om - tgt) * math.exp(-h / tau_m)
+                up = tgt > om
+                if (tau_up if up else tau_dn) > 0.0:
+                    X[X_ROT + i] = tgt + (om - tgt) * (lag_up if up else lag_dn)
                 else:
                     X[X_ROT + i] = tgt
             else:
@@ -212,7 +235,8 @@ def run_block(
     n = rotor_pos.shape[0]
     qe = np.empty(4)
     R = np.empty((3, 3))
-    W = np.empty(STEP_SCRATCH_LEN + DERIV_SCRATCH_LEN)
+    R2 = np.empty((3, 3))
+    W = np.empty(step_scratch_len(n))
     inv = 1.0 / dt
     max_sub = 1
     for k in range(nsteps):
@@ -223,7 +247,7 @@ def run_block(
             C[C_EST_W + i] = X[X_W + i] + gyro_bias[i] + rate_noise[k, i]
         t = t0 + k * dt
         step(P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, X, CS, E, C, f_app_ned, m_app_b, wind_ned,
-             t, dt, Y, omega_cmd, m_cmd_b, R, W)
+             t, dt, Y, omega_cmd, m_cmd_b, R, R2, W)
         row = truth[row0 + k]
         row[0] = t + dt
         for i in range(13):

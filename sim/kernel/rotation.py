@@ -15,16 +15,6 @@ def mat3_vec_into(M: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
         out[i] = M[i, 0] * v[0] + M[i, 1] * v[1] + M[i, 2] * v[2]
 
 
-@njit(cache=True)
-def mat3_vec(M: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``M v`` for a 3x3 matrix, in plain loops: numba's ``@`` goes through scipy's BLAS, whose import alone
-    costs ~0.2 s of the simulator's start-up."""
-    out = np.empty(3)
-    for i in range(3):
-        out[i] = M[i, 0] * v[0] + M[i, 1] * v[1] + M[i, 2] * v[2]
-    return out
-
-
 @njit(cache=True, inline="always")
 def quat_to_rot(q: np.ndarray, R: np.ndarray) -> None:
     w, x, y, z = q[0], q[1], q[2], q[3]

@@ -5,17 +5,19 @@ with the vehicle file's linear body drag ``D = diag(d)``,
 
     f_aero_ned = R D R^T (w_ned - v_ned)
 
-for the wind ``w_ned`` and the ground velocity ``v_ned`` (LOCAL_POSITION_NED). Every quiet sample (no
-contact open or pending, no impact being measured) gives the wind that would explain the whole slow force,
+for the wind ``w_ned`` and the ground velocity ``v_ned`` (LOCAL_POSITION_NED). Every sample without a
+contact open or an impact being measured gives the wind that would explain the whole slow force,
 
     w_implied = v + R D^{-1} R^T f_slow,
 
 and the wind estimate follows it with the time constant ``track_tau_s`` (a running mean for the first
-``track_tau_s`` after a start or a take-off), bounded at ``max_wind_m_s`` (when every axis has a drag
-model). What the wind cannot explain, ``r = f_slow - f_aero``, is the residual a contact shows in; it is
-taken against the wind estimate of ``lag_s`` before (a push's ramp and the slow filter's lag are then not
-learnt as wind before the contact is confirmed), and when a contact opens the wind estimate goes back to
-that one and holds (:meth:`AeroEstimator.hold`) until the contact ends.
+``track_tau_s`` after a start; seeded again from the force after a take-off or a new thrust model),
+bounded at ``max_wind_m_s`` (when every axis has a drag model). What the wind cannot explain,
+``r = f_slow - f_aero``, is the residual a contact shows in. It is taken against the wind estimate of
+``lag_s`` before, so a push's ramp and the slow filter's lag are not learnt as wind before the contact is
+confirmed. When a contact opens the wind estimate goes back to that one and holds
+(:meth:`AeroEstimator.hold`) until the contacts end: under a contact a slow change of the force cannot be
+told from a change of the wind, and taking it for wind would keep the contact open forever.
 
 Gusts are not all slow: Dryden turbulence has a ``1/omega^2`` tail above ``V/L``, so the residual of a
 tracked wind keeps a random wander whose size grows with the wind and the airframe's drag. Its spread is
@@ -47,7 +49,7 @@ SPREAD_CLIP = 3.0  # a residual sample enters the spread clipped at this many ti
 class AeroEstimator:
     """Online wind and aerodynamic force from the slow external force (one airborne sample at a time)."""
 
-    __slots__ = ("_alpha_dt", "_alphas", "_bounded", "_d", "_dinv", "_hist", "_k_slow", "_t_start",
+    __slots__ = ("_alpha_dt", "_alphas", "_bounded", "_d", "_dinv", "_hist", "_k_slow", "_t_first", "_t_start",
                  "aero_force_ned", "lag_s", "max_wind_m_s", "spread_tau_s", "track_tau_s", "v_slow_ned", "var_ned",
                  "wind_ned")
 
@@ -79,24 +81,25 @@ class AeroEstimator:
         self.aero_force_ned: Vec3 = _Z3  # N, the aerodynamic force at the last sample
         self.v_slow_ned: Vec3 = _Z3
         self.var_ned: Vec3 = _Z3  # per-axis mean square of the quiet residual, N^2
-        self._t_start = math.nan  # first sample of the current tracking (nan: not started)
+        self._t_start = math.nan  # first sample of the current tracking (nan: seed it on the next sample)
+        self._t_first = math.nan  # first sample since the reset (the running means count from it)
         self._hist.clear()
         self._alpha_dt = math.nan
         self._alphas = (0.0, 0.0, 0.0)  # velocity low-pass, wind tracker, spread
 
     def restart(self) -> None:
-        """A new flight (after a take-off): the wind is learnt again from its first samples; the spread is
-        the air's and is kept."""
+        """A new flight (after a take-off) or a new thrust model: the wind is seeded again from the next
+        sample's force; the spread is the air's and is kept."""
         self._t_start = math.nan
         self._hist.clear()
 
-    def hold(self) -> None:
-        """A contact opened: the wind goes back to the reference its residual was measured against, and stays
-        there until :meth:`learn` is called again."""
+    def hold(self, t_s: float) -> None:
+        """A contact opened at ``t_s``: the wind goes back to the reference its residual was measured against
+        (the contact's force was not yet learnt as wind), until :meth:`learn` is called again."""
         if self._hist:
             self.wind_ned = self._hist[0][1]
             self._hist.clear()
-        self._hist.append((-math.inf, self.wind_ned))
+        self._hist.append((t_s, self.wind_ned))
 
     @property
     def reference_wind_ned(self) -> Vec3:
@@ -124,6 +127,8 @@ class AeroEstimator:
         R = rot_f(q_ned_b)
         if not math.isfinite(self._t_start):
             self._t_start = t_s
+            if not math.isfinite(self._t_first):
+                self._t_first = t_s
             self.wind_ned = self._implied(R, f_slow_ned, vs)
             self._hist.clear()
         h = self._hist
@@ -136,7 +141,7 @@ class AeroEstimator:
         """A sample without a contact or an impact: the wind follows the slow force, the spread takes the
         residual ``r_ned`` that :meth:`residual` returned for it, clipped at ``SPREAD_CLIP * scale_ned``."""
         _, a_w, a_s = self._alphas
-        elapsed = t_s - self._t_start
+        elapsed = t_s - self._t_first
         if elapsed < self.track_tau_s:  # a running mean until the time constant is reached
             a_w = max(a_w, self._alpha_dt / (elapsed + self._alpha_dt))
         w = self.wind_ned
@@ -147,8 +152,6 @@ class AeroEstimator:
             s = self.max_wind_m_s / n
             w = (w[0] * s, w[1] * s, w[2] * s)
         self.wind_ned = w
-        if self._hist and self._hist[0][0] == -math.inf:  # learning again after a hold: a fresh history
-            self._hist.clear()
         self._hist.append((t_s, w))
         if self.spread_tau_s > elapsed:
             a_s = max(a_s, self._alpha_dt / (elapsed + self._alpha_dt))

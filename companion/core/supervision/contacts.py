@@ -13,12 +13,16 @@ Open contacts form a stack, each with its own force and torque *level*. The devi
 ``d = r - sum(levels)`` is what is new:
 
 - ``|d|_sigma > sigma_ratio`` held for ``contact_on_s`` is a step: if it undoes an open contact
-  (``|d + level_i|_sigma < off_ratio * sigma_ratio``) that contact ends; if it lowers the total force it
-  changes the newest contact's level; otherwise a contact starts (``contact`` event, dated when the
-  deviation first crossed the bar) with the step as its force and its contact point from (19) on the
-  step's force and torque — a contact on top of a sustained one is its own event;
+  (``|d + level_i|_sigma < off_ratio * sigma_ratio``: what would be left of it is below the end bar) that
+  contact ends; if it lowers the total force it changes the newest contact's level; otherwise a contact
+  starts (``contact`` event, dated when the deviation first crossed the bar) with the step as its force and
+  its contact point from (19) on the step's force and torque — a contact on top of a sustained one is its
+  own event;
 - otherwise the newest contact's level follows the deviation with the time constant ``level_tau_s``
-  (a push is not constant), once the deviation is below half the bar;
+  (a push is not constant, and the wind estimate is held under it), once the deviation is below half the
+  bar;
+- the newest contact ends when its own level has been below ``off_ratio`` of the bar for
+  ``contact_off_s``;
 - every open contact ends (``contact_end`` events) when ``|r|_sigma < off_ratio * sigma_ratio`` has held
   for ``contact_off_s``.
 
@@ -53,8 +57,8 @@ class OpenContact:
 
 
 class ContactTracker:
-    __slots__ = ("_dev_since", "_next_id", "_off_since", "_scale", "contact_off_s", "contact_on_s", "f_contact_n",
-                 "hull", "level_tau_s", "open", "settings", "sigma_ratio")
+    __slots__ = ("_dev_since", "_low_since", "_next_id", "_off_since", "_scale", "contact_off_s", "contact_on_s",
+                 "f_contact_n", "hull", "level_tau_s", "open", "settings", "sigma_ratio")
 
     def __init__(self, hull: ConvexHullModel, settings: SupervisorSettings, *, f_contact_n: float,
                  contact_on_s: float, contact_off_s: float, sigma_ratio: float, level_tau_s: float) -> None:
@@ -72,11 +76,22 @@ class ContactTracker:
         self.open: list[OpenContact] = []
         self._dev_since = -1.0  # the deviation has exceeded the bar since (< 0: it has not)
         self._off_since = -1.0  # the whole residual has been below the end bar since
+        self._low_since = -1.0  # the newest contact's own level has been below the end bar since
         self._scale: Vec3 = (1.0, 1.0, 1.0)  # s_i of the last sample
 
     @property
     def in_contact(self) -> bool:
         return bool(self.open)
+
+    @property
+    def force_ned(self) -> Vec3:
+        """The open contacts' forces together (N, NED; zero without a contact)."""
+        x = y = z = 0.0
+        for c in self.open:
+            x += c.force_ned[0]
+            y += c.force_ned[1]
+            z += c.force_ned[2]
+        return (x, y, z)
 
     @property
     def scale_ned(self) -> Vec3:
@@ -125,23 +140,34 @@ class ContactTracker:
                     return True
             else:
                 self._off_since = -1.0
+            top = self.open[-1]
             if not candidate:  # the newest contact's level follows a slowly changing push
-                top = self.open[-1]
                 a = -math.expm1(-dt_s / self.level_tau_s)
                 f, m = top.force_ned, top.torque_b
                 top.force_ned = (f[0] + a * d[0], f[1] + a * d[1], f[2] + a * d[2])
                 top.torque_b = (m[0] + a * dm[0], m[1] + a * dm[1], m[2] + a * dm[2])
-            return False
+            if self.size(top.force_ned) < CONTACT_OFF_RATIO * k:  # what is left of it is below the end bar
+                if self._low_since < 0.0:
+                    self._low_since = t_s
+                if t_s - self._low_since >= self.contact_off_s:
+                    self.open.pop()
+                    out.append(ContactEvent(self._low_since, top.force_ned, mat_vec_f(rot_f(q_ned_b), top.torque_b),
+                                            None, self._low_since - top.t_start_s, self.settings,
+                                            EventType.CONTACT_END, top.contact_id, len(self.open), aero_force_ned))
+                    self._low_since = -1.0
+            else:
+                self._low_since = -1.0
+            return not self.open
         return True
 
     def _step_change(self, t_s: float, d: Vec3, dm: Vec3, total: Vec3, q_ned_b: Quat, aero_force_ned: Vec3,
                      out: list[Event]) -> None:
         """A held step ``d`` (force NED) / ``dm`` (torque body) of the contact residual."""
-        off = CONTACT_OFF_RATIO * self.sigma_ratio
         R = rot_f(q_ned_b)
         for i, c in enumerate(self.open):
             f = c.force_ned
-            if self.size((d[0] + f[0], d[1] + f[1], d[2] + f[2])) < off:  # this contact was let go
+            # this contact was let go: what would be left of it is below the end bar
+            if self.size((d[0] + f[0], d[1] + f[1], d[2] + f[2])) < CONTACT_OFF_RATIO * self.sigma_ratio:
                 del self.open[i]
                 out.append(ContactEvent(self._dev_since, f, mat_vec_f(R, c.torque_b), None,
                                         self._dev_since - c.t_start_s, self.settings, EventType.CONTACT_END,
@@ -175,3 +201,4 @@ class ContactTracker:
                                         aero_force_ned))
         self._dev_since = -1.0
         self._off_since = -1.0
+        self._low_since = -1.0

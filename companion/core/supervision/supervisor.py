@@ -261,7 +261,7 @@ class Supervisor:
             if self.phases.touchdown(t_s, onset, filters.f_slow, vel, q, pos, out):
                 self.contacts.end(t_s, self._q_last(), out, self.aero.aero_force_ned)
             else:
-                self.detector.on_ground_reaction()
+                self.detector.armed = False
             return
         # ---- collision detection (18), with hysteresis and re-arm
         ratio = threshold_ratio(band, self.noise.f_c_n)  # f_c raised to the vehicle's weight and measured noise
@@ -292,7 +292,7 @@ class Supervisor:
             if impacts.impact is None:
                 aero.learn(t_s, f_slow, q_last, r, self.contacts.scale_ned)
         elif not was_open:
-            aero.hold()
+            aero.hold(t_s)
         # ---- the detection signal's noise on quiet samples (thresholds.py)
         if impacts.impact is None and self.detector.armed and not self.contacts.in_contact:
             self.noise.update(dt_s, band)

@@ -261,7 +261,7 @@ class Supervisor:
             if self.phases.touchdown(t_s, onset, filters.f_slow, vel, q, pos, out):
                 self.contacts.end(t_s, self._q_last(), out, self.aero.aero_force_ned)
             else:
-                self.detector.armed = False
+                self.detector.on_ground_reaction()
             return
         # ---- collision detection (18), with hysteresis and re-arm
         ratio = threshold_ratio(band, self.noise.f_c_n)  # f_c raised to the vehicle's weight and measured noise

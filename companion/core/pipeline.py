@@ -42,10 +42,10 @@ from companion.core.supervision.supervisor import Detection, Supervisor, Supervi
 from companion.core.vehicle import VehicleParams
 
 PER_SAMPLE_GAIN_RAD_S = 1.0e6  # 1 - exp(-K dt) == 1 for any dt above 40 us
-# after a learned thrust model is applied, the supervisor's slow states restart this much later: five time
-# constants of its detection filter (SupervisorParams.k_detect_rad_s), which has then settled on the new force
+# a learned thrust model is applied at once; the supervisor looks away (no detection, no contacts) until its
+# detection filter has settled on the new force, five of its time constants (SupervisorParams.k_detect_rad_s),
+# then restarts its slow states from it
 MODEL_CHANGE_SETTLE_TAU = 5.0
-MODEL_RAMP_PERIOD_S = 0.01  # while a model is applied over its ramp, both estimators are updated this often
 LEARN_GROUND_CLEARANCE_M = 0.3  # nothing is learnt closer than this to the resting height (ground effect, gear)
 LEARN_GATE_PERIOD_S = 0.1  # the clearance is checked this often
 IMPACT_ACCEL_LIMIT_M_S2 = 5.0e4
@@ -135,9 +135,6 @@ class Pipeline:
         self._standing_s = self.config.estimator_params.calibration.learning.standing_s
         self._model_settle_s = MODEL_CHANGE_SETTLE_TAU / self.config.supervisor.k_detect_rad_s
         self._model_restart_t = math.inf  # when the supervisor's slow states restart on the applied model
-        self._ramp_s = self.config.estimator_params.calibration.learning.apply_ramp_s
-        # a model being applied: (start time, (scale, fac) from, (scale, fac) to, last update time)
-        self._ramp: tuple[float, tuple[float, float], tuple[float, float], float] | None = None
         self._reset_learning_gate()
 
     def _reset_learning_gate(self) -> None:
@@ -147,25 +144,8 @@ class Pipeline:
         self._flying = False  # airborne and clear of the ground: the learner may learn
         self._gate_t = -math.inf  # the last periodic gate check
         self._model_restart_t = math.inf
-        self._ramp = None
         if self._calib is not None:
             self._calib.learning_gate = False
-
-    def _ramp_step(self, t_s: float) -> None:
-        """Move both estimators' rotor model along the ramp of the model being applied."""
-        assert self._ramp is not None
-        t0, (s0, f0), (s1, f1), last = self._ramp
-        x = min(1.0, (t_s - t0) / self._ramp_s)
-        if x < 1.0 and t_s - last < MODEL_RAMP_PERIOD_S:
-            return
-        scale, fac = s0 + x * (s1 - s0), f0 + x * (f1 - f0)
-        self.estimator.set_thrust_model(scale, fac)
-        self.raw.set_thrust_model(scale, fac)
-        if x < 1.0:
-            self._ramp = (t0, (s0, f0), (s1, f1), t_s)
-        else:
-            self._ramp = None
-            self._model_restart_t = t_s + self._model_settle_s
 
     def _update_learning_gate(self, t_s: float, events: list[Event]) -> None:
         """The thrust-model learner learns airborne, outside contacts; a contact that opened within
@@ -264,15 +244,14 @@ class Pipeline:
             if events or sup.phase is not self._phase_seen or imu.t_s - self._gate_t >= LEARN_GATE_PERIOD_S:
                 self._update_learning_gate(imu.t_s, events)
             fit = calib.due
-            if fit is not None and self._apply and self._ramp is None and self._flying:
-                # the learned rotor model, applied to both estimators over a ramp (logged and reported by the
-                # calibrator): a step would be a force step to the supervisor's detection filter
-                calib.model_applied(imu.t_s, fit, self.estimator.modelled_thrust_n, self._ramp_s)
-                self._ramp = (imu.t_s, self.estimator.thrust_model, (fit.scale, fit.fac), -math.inf)
-                self._model_restart_t = math.inf
-                sup.thrust_model_changing()
-            if self._ramp is not None:
-                self._ramp_step(imu.t_s)
+            if (fit is not None and self._apply and self._flying and self._model_restart_t == math.inf
+                    and sup.thrust_model_changing()):
+                # the learned rotor model, applied to both estimators (logged and reported by the calibrator);
+                # the force steps by the bias it removes, which the supervisor does not take for a force
+                calib.model_applied(imu.t_s, fit, self.estimator.modelled_thrust_n)
+                self.estimator.set_thrust_model(fit.scale, fit.fac)
+                self.raw.set_thrust_model(fit.scale, fit.fac)
+                self._model_restart_t = imu.t_s + self._model_settle_s
             elif imu.t_s >= self._model_restart_t:
                 self._model_restart_t = math.inf
                 sup.thrust_model_changed()

@@ -294,7 +294,9 @@ hides a real push. Two parts of `companion/core/estimation` deal with it:
   (PX4's THR_MDL_FAC, ArduPilot's MOT_THST_EXPO; `rotor_map.py`), i.e. linear in `(c2, c1) = scale (fac, 1 - fac)`
   with the regressors `sum s_i^2`, `sum s_i`; the measurement is `T = -m a_z + f_drag_z + c` (body z, centre of
   mass). Both sides are low-passed alike (0.1 s) and fitted by recursive least squares in information form with
-  exponential forgetting (60 s), each sample weighted as one independent sample per filter time constant; the
+  exponential forgetting (60 s), each sample weighted as one independent sample per filter time constant and
+  entering the fit 1 s after it was taken (`commit_delay_s`: the samples still waiting when the gate closes,
+  the moments before a contact is detected or a touchdown, are dropped); the
   vehicle file's curve is a prior that is never forgotten (1-sigma 0.2 on the scale, 0.1 on the factor), so a
   direction the flight has not excited (hover only: the shape) stays at the file's value instead of winding
   up. The fit comes with its 1-sigma (scale, factor, and the thrust predicted at the operating point) and its
@@ -319,19 +321,22 @@ somewhere on the outputs in use (0.7–1.3 x the recent mean output).
 `[estimator.calibration] apply`, docs/CONFIG.md):
 
 - `auto` (the default): a fit that is confident (1-sigma of the thrust at the operating point at most 1 %,
-  at least 1 s of data) and differs from the model in use by more than 2 % on the outputs in use is applied
-  by the pipeline to both estimators (the motor map's THR_MDL_FAC and the allocation's scale,
-  `StreamingEstimator.set_thrust_model`), at most every 2 s, over a 1 s ramp (a step would be a force step to
-  the collision detector); it is logged (INFO) and reported (`thrust_model_applied`). 50 ms after the ramp
-  the supervisor's slow filters and wind estimate restart from its detection filter, as after a take-off,
-  so the bias that went away is not taken for a force (`Supervisor.thrust_model_changed`);
+  at least 1 s of data) and has differed from the model in use by more than 3 % (`scale_tolerance`) on the
+  outputs in use for 2 s (`apply_confirm_s`: the slow vertical force of gusts makes the fit wander by a few
+  per cent for seconds) is applied by the pipeline to both estimators at once (the motor map's THR_MDL_FAC
+  and the allocation's scale, `StreamingEstimator.set_thrust_model`), at most every 2 s, and never while an
+  impact is being measured; it is logged (INFO) and reported (`thrust_model_applied`). The force steps by
+  the bias removed: the supervisor neither detects nor tracks contacts for the next 50 ms (five time
+  constants of its detection filter), then restarts its baseline, slow filters and wind estimate from the
+  detection filter, as after a take-off (`Supervisor.thrust_model_changing` / `thrust_model_changed`);
 - `report`: nothing is applied; the vehicle file's model and `thrust_scale` stay. The replay uses `report`:
   it calibrates its own way (docs/REPLAY.md).
 
-**Limits.** A payload present from the take-off is learned into the model (it is a standing bias, and along
-body z in hover it looks exactly like one); a push that starts within `standing_s` of the take-off and lasts
-is learned too. The shape is identified only over the outputs flown: the thrust near full output is the prior's
-extrapolation. With a thrust-setpoint input model there are no per-rotor outputs: only the hover / landed check
-runs. Results against the simulator's truth: docs/SUPERVISION.md, "Standing bias, the thrust model learned in
-flight, thresholds that follow the vehicle".
+**Limits.** A push that starts within about half a second after an application is taken into the restarted
+wind estimate (as after a take-off). A payload present from the take-off is learned into the model (it is a
+standing bias, and along body z in hover it looks exactly like one); a push that starts within `standing_s` of
+the take-off and lasts is learned too. The shape is identified only over the outputs flown: the thrust near
+full output is the prior's extrapolation. With a thrust-setpoint input model there are no per-rotor outputs:
+only the hover / landed check runs. Results against the simulator's truth: docs/SUPERVISION.md, "Standing
+bias, the thrust model learned in flight, thresholds that follow the vehicle".
 """

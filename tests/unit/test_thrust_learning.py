@@ -122,7 +122,7 @@ def test_calibrator_reports_the_learned_model_and_offers_it() -> None:
     assert curve_mismatch(cal.due.scale, cal.due.fac, 1.1, 0.0, 0.2, 0.5) < 0.01
     # WHEN the owner applies it THEN it is reported as applied and no longer offered
     fit = cal.due
-    cal.model_applied(5.0, fit, 5.0, 1.0)
+    cal.model_applied(5.0, fit, 5.0)
     cal.set_model(fit.scale, fit.fac)
     assert cal.due is None and cal.events[-1].kind is CalibrationKind.THRUST_MODEL_APPLIED
     assert cal.status.value == "ok"

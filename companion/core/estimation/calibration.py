@@ -68,6 +68,7 @@ class ThrustScaleCalibrator:
         self._gate_t = -math.inf  # when the gate (and the sample checks) last opened
         self._gated = False
         self._last_apply_t = -math.inf
+        self._differs_since = -1.0  # since when the learned model has differed from the applied one (< 0: not)
         self._last_report_t = -math.inf
         self._found = False  # a confident fit has been reported
         self._cos_learn = math.cos(lp.max_tilt_rad)
@@ -119,6 +120,7 @@ class ThrustScaleCalibrator:
         ok = self.learning_gate and lp.min_thrust_ratio <= ratio <= lp.max_thrust_ratio and r22 > self._cos_learn
         if not ok:
             self.due = None
+            self._differs_since = -1.0
             if self._gated:
                 self._gated = False
                 learner.restart_filter()
@@ -150,7 +152,14 @@ class ThrustScaleCalibrator:
             self.status = CalibrationStatus.OK if ok_fit else CalibrationStatus.THRUST_SCALE_ERROR
             self.thrust_scale = fit.scale
             self.events.append(self._model_event(t_s, CalibrationKind.THRUST_MODEL, fit, thrust_n))
-        if change > lp.apply_min_change and t_s - self._last_apply_t >= lp.apply_period_s:
+        # offered once the difference has held for apply_confirm_s (a gust's slow vertical force is no model)
+        if change > lp.apply_min_change:
+            if self._differs_since < 0.0:
+                self._differs_since = t_s
+        else:
+            self._differs_since = -1.0
+        if (self._differs_since >= 0.0 and t_s - self._differs_since >= lp.apply_confirm_s
+                and t_s - self._last_apply_t >= lp.apply_period_s):
             self.due = fit
         else:
             self.due = None
@@ -162,13 +171,14 @@ class ThrustScaleCalibrator:
         self._phase = _Phase.NONE  # a hover window spanning the change would mix two models
         self._clear()
 
-    def model_applied(self, t_s: float, fit: ThrustModelFit, thrust_n: float, ramp_s: float) -> None:
-        """The owner starts applying ``fit`` (over ``ramp_s``): report (and log) it; it is no longer due."""
+    def model_applied(self, t_s: float, fit: ThrustModelFit, thrust_n: float) -> None:
+        """The owner applies ``fit`` now: report (and log) it; it is no longer due."""
         self.due = None
+        self._differs_since = -1.0
         self._last_apply_t = t_s
         self.status = CalibrationStatus.OK
-        log.info("thrust model applied at t=%.3f s over %.2f s: scale %.4f (+-%.4f), THR_MDL_FAC %.3f (+-%.3f), "
-                 "residual %.3f N", t_s, ramp_s, fit.scale, fit.scale_sigma, fit.fac, fit.fac_sigma,
+        log.info("thrust model applied at t=%.3f s: scale %.4f (+-%.4f), THR_MDL_FAC %.3f (+-%.3f), "
+                 "residual %.3f N", t_s, fit.scale, fit.scale_sigma, fit.fac, fit.fac_sigma,
                  fit.residual_frac * self._weight)
         self.events.append(self._model_event(t_s, CalibrationKind.THRUST_MODEL_APPLIED, fit, thrust_n))
 

@@ -117,12 +117,13 @@ class ThrustLearningParams:
     max_thrust_ratio: float = 2.5
     max_tilt_rad: float = 0.8
     settle_s: float = 0.5  # after the gate opens (a take-off, a contact's end), wait this long
+    commit_delay_s: float = 1.0  # a sample enters the fit this much later; the gate closing drops it before
     standing_s: float = 1.5  # a contact opening within this of the flight's start is a standing bias: learned
     apply_min_data_s: float = 1.0  # data fitted before a first application
     apply_max_sigma: float = 0.01  # 1-sigma of the predicted thrust at the operating point, fraction
-    apply_min_change: float = 0.02  # the learned curve must differ by this fraction somewhere in use
+    apply_min_change: float = 0.03  # the learned curve must differ by this fraction somewhere in use (scale_tolerance)
     apply_period_s: float = 2.0  # at most one application per this time
-    apply_ramp_s: float = 1.0  # an application moves the model from the old to the new over this time
+    apply_confirm_s: float = 2.0  # the difference must have held this long
     report_period_s: float = 10.0  # a THRUST_MODEL event at least this often while learning
 
     def __post_init__(self) -> None:
@@ -135,8 +136,6 @@ class ThrustLearningParams:
             raise _bad(self, "min_thrust_ratio", "below max_thrust_ratio", self.min_thrust_ratio)
         if self.forget_s <= self.lowpass_s:
             raise _bad(self, "forget_s", "above lowpass_s", self.forget_s)
-        if self.apply_ramp_s >= self.apply_period_s:
-            raise _bad(self, "apply_ramp_s", "below apply_period_s", self.apply_ramp_s)
 
 
 @dataclass(frozen=True, slots=True)

@@ -14,7 +14,9 @@ exponential forgetting
 
     A <- lambda A + w phi phi^T,   b <- lambda b + w phi y,   lambda = exp(-dt / forget_s),
 
-each sample weighted by ``w = dt / lowpass_s`` (one independent sample per filter time constant),
+each sample weighted by ``w = dt / lowpass_s`` (one independent sample per filter time constant) and
+entering the fit ``commit_delay_s`` after it was taken (samples still waiting when the caller's gate
+closes, the moments before a contact is detected or a touchdown, are dropped),
 and solves ``(A / sigma^2 + A0) theta = b / sigma^2 + A0 theta0`` with the vehicle file's curve as a
 prior ``theta0`` that is never forgotten (``A0`` the inverse of the prior covariance of scale and fac,
 independent, carried to ``theta`` by the Jacobian): a direction the flight has not excited (hover only:
@@ -28,6 +30,7 @@ Plain floats; no I/O. The caller gates the samples (airborne, no contact, thrust
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -85,6 +88,8 @@ class ThrustModelLearner:
         self._a11 = self._a12 = self._a22 = 0.0
         self._b1 = self._b2 = 0.0
         self._lp: list[float] | None = None  # low-passed y, phi2, phi1
+        self._pending: deque[tuple[float, float, float, float]] = deque()  # (dt, y, phi2, phi1) not yet fitted
+        self._pending_s = 0.0
         self._res2 = 0.0  # EW mean of the squared residual (weight fractions)
         self._res_w = 0.0
         self._data_s = 0.0
@@ -94,8 +99,11 @@ class ThrustModelLearner:
         self._P = self._p0
 
     def restart_filter(self) -> None:
-        """A gap in the gated data: the low-pass starts again from the next sample (the fit stays)."""
+        """The gate closed: the samples not yet committed are dropped, the low-pass starts again from the next
+        sample (the fit stays)."""
         self._lp = None
+        self._pending.clear()
+        self._pending_s = 0.0
 
     def update(self, dt_s: float, thrust_meas_n: float, outputs: Sequence[float]) -> None:
         """One gated sample: the measured total thrust (N) and the normalised outputs in effect."""
@@ -122,7 +130,18 @@ class ThrustModelLearner:
         lp[0] += al * (y - lp[0])
         lp[1] += al * (f2 - lp[1])
         lp[2] += al * (f1 - lp[2])
-        y, f2, f1 = lp
+        # a sample enters the fit commit_delay_s later (restart_filter drops it before): the last moments
+        # before the gate closes (a contact not yet detected, a touchdown's ground effect) are not learnt
+        pend = self._pending
+        pend.append((dt_s, lp[0], lp[1], lp[2]))
+        self._pending_s += dt_s
+        while self._pending_s > p.commit_delay_s:
+            d, yy, g2, g1 = pend.popleft()
+            self._pending_s -= d
+            self._commit(d, yy, g2, g1)
+
+    def _commit(self, dt_s: float, y: float, f2: float, f1: float) -> None:
+        p = self.params
         lam = math.exp(-dt_s / p.forget_s)
         w = dt_s / p.lowpass_s
         # residual of the current fit before this sample enters it

@@ -172,10 +172,14 @@ class Supervisor:
     def drain_detections(self) -> list[Detection]:
         return self.impacts.drain_detections()
 
-    def thrust_model_changing(self) -> None:
-        """A learned thrust model is being applied (over a ramp): the per-sample force moves by the bias it
-        removes, which is no contact; contacts are not evaluated until :meth:`thrust_model_changed`."""
+    def thrust_model_changing(self) -> bool:
+        """A learned thrust model is about to be applied: the per-sample force steps by the bias it removes,
+        which is no force. Neither collisions nor contacts are evaluated until :meth:`thrust_model_changed`.
+        False (and nothing changes) while an impact is being measured: apply it later."""
+        if self.impacts.impact is not None:
+            return False
         self._model_changing = True
+        return True
 
     def thrust_model_changed(self) -> None:
         """The per-sample force's thrust model changed (a learned model applied, docs/ESTIMATION.md): the slow
@@ -263,6 +267,8 @@ class Supervisor:
             else:
                 self.detector.on_ground_reaction()
             return
+        if self._model_changing:
+            return  # the force steps by a bias being removed (thrust_model_changing)
         # ---- collision detection (18), with hysteresis and re-arm
         ratio = threshold_ratio(band, self.noise.f_c_n)  # f_c raised to the vehicle's weight and measured noise
         fb = filters.f_base
@@ -280,8 +286,6 @@ class Supervisor:
             if ev is not None and math.isfinite(ev.plane_point_ned[0]):
                 self.map.add(ev.t_s, ev.plane_point_ned, ev.plane_normal_ned, ev.surface_class.value,
                              ev.normal_uncertainty_deg)
-        if self._model_changing:
-            return  # the force moves by a bias being removed (thrust_model_changing)
         # ---- sustained contact, apart from the wind: only quiet samples teach the wind estimate
         q_last = self._q_last()
         aero = self.aero

@@ -93,7 +93,8 @@ def pcts(xs: list[float] | np.ndarray) -> dict[str, float]:
     if a.size == 0:
         return {"n": 0}
     return {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)),
-            "p99": float(np.percentile(a, 99)), "max": float(a.max()), "min": float(a.min())}
+            "p99": float(np.percentile(a, 99)), "p99.9": float(np.percentile(a, 99.9)), "max": float(a.max()),
+            "min": float(a.min())}
 
 
 def machine() -> dict[str, Any]:
@@ -351,7 +352,7 @@ async def part_latency(rates: list[float], window_s: float, tmp: Path, seed: int
         d["echo"] = echo
         e = echo["round_trip_ms"]
         r = d["imu_to_setpoint_received_ms"]
-        d["ratio_to_echo"] = {k: r[k] / e[k] for k in ("p50", "p99", "max") if k in r and k in e and e[k] > 0}
+        d["ratio_to_echo"] = {k: r[k] / e[k] for k in ("p50", "p99", "p99.9", "max") if k in r and k in e and e[k] > 0}
         res[f"{hz:g}"] = d
     return res
 
@@ -627,10 +628,11 @@ def main(argv: list[str] | None = None) -> int:
             for hz, d in r.items():
                 a, s, e = d["imu_to_setpoint_received_ms"], d["imu_to_setpoint_sent_ms"], d["echo"]["round_trip_ms"]
                 print(f"  {hz:>5s} Hz: {d['setpoints_from_window']} setpoints from {d['imu_frames']} IMU frames; "
-                      f"received p50 {a['p50']:.3f} p99 {a['p99']:.3f} max {a['max']:.3f}; "
+                      f"received p50 {a['p50']:.3f} p99 {a['p99']:.3f} p99.9 {a['p99.9']:.3f} max {a['max']:.3f}; "
                       f"sent (on_setpoint) p50 {s['p50']:.3f} p99 {s['p99']:.3f} max {s['max']:.3f}")
+                ratio = {k: round(v, 2) for k, v in d["ratio_to_echo"].items()}
                 print(f"         echo baseline ({d['echo']['replies']} replies): p50 {e['p50']:.3f} p99 {e['p99']:.3f} "
-                      f"max {e['max']:.3f}; ratio {d['ratio_to_echo']}")
+                      f"p99.9 {e['p99.9']:.3f} max {e['max']:.3f}; ratio {ratio}")
                 gcs = {g: (x["n"], round(x.get("max", 0.0), 2)) for g, x in d["gc_pauses_ms"].items()}
                 print(f"         {d['setpoints_over_2ms']} setpoints over 2 ms; gc pauses (n, max ms) {gcs}")
                 print(f"         daemon CPU {d['daemon_cpu_fraction']:.1%}, "

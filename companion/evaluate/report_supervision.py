@@ -42,9 +42,16 @@ def _thrust_section(out_dir: Path, workers: int) -> str:
     return build_thrust_section(out_dir, workers)
 
 
+def _wind_section(out_dir: Path, workers: int) -> str:
+    from companion.evaluate.wind_touch import build_wind_section
+
+    return build_wind_section(out_dir, workers)
+
+
 SECTIONS: list[tuple[str, SectionBuilder]] = [
     ("sweep", _sweep_section),
     ("thrust", _thrust_section),
+    ("wind", _wind_section),
 ]
 CORE_SECTION = "fig7"  # the Fig. 7 / scenarios / classification part built by this module itself
 

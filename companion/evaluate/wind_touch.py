@@ -20,6 +20,7 @@ import argparse
 import math
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -191,7 +192,7 @@ def section(minutes: float = 10.0, push_minutes: float = 2.0, workers: int = 2) 
     runs = sweep(minutes, push_minutes, workers)
     L = ["## Wind is not touch", "",
          f"Produced by `python -m companion.evaluate.wind_touch --minutes {minutes:g} --push-minutes "
-         f"{push_minutes:g}` (also part of `companion report supervision`). Each airframe hovers at "
+         f"{push_minutes:g}` (also `companion report supervision --only wind`). Each airframe hovers at "
          f"{HOVER_ALT_M:g} m and flies slow legs of 1-3 m every {LEG_EVERY_S:g} s in a mean wind from a random "
          f"horizontal direction with Dryden gusts (L = {GUST_LENGTH_M:g} m), ICM-42688 IMU at 250 Hz. "
          "Wind only: every `collision` or `contact` is false. With pushes: the same flight with a 1 N push "
@@ -209,6 +210,13 @@ def section(minutes: float = 10.0, push_minutes: float = 2.0, workers: int = 2) 
           "while it is open the wind estimate is frozen. The drag model shows in the wind estimate's error; the "
           "Dryden gusts' fast tail is what raises the bar in strong wind on the draggier airframes.", ""]
     return L
+
+
+def build_wind_section(out_dir: Path, workers: int) -> str:
+    """The section builder of ``companion report supervision`` (``--only wind``): the full 10 minutes per
+    cell (``out_dir`` unused: no figures)."""
+    del out_dir
+    return "\n".join(section(10.0, 2.0, workers))
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -70,14 +70,14 @@ def test_landings_and_takeoffs_with_reflexes_armed_fire_no_reflex(long_mode: boo
                "reflexes": sum(len(r["reflexes"]) for r in results),
                "collisions": sum(len(r["collisions"]) for r in results)}
     print(json.dumps(summary))
-    # the flights are what they claim: soft and hard touchdowns at the commanded speed
-    for f, r in zip(flights, results, strict=True):
-        assert abs(r["touchdown_speed_m_s"] - f.land_speed_m_s) <= TOUCHDOWN_SPEED_TOL * f.land_speed_m_s + 0.05, r
-    assert summary["hard"] >= (3 if not long_mode else 20) and summary["soft"] >= (2 if not long_mode else 15)
     # THEN no collision reflex fired, no collision was reported, the companion never took control
     bad = [r for r in results if r["reflexes"] or r["collisions"] or r["offboard"]]
     assert bad == [], f"{len(bad)} of {len(results)} flights: " + "; ".join(
         f"{r['name']}: reflexes at {r['reflexes']}, collisions at {r['collisions']}" for r in bad)
+    # AND the flights are what they claim: soft and hard touchdowns at the commanded speed
+    for f, r in zip(flights, results, strict=True):
+        assert abs(r["touchdown_speed_m_s"] - f.land_speed_m_s) <= TOUCHDOWN_SPEED_TOL * f.land_speed_m_s + 0.05, r
+    assert summary["hard"] >= (3 if not long_mode else 20) and summary["soft"] >= (2 if not long_mode else 15)
     # AND each take-off and landing was seen as one
     assert [(r["takeoffs"], r["landings"]) for r in results] == [(1, 1)] * len(results)
 

@@ -48,6 +48,7 @@ PER_SAMPLE_GAIN_RAD_S = 1.0e6  # 1 - exp(-K dt) == 1 for any dt above 40 us
 MODEL_CHANGE_SETTLE_TAU = 5.0
 LEARN_GROUND_CLEARANCE_M = 0.3  # nothing is learnt closer than this to the resting height (ground effect, gear)
 LEARN_GATE_PERIOD_S = 0.1  # the clearance is checked this often
+LEARN_AFTER_IMPACT_S = 1.0  # a detected impact closes the learner's gate (drops its uncommitted samples) this long
 IMPACT_ACCEL_LIMIT_M_S2 = 5.0e4
 
 
@@ -143,12 +144,14 @@ class Pipeline:
         self._contact_own = False  # a contact of the flight's own (not a bias present from its start)
         self._flying = False  # airborne and clear of the ground: the learner may learn
         self._gate_t = -math.inf  # the last periodic gate check
+        self._quiet_t = -math.inf  # no learning before this (an impact)
         self._model_restart_t = math.inf
         if self._calib is not None:
             self._calib.learning_gate = False
 
     def _update_learning_gate(self, t_s: float, events: list[Event]) -> None:
-        """The thrust-model learner learns airborne, outside contacts; a contact that opened within
+        """The thrust-model learner learns airborne, clear of the ground, not within LEARN_AFTER_IMPACT_S of a
+        detected impact, outside contacts; a contact that opened within
         ``standing_s`` of the flight's start is a bias present from the start (a thrust-model error, a payload):
         a calibration matter, learned through (docs/ESTIMATION.md)."""
         sup = self.supervisor
@@ -172,7 +175,7 @@ class Pipeline:
         if not sup.in_contact:
             self._contact_own = False
         assert self._calib is not None
-        self._calib.learning_gate = flying and not self._contact_own
+        self._calib.learning_gate = flying and not self._contact_own and t_s >= self._quiet_t
 
     def reset(self) -> None:
         """Forget everything (an autopilot reboot: its clock starts again); the configuration stays."""
@@ -239,9 +242,13 @@ class Pipeline:
                                   pos.pos_ned, pos.vel_ned, pos.t_s)
             else:
                 events = sup.step(raw.t_s, raw.dt_s, raw.force_ned, raw.torque_b, raw.q_ned_b, None, None, None)
+        detections = sup.drain_detections()
         calib = self._calib
         if calib is not None:
-            if events or sup.phase is not self._phase_seen or imu.t_s - self._gate_t >= LEARN_GATE_PERIOD_S:
+            if detections:
+                self._quiet_t = imu.t_s + LEARN_AFTER_IMPACT_S
+            if (events or detections or sup.phase is not self._phase_seen
+                    or imu.t_s - self._gate_t >= LEARN_GATE_PERIOD_S):
                 self._update_learning_gate(imu.t_s, events)
             fit = calib.due
             if (fit is not None and self._apply and self._flying and self._model_restart_t == math.inf
@@ -255,7 +262,6 @@ class Pipeline:
             elif imu.t_s >= self._model_restart_t:
                 self._model_restart_t = math.inf
                 sup.thrust_model_changed()
-        detections = sup.drain_detections()
         ap = self.autopilot
         armed = None if ap is None else ap.armed
         if detections and armed is False:

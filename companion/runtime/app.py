@@ -240,7 +240,7 @@ class Daemon:
         self._gap_ref = -math.inf  # the last setpoint sent while the companion flies (send-gap measurement)
         self._lag_ref: tuple[float, float] | None = None  # (wall, vehicle time) of the previous IMU sample
         self._input_lag_s = 0.0
-        self._pace: float | None = None  # wall seconds per vehicle second (1 in real time); None: not yet measured
+        self._pace = 1.0  # wall seconds per vehicle second (1 in real time)
         self._pace_ref: tuple[float, float] | None = None
         self._mode_task: asyncio.Task[None] | None = None
         self._config_task: asyncio.Task[None] | None = None
@@ -516,10 +516,9 @@ class Daemon:
         lag, an earlier one (a queue draining) pays it back; never below 0."""
         ref = self._lag_ref
         self._lag_ref = (now, t_s)
-        pace = self._pace
-        if ref is None or pace is None or not 0.0 < t_s - ref[1] < 1.0:
-            return self._input_lag_s  # first, reordered, across a dropout, or the pace not known yet: not judged
-        lag = self._input_lag_s + (now - ref[0]) - (1.0 + INPUT_LAG_SLACK) * pace * (t_s - ref[1])
+        if ref is None or not 0.0 < t_s - ref[1] < 1.0:  # first, reordered, or across a dropout: no pace to judge
+            return self._input_lag_s
+        lag = self._input_lag_s + (now - ref[0]) - (1.0 + INPUT_LAG_SLACK) * self._pace * (t_s - ref[1])
         self._input_lag_s = lag = lag if lag > 0.0 else 0.0
         if lag * 1e3 > self.stats.input_lag_max_ms:
             self.stats.input_lag_max_ms = lag * 1e3

@@ -7,9 +7,10 @@ and within ``merge_radius_m`` of the surface's touches), else it starts a new on
 
 A surface's normal starts as the mean of its collisions' normals, which friction
 tilts by up to atan(mu). Repeated touches refine it geometrically, independent of
-friction: once its touch points span a plane (the second singular value of the
-centred points above ``PLANE_MIN_SPREAD_M``) the normal is that plane's (the
-least-squares plane through the points, oriented like the impulse normals);
+friction: once its touch points span a plane (their in-plane spread above
+``PLANE_MIN_SPREAD_M``, their scatter off it within ``PLANE_MAX_FIT_DEG`` of tilt, and
+the plane within ``MERGE_MAX_TILT_DEG`` of the collisions' normals) the normal is that
+plane's (the least-squares plane through the points, oriented like the impulse normals);
 with two distinct points the normal is made perpendicular to the line between
 them. Saved to and loaded from JSON.
 """
@@ -27,7 +28,9 @@ from companion.core.frames import Vec3
 
 MAP_SCHEMA_VERSION = 1
 PLANE_MIN_SPREAD_M = 0.05  # touch points spread this far in two directions span a plane
-PLANE_MAX_RMS_M = 0.02  # ... and lie on it within this (else the points are not one plane)
+# ... and lie on it closely enough that its tilt is known to this (rms off-plane / in-plane spread), and it
+# agrees with the collisions' normals within their widest uncertainty (else the points are misplaced)
+PLANE_MAX_FIT_DEG = 8.0
 MERGE_MAX_TILT_DEG = 40.0  # a collision's stated normal uncertainty widens the merge tests up to this
 
 
@@ -144,11 +147,14 @@ def _refined_normal(touches: list[Vec3], impulse_normal: np.ndarray) -> tuple[Ve
     C = P - P.mean(axis=0)
     _, sv, vt = np.linalg.svd(C, full_matrices=False)
     rms_off = sv[2] / math.sqrt(P.shape[0]) if sv.shape[0] > 2 else 0.0
-    if P.shape[0] >= 3 and sv[1] / math.sqrt(P.shape[0]) >= PLANE_MIN_SPREAD_M and rms_off <= PLANE_MAX_RMS_M:
+    spread = sv[1] / math.sqrt(P.shape[0])
+    if P.shape[0] >= 3 and spread >= PLANE_MIN_SPREAD_M \
+            and math.degrees(math.atan2(rms_off, spread)) <= PLANE_MAX_FIT_DEG:
         n = vt[2]
         if float(n @ impulse_normal) < 0.0:
             n = -n
-        return _v(n), "points"
+        if float(n @ impulse_normal) >= math.cos(math.radians(MERGE_MAX_TILT_DEG)):
+            return _v(n), "points"
     if sv[0] / math.sqrt(P.shape[0]) >= PLANE_MIN_SPREAD_M:
         d = vt[0]  # the line the points lie on: the normal has no component along it
         n = impulse_normal - float(impulse_normal @ d) * d

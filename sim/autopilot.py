@@ -46,6 +46,10 @@ OFFBOARD_LOSS_TIMEOUT_S = 1.0  # PX4 COM_OF_LOSS_T
 OFFBOARD_CHECK_PERIOD_S = 0.004
 # ArduPilot GUIDED climb rate: the altitude target restarts from the vehicle after a gap longer than this
 CLIMB_RESTART_GAP_S = 0.05
+LAND_DETECT_HEIGHT_M = 0.5  # the land detector looks at the vehicle only this close to the ground
+# how far above the land detector's height the estimate must be for updates to be held over several IMU
+# samples: far more than the estimate's noise (at most 0.03 m) and the motion within a block
+HOLD_CLEARANCE_M = 0.25
 
 
 class FlightMode(Enum):
@@ -284,6 +288,30 @@ class Autopilot:
             nxt = min(nxt, t_s + OFFBOARD_CHECK_PERIOD_S)
         return nxt
 
+    def held_until_s(self, est: EstimatedState) -> float:
+        """Until when would every :meth:`update` leave the control vector as it is and change nothing but its
+        time stamp (and the land detector's timer, reset)? For ever (``inf``) when disarmed, at idle on the
+        ground or in MANUAL; until the next position-loop tick when flying in HOLD, POSITION, MISSION or LAND
+        ``HOLD_CLEARANCE_M`` above the height where the land detector starts to look; otherwise not at all
+        (``-inf``). The simulator may skip those updates, and tells :meth:`note_held_updates`."""
+        if not self.armed:
+            return math.inf
+        if self.landed:
+            return math.inf if self.mode in (FlightMode.MANUAL, FlightMode.HOLD, FlightMode.POSITION) else -math.inf
+        if self.mode is FlightMode.MANUAL:
+            return math.inf
+        if (self.mode in (FlightMode.HOLD, FlightMode.POSITION, FlightMode.MISSION, FlightMode.LAND)
+                and est.pos_ned[2] < self.ground_z_ned - LAND_DETECT_HEIGHT_M - HOLD_CLEARANCE_M):
+            return self._next_pos_t  # update() ticks at t + 1e-12 >= _next_pos_t
+        return -math.inf
+
+    def note_held_updates(self, last_t_s: float) -> None:
+        """The updates :meth:`held_until_s` allowed to skip happened, the last at ``last_t_s``: what
+        they would have changed (the time stamp; the land detector's timer, reset clear of the ground)."""
+        self._last_t = last_t_s
+        if self.armed and not self.landed:
+            self._land_timer_s = 0.0
+
     def update(self, est: EstimatedState, C: np.ndarray) -> None:
         """Fill the kernel's control vector for the steps until :meth:`next_event_t_s` (its attitude and
         rate estimates, ``C_EST_*``, the kernel fills at every step from the noisy truth)."""
@@ -409,7 +437,7 @@ class Autopilot:
         """PX4-like: slow vertical speed, low rotation and low thrust for 1 s -> landed."""
         if not self.armed or self.landed:
             return
-        near_ground = est.pos_ned[2] > self.ground_z_ned - 0.5
+        near_ground = est.pos_ned[2] > self.ground_z_ned - LAND_DETECT_HEIGHT_M
         if not near_ground:
             self._land_timer_s = 0.0
             return

@@ -100,6 +100,10 @@ class NoiseBlock:
         self._i += 1
         return v
 
+    def available(self) -> int:
+        """Rows left before the next draw from the generator."""
+        return self._block - self._i
+
     def next_rows(self, k: int) -> np.ndarray:
         """The next ``k`` 3-vectors as rows, the same draws as ``k`` calls of :meth:`next3`."""
         i = self._i
@@ -167,24 +171,23 @@ class ImuModel:
         """Does the sample under way complete after ``n_steps`` more physics steps?"""
         return self._n + n_steps >= self.steps_per_sample
 
-    def noise_rows(self) -> np.ndarray:
-        """The draws of one sample: accel noise, gyro noise, accel bias step, gyro bias step (zeros and no
-        draw for a noiseless profile)."""
-        return self._noise.next_rows(4) if self._noisy else _NO_NOISE4
+    def noise_rows(self, samples: int = 1) -> np.ndarray:
+        """The draws of ``samples`` samples, four rows each: accel noise, gyro noise, accel bias step, gyro
+        bias step (zeros and no draw for a noiseless profile)."""
+        if not self._noisy:
+            return _NO_NOISE4 if samples == 1 else np.zeros((4 * samples, 3))
+        return self._noise.next_rows(4 * samples)
 
     @property
     def pending_steps(self) -> int:
         """Physics steps already integrated into the sample under way."""
         return self._n
 
-    def add_steps(self, n_steps: int) -> bool:
-        """``n_steps`` more steps have been integrated into ``acc6`` (by the kernel); True when that completed
-        the sample (the kernel took it, see :meth:`completes_with`), which starts the next."""
-        self._n += n_steps
-        if self._n >= self.steps_per_sample:
-            self._n = 0
-            return True
-        return False
+    def add_steps(self, n_steps: int) -> int:
+        """``n_steps`` more steps have been integrated (by the kernel, which took every sample they completed,
+        see :meth:`completes_with`); returns how many samples they completed."""
+        done, self._n = divmod(self._n + n_steps, self.steps_per_sample)
+        return done
 
 
 class EstimateModel:
@@ -233,6 +236,11 @@ class EstimateModel:
         S[K.S_EST_ATT_HALF] = self.att_sigma_rad / 2.0
         S[K.S_EST_RATE] = self.rate_sigma
 
+    @property
+    def plan_is_fixed(self) -> bool:
+        """Is the draw plan the same for every estimate of the run?"""
+        return self._fixed_plan >= 0
+
     def plan(self, gyro_bias: np.ndarray) -> int:
         """Which parts of the next estimate take a row of noise (``sim.kernel.sensors.EST_*``): those with a
         nonzero sigma; the rates also when the gyro has a bias (which they then carry)."""
@@ -248,6 +256,29 @@ class EstimateModel:
         if self.rate_sigma != 0.0 or gyro_bias.any():
             plan |= K.EST_RATES
         return plan
+
+    def draws_for_blocks(self, blocks: list[int], plan: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The attitude loop's noise (stacked) and the estimates' rows (``plan``'s rows per block) for
+        consecutive blocks of ``blocks`` steps: the same draws as :meth:`noise_blocks` then :meth:`noise_rows`
+        block after block (in one generator call when that gives the same numbers)."""
+        k = _ROWS_OF_PLAN[plan]
+        rows = k * len(blocks)
+        if self.att_sigma_rad == 0.0 and self.rate_sigma == 0.0:  # no direct draws: nothing to interleave
+            n = sum(blocks)
+            return self._zeros(n)[:n], self._zeros(n)[:n], self._noise.next_rows(rows) if rows else _NO_ROWS
+        if (self.att_sigma_rad != 0.0 and self.rate_sigma != 0.0 and self._noise.available() >= rows
+                and all(b == 1 for b in blocks)):
+            # one step per block, no refill of the estimate's rows in between: the stream is att, rate, att, ...
+            z = self._rng.standard_normal((2 * len(blocks), 3))
+            return z[0::2] * self.att_sigma_rad, z[1::2] * self.rate_sigma, (
+                self._noise.next_rows(rows) if rows else _NO_ROWS)
+        atts, rates, ests = [], [], []
+        for nb in blocks:
+            a, r = self.noise_blocks(nb)
+            atts.append(a[:nb])
+            rates.append(r[:nb])
+            ests.append(self.noise_rows(plan))
+        return np.concatenate(atts), np.concatenate(rates), np.concatenate(ests)
 
     def noise_rows(self, plan: int) -> np.ndarray:
         """The draws of one estimate with this plan, one row per part that takes noise, in X's order."""

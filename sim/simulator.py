@@ -37,6 +37,7 @@ EPISODE_MERGE_GAP_S = 0.010  # contacts with one obstacle closer than this in ti
 MAX_BLOCK_STEPS = 20
 WIND_RATE_HZ = 100.0
 NO_IMU_NOISE = np.zeros((4, 3))  # the noise rows of a block whose IMU sample does not complete
+MAX_HELD_BLOCKS = 32  # blocks run in one compiled call when nothing needs Python between them
 
 
 @dataclass(frozen=True, slots=True)
@@ -294,13 +295,20 @@ class Simulator:
     def _block_len(self, max_steps: int) -> int:
         """Steps until the next thing that needs Python: an IMU sample, a position-loop tick, a scenario
         action, a change of an applied wrench, a wind update (the control vector is held in between)."""
+        return self._block_len_at(self.step_index, self.imu.pending_steps, max_steps)
+
+    def _block_len_at(self, i: int, pending: int, max_steps: int) -> int:
+        """:meth:`_block_len` for a block starting at step ``i`` with ``pending`` steps of the IMU sample done,
+        the autopilot, the wind and the scenario as they are now."""
         if max_steps <= 1 or self.imu.steps_per_sample == 1 or self.pre_step_hooks:
             return 1
+        return max(1, min(self.imu.steps_per_sample - pending, self._event_len(max_steps, i)))
+
+    def _event_len(self, max_steps: int, i: int) -> int:
+        """Steps from step ``i`` until the next thing that needs Python other than an IMU sample."""
         dt = self.dt_s
-        i = self.step_index
-        t = self.t_s
-        n = min(max_steps, MAX_BLOCK_STEPS, self.imu.steps_per_sample - self.imu.pending_steps,
-                self._wind_every - i % self._wind_every)
+        t = i * dt
+        n = min(max_steps, MAX_BLOCK_STEPS, self._wind_every - i % self._wind_every)
         n = min(n, max(1, math.ceil((self.autopilot.next_event_t_s(t) - t) / dt - 1e-9)))
         if self._next_action < len(self._actions):
             n = min(n, max(1, math.ceil((self._actions[self._next_action].t_s - t) / dt - 1e-9)))
@@ -330,6 +338,9 @@ class Simulator:
         if self.step_index % self._wind_every == 0:
             self.wind_ned[:] = self.wind.update()
         n = self._block_len(max_steps)
+        blocks = self._held_blocks(max_steps, n)
+        if blocks is not None:
+            return self._advance_held(blocks)
         em = self.estimate_model
         imu = self.imu
         att, rate = em.noise_blocks(n)
@@ -369,6 +380,99 @@ class Simulator:
             self.last_imu = sample
             for f in self.imu_listeners:
                 f(sample)
+        self.est = self._last_estimate()
+        return n
+
+    def _held_blocks(self, max_steps: int, n: int) -> list[int] | None:
+        """The blocks (step counts) that block-by-block stepping would run, from this one (``n`` steps) on,
+        while nothing needs Python at their boundaries: no IMU listener or pre-step hook, no applied wrench, an
+        estimate whose draws are fixed, an autopilot whose updates there would change nothing
+        (:meth:`Autopilot.held_until_s`), no wind update or scenario action there, and no contact episode
+        that could close there. They then run in one compiled call, exactly as block by block. None: one
+        block only."""
+        imu = self.imu
+        if (self.imu_listeners or self.pre_step_hooks or self.scenario.applied or max_steps <= n
+                or not self.estimate_model.plan_is_fixed):
+            return None
+        held_until = self.autopilot.held_until_s(self.est)
+        dt = self.dt_s
+        i0 = self.step_index
+        if not (i0 + n) * dt + 1e-12 < held_until:
+            return None
+        spp = imu.steps_per_sample
+        E = self.E
+        active = E[:, contacts.E_ACTIVE] > 0.0
+        last_touch = float(E[active, contacts.E_T_LAST].min()) if active.any() else math.inf
+        next_action_t = self._actions[self._next_action].t_s if self._next_action < len(self._actions) else math.inf
+        blocks = [n]
+        k = n
+        pending = (imu.pending_steps + n) % spp
+        while k < max_steps and len(blocks) < MAX_HELD_BLOCKS:
+            s = i0 + k  # the next block's first step: would Python have anything to do there?
+            t = s * dt
+            if (s % self._wind_every == 0 or next_action_t <= t + 1e-12 or not t + 1e-12 < held_until
+                    or t - last_touch > EPISODE_MERGE_GAP_S):
+                break
+            nb = self._block_len_at(s, pending, max_steps - k)
+            blocks.append(nb)
+            k += nb
+            pending = (pending + nb) % spp
+        return blocks if len(blocks) > 1 else None
+
+    def _advance_held(self, blocks: list[int]) -> int:
+        """Run ``blocks`` (see :meth:`_held_blocks`) in one compiled call; the autopilot's skipped updates are
+        noted, the listeners and the bookkeeping run as after single blocks."""
+        em = self.estimate_model
+        imu = self.imu
+        plan = em.plan(imu.gyro_bias)
+        att, rate, est_rows = em.draws_for_blocks(blocks, plan)
+        tails = []
+        pending = imu.pending_steps
+        spp = imu.steps_per_sample
+        k_sample = 0  # steps into the call at which the last IMU sample completes
+        samples = 0
+        k = 0
+        for nb in blocks:
+            pending += nb
+            k += nb
+            if pending >= spp:
+                pending = 0
+                k_sample = k
+                samples += 1
+                tails.append(plan | integrator.TAIL_IMU_SAMPLE)
+            else:
+                tails.append(plan)
+        imu_rows = imu.noise_rows(samples) if samples else NO_IMU_NOISE
+        n = sum(blocks)
+        truth = self.truth
+        if truth is not None:
+            rows, row0 = truth.block(n)
+        else:
+            rows, row0 = self._scratch_rows(n), 0
+        cmd = self._cmd_hist if self._cmd_hist.shape[0] >= n else np.zeros((n, self.vehicle.n_rotors))
+        self._cmd_hist = cmd
+        i0 = self.step_index
+        max_sub = integrator.run_blocks(self.model, self.state, i0, self.dt_s, np.array(blocks), att, rate, rows,
+                                        row0, cmd, imu_rows, est_rows, np.array(tails),
+                                        est_rows.shape[0] // len(blocks))
+        self.step_index += n
+        if truth is not None:
+            truth.commit(n)
+        if max_sub > self.max_substeps_used:
+            self.max_substeps_used = max_sub
+        if self.step_listeners:
+            k0 = 0
+            for nb in blocks:
+                tb = (i0 + k0) * self.dt_s
+                for k in range(nb):
+                    for f in self.step_listeners:
+                        f(tb + k * self.dt_s, cmd[k0 + k])
+                k0 += nb
+        self.autopilot.note_held_updates((i0 + n - blocks[-1]) * self.dt_s)
+        self.close_episodes(self.t_s)
+        if imu.add_steps(n):
+            s = self._imu_sample.copy()
+            self.last_imu = SimImuSample((i0 + k_sample) * self.dt_s, s[0:3], s[3:6])
         self.est = self._last_estimate()
         return n
 

@@ -205,38 +205,12 @@ def step(
 
 
 @njit(cache=True)
-def run_block(
-    model: np.ndarray,
-    state: np.ndarray,
-    t0: float,
-    dt: float,
-    nsteps: int,
-    att_noise: np.ndarray,
-    rate_noise: np.ndarray,
-    truth: np.ndarray,
-    row0: int,
-    cmd_hist: np.ndarray,
-    imu_noise: np.ndarray,
-    est_noise: np.ndarray,
-    tail: int,
-) -> int:
-    """``nsteps`` physics steps with the control vector held, except the attitude loop's inputs: the
-    autopilot's attitude and rate estimates are the truth plus the given noise at every step.
-
-    ``model`` and ``state`` are the packed arrays of ``sim.kernel.packing``. Writes one truth row per step
-    (``truth[row0 + k]``), adds the IMU integrals to the state's IMU accumulator and the commanded rotor
-    speeds to ``cmd_hist``; returns the largest sub-step count used. At the end, with ``TAIL_IMU_SAMPLE`` in
-    ``tail``, the IMU sample (noise rows ``imu_noise``) into the state's sample, and always the autopilot's
-    estimate, with the draw plan in ``tail``'s low bits (``sim.kernel.sensors.EST_*``, rows ``est_noise``).
-    """
-    P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, S = unpack_model(model)
-    (X, CS, E, C, f_app_ned, m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias, accel_bias, sample,
-     est) = unpack_state(model, state)
+def _steps_and_tail(P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, S, X, CS, E, C, f_app_ned,
+                    m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias, accel_bias, sample, est,
+                    t0, dt, nsteps, att_noise, rate_noise, truth, row0, cmd_hist, imu_noise, est_noise, tail,
+                    qe, R, R2, W) -> int:
+    """The body of a block (see :func:`run_block`) on the unpacked views; returns the largest sub-step count."""
     n = rotor_pos.shape[0]
-    qe = np.empty(4)
-    R = np.empty((3, 3))
-    R2 = np.empty((3, 3))
-    W = np.empty(step_scratch_len(n))
     inv = 1.0 / dt
     max_sub = 1
     for k in range(nsteps):
@@ -269,4 +243,87 @@ def run_block(
     if tail & TAIL_IMU_SAMPLE:
         imu_sample(S, X, imu_acc, accel_bias, gyro_bias, imu_noise, sample)
     estimate(S, X, gyro_bias, tail & TAIL_EST_PLAN, est_noise, est)
+    return max_sub
+
+
+@njit(cache=True)
+def run_block(
+    model: np.ndarray,
+    state: np.ndarray,
+    t0: float,
+    dt: float,
+    nsteps: int,
+    att_noise: np.ndarray,
+    rate_noise: np.ndarray,
+    truth: np.ndarray,
+    row0: int,
+    cmd_hist: np.ndarray,
+    imu_noise: np.ndarray,
+    est_noise: np.ndarray,
+    tail: int,
+) -> int:
+    """``nsteps`` physics steps with the control vector held, except the attitude loop's inputs: the
+    autopilot's attitude and rate estimates are the truth plus the given noise at every step.
+
+    ``model`` and ``state`` are the packed arrays of ``sim.kernel.packing``. Writes one truth row per step
+    (``truth[row0 + k]``), adds the IMU integrals to the state's IMU accumulator and the commanded rotor
+    speeds to ``cmd_hist``; returns the largest sub-step count used. At the end, with ``TAIL_IMU_SAMPLE`` in
+    ``tail``, the IMU sample (noise rows ``imu_noise``) into the state's sample, and always the autopilot's
+    estimate, with the draw plan in ``tail``'s low bits (``sim.kernel.sensors.EST_*``, rows ``est_noise``).
+    """
+    P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, S = unpack_model(model)
+    (X, CS, E, C, f_app_ned, m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias, accel_bias, sample,
+     est) = unpack_state(model, state)
+    return _steps_and_tail(P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, S, X, CS, E, C, f_app_ned,
+                           m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias, accel_bias, sample, est,
+                           t0, dt, nsteps, att_noise, rate_noise, truth, row0, cmd_hist, imu_noise, est_noise, tail,
+                           np.empty(4), np.empty((3, 3)), np.empty((3, 3)), np.empty(step_scratch_len(Minv.shape[0])))
+
+
+@njit(cache=True)
+def run_blocks(
+    model: np.ndarray,
+    state: np.ndarray,
+    step0: int,
+    dt: float,
+    block_steps: np.ndarray,
+    att_noise: np.ndarray,
+    rate_noise: np.ndarray,
+    truth: np.ndarray,
+    row0: int,
+    cmd_hist: np.ndarray,
+    imu_noise: np.ndarray,
+    est_noise: np.ndarray,
+    tails: np.ndarray,
+    est_rows: int,
+) -> int:
+    """Several blocks back to back in one call, exactly as as many :func:`run_block` calls would run them
+    with the control vector held across them, the first starting at step ``step0`` (time ``step0 * dt``, as
+    the simulator counts it): block ``b`` has ``block_steps[b]`` steps and tail
+    ``tails[b]``; the attitude-loop noise rows follow each other, the IMU noise takes 4 rows per completed
+    sample and the estimate ``est_rows`` per block. The state keeps the last IMU sample and estimate.
+    Returns the largest sub-step count used."""
+    P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, S = unpack_model(model)
+    (X, CS, E, C, f_app_ned, m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias, accel_bias, sample,
+     est) = unpack_state(model, state)
+    qe = np.empty(4)
+    R = np.empty((3, 3))
+    R2 = np.empty((3, 3))
+    W = np.empty(step_scratch_len(Minv.shape[0]))
+    max_sub = 1
+    k0 = 0
+    i_imu = 0
+    for b in range(block_steps.shape[0]):
+        nb = block_steps[b]
+        tail = tails[b]
+        ni = 4 if tail & TAIL_IMU_SAMPLE else 0
+        ms = _steps_and_tail(P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, S, X, CS, E, C, f_app_ned,
+                             m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias, accel_bias, sample, est,
+                             (step0 + k0) * dt, dt, nb, att_noise[k0 : k0 + nb], rate_noise[k0 : k0 + nb], truth,
+                             row0 + k0, cmd_hist[k0 : k0 + nb], imu_noise[i_imu : i_imu + ni],
+                             est_noise[b * est_rows : (b + 1) * est_rows], tail, qe, R, R2, W)
+        if ms > max_sub:
+            max_sub = ms
+        k0 += nb
+        i_imu += ni
     return max_sub

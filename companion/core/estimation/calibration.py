@@ -94,10 +94,16 @@ class ThrustScaleCalibrator:
         self._n = 0
 
     def reset_phase(self) -> None:
-        """Abort a running window (the estimator reset); keeps status and the landed reference."""
+        """Abort a running window (the estimator reset); keeps status, the landed reference and the learner's
+        fit (its uncommitted samples are dropped)."""
         self._smooth = None
         self._phase = _Phase.NONE
         self._clear()
+        if self.learner is not None:
+            self.learner.restart_filter()
+            self._gated = False
+            self.due = None
+            self._differs_since = -1.0
 
     def _clear(self) -> None:
         self._sum_dt = self._sum_thrust = self._sum_meas = 0.0

@@ -47,6 +47,7 @@ OFFBOARD_CHECK_PERIOD_S = 0.004
 # ArduPilot GUIDED climb rate: the altitude target restarts from the vehicle after a gap longer than this
 CLIMB_RESTART_GAP_S = 0.05
 LAND_DETECT_HEIGHT_M = 0.5  # the land detector looks at the vehicle only this close to the ground
+LAND_DETECT_THRUST_FRAC = 0.7  # ... and only below this thrust (of the weight), or in LAND
 # how far above the land detector's height the estimate must be for updates to be held over several IMU
 # samples: far more than the estimate's noise (at most 0.03 m) and the motion within a block
 HOLD_CLEARANCE_M = 0.25
@@ -292,18 +293,22 @@ class Autopilot:
         """Until when would every :meth:`update` leave the control vector as it is and change nothing but its
         time stamp (and the land detector's timer, reset)? For ever (``inf``) when disarmed, at idle on the
         ground or in MANUAL; until the next position-loop tick when flying in HOLD, POSITION, MISSION or LAND
-        ``HOLD_CLEARANCE_M`` above the height where the land detector starts to look; otherwise not at all
-        (``-inf``). The simulator may skip those updates, and tells :meth:`note_held_updates`."""
+        while the land detector cannot count (in MISSION; with the thrust above its threshold outside LAND;
+        or ``HOLD_CLEARANCE_M`` above the height where it starts to look); otherwise not at all (``-inf``).
+        The simulator may skip those updates, and tells :meth:`note_held_updates`."""
         if not self.armed:
             return math.inf
         if self.landed:
             return math.inf if self.mode in (FlightMode.MANUAL, FlightMode.HOLD, FlightMode.POSITION) else -math.inf
         if self.mode is FlightMode.MANUAL:
             return math.inf
-        if (self.mode in (FlightMode.HOLD, FlightMode.POSITION, FlightMode.MISSION, FlightMode.LAND)
-                and est.pos_ned[2] < self.ground_z_ned - LAND_DETECT_HEIGHT_M - HOLD_CLEARANCE_M):
-            return self._next_pos_t  # update() ticks at t + 1e-12 >= _next_pos_t
-        return -math.inf
+        if self.mode not in (FlightMode.HOLD, FlightMode.POSITION, FlightMode.MISSION, FlightMode.LAND):
+            return -math.inf
+        detector_idle = (self.mode is FlightMode.MISSION  # not one of the land detector's modes
+                         or (self.mode is not FlightMode.LAND
+                             and self._thrust_n >= LAND_DETECT_THRUST_FRAC * self._weight_n)
+                         or est.pos_ned[2] < self.ground_z_ned - LAND_DETECT_HEIGHT_M - HOLD_CLEARANCE_M)
+        return self._next_pos_t if detector_idle else -math.inf  # update() ticks at t + 1e-12 >= _next_pos_t
 
     def note_held_updates(self, last_t_s: float) -> None:
         """The updates :meth:`held_until_s` allowed to skip happened, the last at ``last_t_s``: what
@@ -443,7 +448,7 @@ class Autopilot:
             return
         w = est.rates_b
         still = abs(est.vel_ned[2]) < 0.25 and math.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2) < math.radians(20)
-        low_thrust = self._thrust_n < 0.7 * self._weight_n or self.mode is FlightMode.LAND
+        low_thrust = self._thrust_n < LAND_DETECT_THRUST_FRAC * self._weight_n or self.mode is FlightMode.LAND
         if near_ground and still and low_thrust and self.mode in (FlightMode.LAND, FlightMode.HOLD,
                                                                    FlightMode.POSITION, FlightMode.OFFBOARD):
             # in LAND the controller keeps pushing down: require the reference to be below the vehicle

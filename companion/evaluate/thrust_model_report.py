@@ -192,6 +192,7 @@ def curve_job(args: tuple[str, str]) -> dict[str, Any]:
         "scale_true": CURVE_SCALE, "scale_used": model[0], "fac_used": model[1], "applications": len(applied),
         "early_max": e_max, "early_rms": e_rms, "late_max": l_max, "late_rms": l_rms,
         "contacts": len(contacts), "contacts_after_landing": sum(1 for t in contacts if landing and t >= landing[0]),
+        "contacts_after_minute": sum(1 for t in contacts if t - r.t_flight_s > LEARN_S),
         "collisions": sum(e.type is EventType.COLLISION for e in ev),
         "weight_n": sup.mg, "f_c_floor_n": max(sup.f_c_n), "f_c_n": max(sup.noise.f_c_n),
         "sigma_n": max(sup.noise.sigma_ned), "f_contact_n": sup.f_contact_n,
@@ -247,20 +248,23 @@ def markdown(scale_rows: list[dict[str, Any]], curve_rows: list[dict[str, Any]],
           f"minute of flight, and after {LEARN_S:.0f} s. `report`: the file's model kept (the learner only "
           "reports), for comparison.", "",
           "| airframe | policy | THR_MDL_FAC file → true | model used at the end (scale, fac) | applications | "
-          "max error, 1st minute | RMS, 1st minute | max error after | RMS after | contacts | after landing | "
-          "collisions |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "max error, 1st minute | RMS, 1st minute | max error after | RMS after | contacts | after a minute | "
+          "after landing | collisions |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in curve_rows:
         L.append(f"| {r['vehicle']} | {r['apply']} | {r['fac_file']:.2f} → {r['fac_true']:.2f} | "
                  f"{r['scale_used']:.3f}, {r['fac_used']:.2f} | {r['applications']} | "
                  f"{_f(r['early_max'], 100)} % | {_f(r['early_rms'], 100)} % | {_f(r['late_max'], 100)} % | "
-                 f"{_f(r['late_rms'], 100)} % | {r['contacts']} | {r['contacts_after_landing']} | "
+                 f"{_f(r['late_rms'], 100)} % | {r['contacts']} | {r['contacts_after_minute']} | "
+                 f"{r['contacts_after_landing']} | "
                  f"{r['collisions']} |")
     auto = [r for r in curve_rows if r["apply"] == "auto"]
     ok_err = all(r["late_max"] < ERROR_BAR_FRAC for r in auto)
     ok_contacts = all(r["contacts"] == 0 for r in auto)
+    ok_late = all(r["contacts_after_minute"] == 0 for r in auto)
     L += ["", f"Learned, every airframe under {ERROR_BAR_FRAC:.0%} after a minute: **{'yes' if ok_err else 'no'}**; "
-          f"no contact on any airframe: **{'yes' if ok_contacts else 'no'}**.", "",
+          f"no contact after the first minute on any airframe: **{'yes' if ok_late else 'no'}**; none at all: "
+          f"**{'yes' if ok_contacts else 'no'}**.", "",
           "### Thresholds that follow the vehicle", "",
           "The configured thresholds (`f_c_n` 0.6 N, `f_contact_n` 0.4 N) raised to the vehicle's weight "
           "(`collision_weight_frac` 3 %, `contact_weight_frac` 2 %) and `f_c` to 5 x the RMS of the band-passed "

@@ -82,3 +82,21 @@ def test_in_offboard_the_next_event_is_the_loss_check() -> None:
     assert ap.set_mode(FlightMode.OFFBOARD, 1.18, _est(1.18)).name == "ACCEPTED"
     # THEN the simulator is told to come back within the loss check's period, not the loop's 0.1 s
     assert ap.next_event_t_s(1.18) == pytest.approx(1.18 + OFFBOARD_CHECK_PERIOD_S)
+
+
+def test_updates_are_held_only_where_they_would_change_nothing() -> None:
+    C = np.zeros(C_LEN)
+    # disarmed on the ground: for ever
+    assert _autopilot().held_until_s(_est(0.0)) == float("inf")
+    # hovering in HOLD at 1 m: until the next position-loop tick
+    ap = _hovering()
+    ap.update(_est(0.0), C)
+    assert ap.held_until_s(_est(0.0)) == pytest.approx(ap.pos_period_s)
+    # landing: held high above the ground, not where the land detector counts
+    low = EstimatedState(0.0, np.array([0.0, 0.0, -0.3]), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3))
+    assert ap.land(0.0, _est(0.0)).name == "ACCEPTED"
+    assert ap.held_until_s(_est(0.0)) == pytest.approx(ap.pos_period_s)
+    assert ap.held_until_s(low) == float("-inf")
+    # in OFFBOARD never (its setpoint-loss timer, climb-rate control)
+    ap.mode = FlightMode.OFFBOARD
+    assert ap.held_until_s(_est(0.0)) == float("-inf")

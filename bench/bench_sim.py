@@ -239,24 +239,30 @@ def machine_reference_us(n: int = 300) -> float:
 
 # ------------------------------------------------------------------------------ part 3: cost per step
 def step_costs(scenario: Scenario) -> dict[str, Any]:
-    """Time every ``Simulator.advance`` block and the compiled kernel inside it; report per physics step,
-    classified by sub-steps and contact (a block is a run of steps between two IMU samples or ticks)."""
+    """Time every ``Simulator.advance`` call and the compiled kernel inside it; report per physics step,
+    classified by sub-steps and contact (a call runs the steps up to the next IMU sample, or, headless,
+    up to the next autopilot event)."""
     sim = Simulator(scenario)
     sim.step()  # compile / load the kernel
     n_total = round((scenario.duration_s - sim.dt_s) / sim.dt_s)
     rec: list[tuple[int, float, float, int, bool]] = []  # steps, block ns, kernel ns, max sub-steps, contact
     last = [0, 0]
     real_block = integrator.run_block
+    real_blocks = integrator.run_blocks
 
-    def timed_block(*args: Any) -> int:
-        t0 = time.perf_counter_ns()
-        r = real_block(*args)
-        last[0] = time.perf_counter_ns() - t0
-        last[1] = r
-        return r
+    def timed(real: Callable[..., int]) -> Callable[..., int]:
+        def call(*args: Any) -> int:
+            t0 = time.perf_counter_ns()
+            r = real(*args)
+            last[0] = time.perf_counter_ns() - t0
+            last[1] = r
+            return r
+        return call
 
-    # the Simulator looks integrator.run_block up on the module at every call; swap it for the timer, then restore
-    integrator.run_block = timed_block
+    # the Simulator looks the kernel's entry points (one block; several held together) up on the module at
+    # every call; swap them for timers, then restore
+    integrator.run_block = timed(real_block)
+    integrator.run_blocks = timed(real_blocks)
     try:
         done = 0
         truth = sim.truth
@@ -272,6 +278,7 @@ def step_costs(scenario: Scenario) -> dict[str, Any]:
         sim.finish()
     finally:
         integrator.run_block = real_block
+        integrator.run_blocks = real_blocks
 
     steps = np.array([r[0] for r in rec], dtype=float)
     step_us = np.array([r[1] for r in rec]) / 1e3 / steps

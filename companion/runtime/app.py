@@ -110,6 +110,9 @@ STUCK_MOTION = 1e-3  # quaternion components / metres: the autopilot's own estim
 INPUT_LAG_SLACK = 0.1  # the lag pays back 10 % faster than the pace, so arrival jitter never adds up
 INPUT_FRESH_S = 0.05
 PACE_LIMITS = (0.02, 50.0)  # wall s per vehicle s the pace is clamped to (a simulator at 1/50x .. 50x)
+# the pace is measured only over windows in which the loop kept up (no wake-up this late, no input lag): a loop
+# that falls behind processes the vehicle's time slower than it passes, and would take that for the pace
+PACE_QUIET_LAG_MS = 30.0
 LOOP_STALL_MS = 50.0  # a loop wake-up this late is a fault event (the first 10, then every 100th; all counted)
 
 
@@ -240,8 +243,9 @@ class Daemon:
         self._gap_ref = -math.inf  # the last setpoint sent while the companion flies (send-gap measurement)
         self._lag_ref: tuple[float, float] | None = None  # (wall, vehicle time) of the previous IMU sample
         self._input_lag_s = 0.0
-        self._pace = 1.0  # wall seconds per vehicle second (1 in real time)
+        self._pace: float | None = None  # wall seconds per vehicle second (1 in real time); None: not yet measured
         self._pace_ref: tuple[float, float] | None = None
+        self._pace_window_lag_ms = 0.0  # the loop's latest wake-up in the current pace window
         self._mode_task: asyncio.Task[None] | None = None
         self._config_task: asyncio.Task[None] | None = None
         self._next_request_wall = 0.0
@@ -516,9 +520,10 @@ class Daemon:
         lag, an earlier one (a queue draining) pays it back; never below 0."""
         ref = self._lag_ref
         self._lag_ref = (now, t_s)
-        if ref is None or not 0.0 < t_s - ref[1] < 1.0:  # first, reordered, or across a dropout: no pace to judge
-            return self._input_lag_s
-        lag = self._input_lag_s + (now - ref[0]) - (1.0 + INPUT_LAG_SLACK) * self._pace * (t_s - ref[1])
+        pace = self._pace
+        if ref is None or pace is None or not 0.0 < t_s - ref[1] < 1.0:
+            return self._input_lag_s  # first, reordered, across a dropout, or the pace not known yet: not judged
+        lag = self._input_lag_s + (now - ref[0]) - (1.0 + INPUT_LAG_SLACK) * pace * (t_s - ref[1])
         self._input_lag_s = lag = lag if lag > 0.0 else 0.0
         if lag * 1e3 > self.stats.input_lag_max_ms:
             self.stats.input_lag_max_ms = lag * 1e3
@@ -532,9 +537,12 @@ class Daemon:
             return
         if ref is None or t < ref[1]:
             self._pace_ref = (now, t)
+            self._pace_window_lag_ms = 0.0
         elif t - ref[1] >= RATE_CHECK_MIN_VEHICLE_S:
-            self._pace = min(PACE_LIMITS[1], max(PACE_LIMITS[0], (now - ref[0]) / (t - ref[1])))
+            if self._pace_window_lag_ms < PACE_QUIET_LAG_MS and self._input_lag_s * 1e3 < PACE_QUIET_LAG_MS:
+                self._pace = min(PACE_LIMITS[1], max(PACE_LIMITS[0], (now - ref[0]) / (t - ref[1])))
             self._pace_ref = (now, t)
+            self._pace_window_lag_ms = 0.0
 
     def _check_stuck(self, s: ImuSample) -> None:
         """A frozen IMU repeats its values exactly; a real sensor's noise never does, but an ideal simulated
@@ -987,6 +995,8 @@ class Daemon:
                 return
             lag_ms = max(0.0, (loop.time() - t0 - LOOP_LAG_PERIOD_S) * 1e3)
             self.stats.loop_lag_recent_ms.append(lag_ms)
+            if lag_ms > self._pace_window_lag_ms:
+                self._pace_window_lag_ms = lag_ms
             if lag_ms > self.stats.loop_lag_max_ms:
                 self.stats.loop_lag_max_ms = lag_ms
             if lag_ms >= LOOP_STALL_MS:

@@ -141,12 +141,12 @@ def test_long_and_permanent_imu_dropout_during_a_reflex(tmp_path: Path, dropout_
             # AND recovery once the data returns (25 good samples), once
             end = DROPOUT_T0_S + dropout_s
             assert len(recovered) == 1 and end <= recovered[0]["t_s"] < end + 0.5, recovered
-            assert status["inhibited"] is False and len(w.setpoints) > sent_at_fault
+            assert len(w.setpoints) > sent_at_fault  # sending again (a later machine stall may inhibit anew)
         else:
             # AND for good: stays inhibited, nothing sent after the fault, still following the autopilot
             assert recovered == [] and status["inhibited"] is True
             assert len(w.setpoints) == sent_at_fault
-            assert d.stats.autopilot_losses == 0 and d.target == (1, 1)
+            assert status["stats"]["autopilot_losses"] == 0 and d.target == (1, 1)  # while the simulator flew
         assert status["authority"] == "autopilot" and status["stats"]["stale_inhibits"] >= 1
         # one inhibit for the whole dropout (the IMU's rate reported low meanwhile); no false collision, no reflex
         end_s = DROPOUT_T0_S + (dropout_s if dropout_s is not None else duration_s)

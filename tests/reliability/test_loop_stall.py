@@ -105,8 +105,10 @@ def test_a_200ms_blocking_call_in_the_loop_is_reported_and_nothing_stale_is_sent
                 # WHEN a call blocks the daemon's event loop for 200 ms (scheduled like any callback)
                 out["t_v"] = d._t()
                 out["t0"] = time.monotonic()
+                before = {id(e) for e in w.events}  # a loaded machine may have stalled the loop already
                 asyncio.get_running_loop().call_soon(time.sleep, STALL_S)
-                out["stall"] = await w.wait(is_("fault", fault="loop_stall"), 10.0)
+                out["stall"] = await w.wait(lambda e: is_("fault", fault="loop_stall")(e) and id(e) not in before,
+                                            10.0)
                 out["status"] = d.status()
                 assert await sim.wait(60.0) == 0
         finally:

@@ -251,10 +251,11 @@ class Pipeline:
                     or imu.t_s - self._gate_t >= LEARN_GATE_PERIOD_S):
                 self._update_learning_gate(imu.t_s, events)
             fit = calib.due
-            if (fit is not None and self._apply and self._flying and self._model_restart_t == math.inf
-                    and sup.thrust_model_changing()):
+            if (fit is not None and self._apply and self._flying and calib.steady
+                    and self._model_restart_t == math.inf and sup.thrust_model_changing()):
                 # the learned rotor model, applied to both estimators (logged and reported by the calibrator);
-                # the force steps by the bias it removes, which the supervisor does not take for a force
+                # the force steps by the bias it removes, which the supervisor does not take for a force. Only
+                # while the vehicle is steady: the supervisor's slow states restart from the force of that moment
                 calib.model_applied(imu.t_s, fit, self.estimator.modelled_thrust_n)
                 self.estimator.set_thrust_model(fit.scale, fit.fac)
                 self.raw.set_thrust_model(fit.scale, fit.fac)

@@ -195,3 +195,27 @@ def test_report_policy_leaves_the_model_alone() -> None:
     assert any(c.kind is CalibrationKind.THRUST_MODEL for c in cal)
     assert not any(c.kind is CalibrationKind.THRUST_MODEL_APPLIED for c in cal)
     assert h.pipeline.estimator.thrust_model == (1.0, 0.0)
+
+
+def test_a_new_curve_remaps_the_motor_lag_state_without_a_transient() -> None:
+    # GIVEN a motor channel with lag, settled on outputs mapped through the file's curve
+    from companion.core.estimation.inputs import InputChannel, MotorMap, motor_allocation
+
+    veh = load_vehicle("x500-3kg")
+    ch = InputChannel(motor_allocation(veh), veh.tau_up_s, veh.tau_down_s, lag=True, max_pending=8)
+    ch.fac = veh.thrust_model_factor
+    mm = MotorMap(veh)
+    outs = (0.42, 0.38, 0.45, 0.40)
+    cmd = mm.commands(outs)
+    assert cmd is not None
+    ch.push(0.0, cmd)
+    ch.start(0.0)
+    ch.advance(0.0, 1.0)
+    # WHEN the curve changes (THR_MDL_FAC 0.65 -> 0.3) with the same outputs held
+    ch.remap_curve(0.3, veh.omega_min_rad_s, veh.omega_max_rad_s)
+    w = ch.advance(1.0, 1.001)
+    # THEN the very next interval's wrench is the new curve's at those outputs: no motor-lag transient
+    new = np.array([rotor_map.omega_from_output(s, 0.3, veh.omega_min_rad_s, veh.omega_max_rad_s) for s in outs])
+    np.testing.assert_allclose(w, veh.allocation_matrix() @ new**2, rtol=1e-9, atol=1e-12)
+    ch.remap_curve(0.3, veh.omega_min_rad_s, veh.omega_max_rad_s)  # idempotent (a shared channel)
+    np.testing.assert_allclose(ch.advance(1.001, 1.002), w, rtol=1e-12)

@@ -40,6 +40,9 @@ from companion.core.frames import G_M_S2, Mat3, Vec3
 
 log = logging.getLogger(__name__)
 OPERATING_RANGE = (0.7, 1.3)  # of the recent mean output: where a learned curve must agree with the applied one
+# a difference this many times apply_min_change is applied without waiting apply_confirm_s (gusts make the fit
+# wander by about apply_min_change, not by several times it)
+LARGE_CHANGE_RATIO = 2.0
 
 
 class _Phase(Enum):
@@ -65,6 +68,7 @@ class ThrustScaleCalibrator:
         self.applied_fac = fac
         self.learning_gate = False  # the owner (the pipeline) opens it while the force cannot be a contact
         self.due: ThrustModelFit | None = None  # a confident fit that differs from the applied model
+        self.steady = False  # the phase detector's "still" (not accelerating, slow rates, level): apply then
         self._gate_t = -math.inf  # when the gate (and the sample checks) last opened
         self._gated = False
         self._last_apply_t = -math.inf
@@ -98,6 +102,7 @@ class ThrustScaleCalibrator:
         fit (its uncommitted samples are dropped)."""
         self._smooth = None
         self._phase = _Phase.NONE
+        self.steady = False
         self._clear()
         if self.learner is not None:
             self.learner.restart_filter()
@@ -164,8 +169,9 @@ class ThrustScaleCalibrator:
                 self._differs_since = t_s
         else:
             self._differs_since = -1.0
-        if (self._differs_since >= 0.0 and t_s - self._differs_since >= lp.apply_confirm_s
-                and t_s - self._last_apply_t >= lp.apply_period_s):
+        confirmed = self._differs_since >= 0.0 and (t_s - self._differs_since >= lp.apply_confirm_s
+                                                    or change > LARGE_CHANGE_RATIO * lp.apply_min_change)
+        if confirmed and t_s - self._last_apply_t >= lp.apply_period_s:
             self.due = fit
         else:
             self.due = None
@@ -223,6 +229,7 @@ class ThrustScaleCalibrator:
             and R[8] > self._cos_tilt
             and (speed2 is None or speed2 < self._speed2)
         )
+        self.steady = still
         ratio = thrust_n / self._weight
         if still and p.min_hover_thrust_ratio <= ratio <= p.max_hover_thrust_ratio:
             phase = _Phase.HOVER

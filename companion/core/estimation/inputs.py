@@ -138,6 +138,7 @@ class InputChannel:
         "_tau_down",
         "_tau_up",
         "dropped",
+        "fac",
         "held_cmd",
         "held_t",
         "held_w",
@@ -169,6 +170,32 @@ class InputChannel:
         self._q_h = math.nan  # the piece length _q_up / _q_down were computed for
         self._q_up = self._q_down = 1.0  # 1 - e^{-h/tau} up and down (1 for tau = 0)
         self.scale = 1.0  # a thrust-model scale applied on top of B (set_scale)
+        self.fac = math.nan  # the output curve its rotor speeds were mapped through (motor outputs; remap_curve)
+
+    def remap_curve(self, fac: float, omega_min_rad_s: float, omega_max_rad_s: float) -> None:
+        """The speeds held, queued and in the lag state were mapped from outputs through ``self.fac``: map them
+        again through ``fac`` (the outputs unchanged), so that a learned curve applies without a transient of
+        the modelled motor lag; the wrenches are recomputed. Idempotent (a shared channel is remapped once)."""
+        old = self.fac
+        if fac == old or math.isnan(old):
+            self.fac = fac
+            return
+
+        def remap(om: float) -> float:
+            if not om > 0.0:
+                return 0.0
+            return rotor_map.omega_from_output(rotor_map.output_from_omega(om, old, omega_max_rad_s), fac,
+                                               omega_min_rad_s, omega_max_rad_s)
+
+        self.fac = fac
+        self.omega = [remap(om) for om in self.omega]
+        self.held_cmd = tuple(remap(om) for om in self.held_cmd)
+        self.held_w = self.wrench_of(self.held_cmd)
+        pend = []
+        for t, cmd, _ in self.pending:
+            c = tuple(remap(om) for om in cmd)
+            pend.append((t, c, self.wrench_of(c)))
+        self.pending = deque(pend)
 
     def set_scale(self, scale: float) -> None:
         """Multiply the allocation (and the held and queued wrenches) so that it is ``scale`` x the ``B`` it was

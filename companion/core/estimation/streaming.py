@@ -152,6 +152,8 @@ class StreamingEstimator:
         self._motors = InputChannel(B_m, tau_up, tau_down, p.motor_lag, g.max_pending) if B_m is not None else None
         self._setpoint = InputChannel(B_s, tau_up, tau_down, p.motor_lag, g.max_pending) if B_s is not None else None
         self._motor_map = MotorMap(vehicle)
+        if self._motors is not None:
+            self._motors.fac = float(vehicle.thrust_model_factor)  # the curve its speeds are mapped through
         self._model_ratio = 1.0  # a learned thrust model's scale / params.thrust_scale (set_thrust_model)
         self.torque_known = p.input_model is not InputModel.SETPOINT
         _identity: Quat = (1.0, 0.0, 0.0, 0.0)
@@ -710,6 +712,9 @@ class StreamingEstimator:
         for ch in (self._motors, self._setpoint):
             if ch is not None:
                 ch.set_scale(self._model_ratio)
+        if self._motors is not None:
+            v = self.vehicle
+            self._motors.remap_curve(fac, v.omega_min_rad_s, v.omega_max_rad_s)
         if self._calib is not None:
             self._calib.set_model(scale, fac)
 

@@ -90,8 +90,8 @@ class ThrustModelLearner:
         self._lp: list[float] | None = None  # low-passed y, phi2, phi1
         self._pending: deque[tuple[float, float, float, float]] = deque()  # (dt, y, phi2, phi1) not yet fitted
         self._pending_s = 0.0
-        self._res2 = 0.0  # EW mean of the squared residual (weight fractions)
-        self._res_w = 0.0
+        self._syy = 0.0  # discounted sum of w y^2 (with A and b: the fit's residual sum of squares)
+        self._res_w = 0.0  # discounted sum of w
         self._data_s = 0.0
         self._n = 0
         self._theta = self._th0
@@ -144,9 +144,7 @@ class ThrustModelLearner:
         p = self.params
         lam = math.exp(-dt_s / p.forget_s)
         w = dt_s / p.lowpass_s
-        # residual of the current fit before this sample enters it
-        r = y - (self._theta[0] * f2 + self._theta[1] * f1)
-        self._res2 = lam * self._res2 + w * r * r
+        self._syy = lam * self._syy + w * y * y
         self._res_w = lam * self._res_w + w
         self._a11 = lam * self._a11 + w * f2 * f2
         self._a12 = lam * self._a12 + w * f2 * f1
@@ -158,9 +156,17 @@ class ThrustModelLearner:
         self._solve()
         self._op = (f2, f1, y)
 
+    def _residual(self) -> float:
+        """RMS of the fit's residual over the discounted data: ``(S_yy - 2 theta.b + theta.A.theta) / S_w``."""
+        if not self._res_w > 0.0:
+            return 0.0
+        c2, c1 = self._theta
+        rss = (self._syy - 2.0 * (c2 * self._b1 + c1 * self._b2)
+               + c2 * c2 * self._a11 + 2.0 * c2 * c1 * self._a12 + c1 * c1 * self._a22)
+        return math.sqrt(max(rss, 0.0) / self._res_w)
+
     def _sigma(self) -> float:
-        res = math.sqrt(self._res2 / self._res_w) if self._res_w > 0.0 else 0.0
-        return max(self.params.fit_noise_frac, res)
+        return max(self.params.fit_noise_frac, self._residual())
 
     def _solve(self) -> None:
         inv_s2 = 1.0 / self._sigma() ** 2
@@ -198,7 +204,7 @@ class ThrustModelLearner:
         pred = c2 * f2 + c1 * f1
         var_pred = f2 * f2 * p11 + 2.0 * f2 * f1 * p12 + f1 * f1 * p22
         hover_sigma = math.sqrt(max(var_pred, 0.0)) / pred if pred > 0.0 else math.inf
-        res = math.sqrt(self._res2 / self._res_w) if self._res_w > 0.0 else 0.0
+        res = self._residual()
         fac = c2 / scale
         if not 0.0 <= fac <= 1.0:
             # outside the family rotor_map can apply: the nearest shape, scaled to the same thrust at the

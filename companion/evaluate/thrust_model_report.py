@@ -303,7 +303,8 @@ hides a real push. Two parts of `companion/core/estimation` deal with it:
   the moments before a contact is detected or a touchdown, are dropped); the
   vehicle file's curve is a prior that is never forgotten (1-sigma 0.2 on the scale, 0.1 on the factor), so a
   direction the flight has not excited (hover only: the shape) stays at the file's value instead of winding
-  up. The fit comes with its 1-sigma (scale, factor, and the thrust predicted at the operating point) and its
+  up. The fit comes with its 1-sigma (scale, factor, and the thrust predicted at the operating point; the
+  noise taken as the larger of 1 % of the weight and the fit's residual over the discounted data) and its
   residual. It runs on the calibrator's 100 Hz sub-sampled stream of the user estimator (its drag model and
   lever arm), off the per-sample path; the outputs behind the modelled, lagged rotor speeds are recovered
   through the curve in use.
@@ -327,9 +328,12 @@ somewhere on the outputs in use (0.7–1.3 x the recent mean output).
 - `auto` (the default): a fit that is confident (1-sigma of the thrust at the operating point at most 1 %,
   at least 1 s of data) and has differed from the model in use by more than 3 % (`scale_tolerance`) on the
   outputs in use for 2 s (`apply_confirm_s`: the slow vertical force of gusts makes the fit wander by a few
-  per cent for seconds) is applied by the pipeline to both estimators at once (the motor map's THR_MDL_FAC
-  and the allocation's scale, `StreamingEstimator.set_thrust_model`), at most every 2 s, and never while an
-  impact is being measured; it is logged (INFO) and reported (`thrust_model_applied`). The force steps by
+  per cent for seconds; a difference over twice that is not waited for) is applied by the pipeline to both
+  estimators at once (the motor map's THR_MDL_FAC and the allocation's scale,
+  `StreamingEstimator.set_thrust_model`; the rotor speeds held, queued and in the motor-lag state are mapped
+  again through the new curve, so the modelled lag makes no transient), at most every 2 s, only while the
+  vehicle is steady (the hover detector's "still") and never while an impact is being measured; it is logged
+  (INFO) and reported (`thrust_model_applied`). The force steps by
   the bias removed: the supervisor neither detects nor tracks contacts for the next 50 ms (five time
   constants of its detection filter), then restarts its baseline, slow filters and wind estimate from the
   detection filter, as after a take-off (`Supervisor.thrust_model_changing` / `thrust_model_changed`);

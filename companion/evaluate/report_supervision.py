@@ -245,11 +245,13 @@ def _markdown(rows: list[dict[str, Any]], runs: list[Fig7Run], conf: dict, scen:
                  f"{_fmt(f.get('delay_imu_periods', math.nan), 1, 2)} | "
                  f"{_fmt(f.get('normal_error_deg', math.nan), 1, 2)} | "
                  f"{_fmt(abs(f.get('plane_distance_error_m', math.nan)), 100, 2)} | {f.get('surface_class', '–')} |")
-    L += ["", "\"During a contact\": collision events inside a truth contact episode that began below 0.3 m/s "
-          "(a vehicle leaning on the wall and knocking it again) — real impacts, not false alarms. Monitoring "
-          "only, the autopilot keeps pushing and the vehicle tumbles along the wall: one impact of that chatter "
-          "is matched ~25 ms early to a knock just before it and counts as missed. With a reflex (the product's "
-          "normal operation) every impact is one event.", "",
+    L += ["", "\"During a contact\": collision events not matched to a truth impact (the truth merges knocks "
+          "closer than the re-arm time into one impact) but inside a truth contact episode with the wall — real "
+          "knocks, not false alarms. Monitoring only, the autopilot keeps pushing and the vehicle tumbles along "
+          "the wall, bouncing on its arm tips every 20–30 ms: every knock is its own collision event (every "
+          "impact its own event; the impact sweep below scores them one by one against the truth's contact "
+          "episodes). With a reflex (the product's normal operation) there is no tumble: one event per impact.",
+          "",
           "With friction (μ 0.35 on polycarbonate) the collision force is not normal to the wall; the "
           "normal error then reflects the friction cone, not the estimator. The autopilot alone keeps "
           "pushing into the wall and eventually tips over (the paper: \"without a reaction the vehicle "

@@ -110,9 +110,9 @@ STUCK_MOTION = 1e-3  # quaternion components / metres: the autopilot's own estim
 INPUT_LAG_SLACK = 0.1  # the lag pays back 10 % faster than the pace, so arrival jitter never adds up
 INPUT_FRESH_S = 0.05
 PACE_LIMITS = (0.02, 50.0)  # wall s per vehicle s the pace is clamped to (a simulator at 1/50x .. 50x)
-# the pace is measured only over windows in which the loop kept up (no wake-up this late, no input lag): a loop
-# that falls behind processes the vehicle's time slower than it passes, and would take that for the pace
-PACE_QUIET_LAG_MS = 30.0
+# the pace is measured only over windows in which the loop kept up (no loop stall, LOOP_STALL_MS, and no input lag
+# as large): a loop that falls behind processes the vehicle's time slower than it passes, and would take that for
+# the pace (a 50 ms stall in a window of >= 1 s moves it by <= 5 %, within INPUT_LAG_SLACK)
 LOOP_STALL_MS = 50.0  # a loop wake-up this late is a fault event (the first 10, then every 100th; all counted)
 
 
@@ -539,7 +539,7 @@ class Daemon:
             self._pace_ref = (now, t)
             self._pace_window_lag_ms = 0.0
         elif t - ref[1] >= RATE_CHECK_MIN_VEHICLE_S:
-            if self._pace_window_lag_ms < PACE_QUIET_LAG_MS and self._input_lag_s * 1e3 < PACE_QUIET_LAG_MS:
+            if self._pace_window_lag_ms < LOOP_STALL_MS and self._input_lag_s * 1e3 < LOOP_STALL_MS:
                 self._pace = min(PACE_LIMITS[1], max(PACE_LIMITS[0], (now - ref[0]) / (t - ref[1])))
             self._pace_ref = (now, t)
             self._pace_window_lag_ms = 0.0

@@ -101,7 +101,9 @@ def test_a_200ms_blocking_call_in_the_loop_is_reported_and_nothing_stale_is_sent
             async with sim:
                 # GIVEN the companion flying the stop reflex's hold (OFFBOARD)
                 await w.wait(is_("reflex"), 60.0)
-                await until(lambda: d.authority is Authority.COMPANION and d._t() >= 4.0, 30.0)
+                # (and the stream's pace measured: input is judged against it)
+                await until(lambda: d.authority is Authority.COMPANION and d._t() >= 4.0 and d._pace is not None,
+                            30.0)
                 # WHEN a call blocks the daemon's event loop for 200 ms (scheduled like any callback)
                 out["t_v"] = d._t()
                 out["t0"] = time.monotonic()

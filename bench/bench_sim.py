@@ -247,7 +247,6 @@ def step_costs(scenario: Scenario) -> dict[str, Any]:
     n_total = round((scenario.duration_s - sim.dt_s) / sim.dt_s)
     rec: list[tuple[int, float, float, int, bool]] = []  # steps, block ns, kernel ns, max sub-steps, contact
     last = [0, 0]
-    real_block = integrator.run_block
     real_blocks = integrator.run_blocks
 
     def timed(real: Callable[..., int]) -> Callable[..., int]:
@@ -261,7 +260,6 @@ def step_costs(scenario: Scenario) -> dict[str, Any]:
 
     # the Simulator looks the kernel's entry points (one block; several held together) up on the module at
     # every call; swap them for timers, then restore
-    integrator.run_block = timed(real_block)
     integrator.run_blocks = timed(real_blocks)
     try:
         done = 0
@@ -277,7 +275,6 @@ def step_costs(scenario: Scenario) -> dict[str, Any]:
             done += k
         sim.finish()
     finally:
-        integrator.run_block = real_block
         integrator.run_blocks = real_blocks
 
     steps = np.array([r[0] for r in rec], dtype=float)

@@ -152,6 +152,8 @@ class Simulator:
         self.pre_step_hooks: list[Callable[[Simulator], None]] = []  # before every step (forces 1-step blocks)
         self.step_listeners: list[Callable[[float, np.ndarray], None]] = []  # (t_start, omega_cmd) per step
         self._cmd_hist = np.zeros((MAX_BLOCK_STEPS, v.n_rotors))
+        self._one_block = np.zeros(1, dtype=np.int64)  # a single block's steps and tail, for run_blocks
+        self._one_tail = np.zeros(1, dtype=np.int64)
         self._scratch: np.ndarray | None = None
         self.last_imu: SimImuSample | None = None
         self.max_substeps_used = 1
@@ -361,8 +363,10 @@ class Simulator:
         cmd = self._cmd_hist if self._cmd_hist.shape[0] >= n else np.zeros((n, self.vehicle.n_rotors))
         self._cmd_hist = cmd
         # the kernel adds this block's IMU integrals straight into the IMU model's accumulator
-        max_sub = integrator.run_block(self.model, self.state, t0, self.dt_s, n, att, rate, rows, row0, cmd,
-                                       imu_rows, est_rows, tail)
+        self._one_block[0] = n
+        self._one_tail[0] = tail
+        max_sub = integrator.run_blocks(self.model, self.state, self.step_index, self.dt_s, self._one_block, att,
+                                        rate, rows, row0, cmd, imu_rows, est_rows, self._one_tail, est_rows.shape[0])
         self.step_index += n
         if truth is not None:
             truth.commit(n)

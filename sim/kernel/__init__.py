@@ -11,7 +11,7 @@ Everything is plain float64 arrays so numba can compile it; set ``NUMBA_DISABLE_
 ordinary Python. The compiled functions are cached on disk (``cache=True``).
 
 numba's cache checks only the file a function is written in, not the files of the functions it calls:
-a cached ``integrator.run_block`` would keep an old ``contacts.contact_forces`` compiled into it. So on
+a cached ``integrator.run_blocks`` would keep an old ``contacts.contact_forces`` compiled into it. So on
 import the sources of this package are hashed together; when the hash differs from the one recorded
 beside the cache, every kernel function's cache is flushed and compiles afresh once (~20 s).
 """

@@ -4,7 +4,7 @@
 motors (exact first-order lag, saturation) and the rigid body (``sim.kernel.vehicle``) with its
 contacts (``sim.kernel.contacts``), integrated by velocity-Verlet (leapfrog) sub-steps: symplectic
 for the position-dependent contact forces, so a stiff impact gains no energy; the rates' second half
-kick is implicit in the gyroscopic term. ``run_block`` runs ``nsteps`` of them with the control vector
+kick is implicit in the gyroscopic term. ``run_blocks`` runs blocks of them with the control vector
 held and writes the truth rows and the IMU integrals.
 
 The per-step outputs Y (``sim.kernel.layout.Y_*``) are the step's integrals (trapezoid over the sub-steps).
@@ -53,8 +53,8 @@ from sim.kernel.rotation import mat3_vec_into, noisy_quat, quat_integrate
 from sim.kernel.sensors import estimate, imu_sample
 from sim.kernel.vehicle import DERIV_SCRATCH_LEN, rigid_body_derivatives, specific_force_at_imu
 
-TAIL_IMU_SAMPLE = 16  # run_block's tail: the IMU sample completes with this block
-TAIL_EST_PLAN = 15  # run_block's tail: the estimate's draw plan (sim.kernel.sensors.EST_*)
+TAIL_IMU_SAMPLE = 16  # a block's tail: the IMU sample completes with this block
+TAIL_EST_PLAN = 15  # a block's tail: the estimate's draw plan (sim.kernel.sensors.EST_*)
 STEP_SCRATCH_LEN = 36  # floats of scratch a physics step needs besides the derivatives
 
 
@@ -209,7 +209,7 @@ def _steps_and_tail(P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, S, X
                     m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias, accel_bias, sample, est,
                     t0, dt, nsteps, att_noise, rate_noise, truth, row0, cmd_hist, imu_noise, est_noise, tail,
                     qe, R, R2, W) -> int:
-    """The body of a block (see :func:`run_block`) on the unpacked views; returns the largest sub-step count."""
+    """One block (see :func:`run_blocks`) on the unpacked views; returns the largest sub-step count."""
     n = rotor_pos.shape[0]
     inv = 1.0 / dt
     max_sub = 1
@@ -247,40 +247,6 @@ def _steps_and_tail(P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, S, X
 
 
 @njit(cache=True)
-def run_block(
-    model: np.ndarray,
-    state: np.ndarray,
-    t0: float,
-    dt: float,
-    nsteps: int,
-    att_noise: np.ndarray,
-    rate_noise: np.ndarray,
-    truth: np.ndarray,
-    row0: int,
-    cmd_hist: np.ndarray,
-    imu_noise: np.ndarray,
-    est_noise: np.ndarray,
-    tail: int,
-) -> int:
-    """``nsteps`` physics steps with the control vector held, except the attitude loop's inputs: the
-    autopilot's attitude and rate estimates are the truth plus the given noise at every step.
-
-    ``model`` and ``state`` are the packed arrays of ``sim.kernel.packing``. Writes one truth row per step
-    (``truth[row0 + k]``), adds the IMU integrals to the state's IMU accumulator and the commanded rotor
-    speeds to ``cmd_hist``; returns the largest sub-step count used. At the end, with ``TAIL_IMU_SAMPLE`` in
-    ``tail``, the IMU sample (noise rows ``imu_noise``) into the state's sample, and always the autopilot's
-    estimate, with the draw plan in ``tail``'s low bits (``sim.kernel.sensors.EST_*``, rows ``est_noise``).
-    """
-    P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, S = unpack_model(model)
-    (X, CS, E, C, f_app_ned, m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias, accel_bias, sample,
-     est) = unpack_state(model, state)
-    return _steps_and_tail(P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, S, X, CS, E, C, f_app_ned,
-                           m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias, accel_bias, sample, est,
-                           t0, dt, nsteps, att_noise, rate_noise, truth, row0, cmd_hist, imu_noise, est_noise, tail,
-                           np.empty(4), np.empty((3, 3)), np.empty((3, 3)), np.empty(step_scratch_len(Minv.shape[0])))
-
-
-@njit(cache=True)
 def run_blocks(
     model: np.ndarray,
     state: np.ndarray,
@@ -297,12 +263,18 @@ def run_blocks(
     tails: np.ndarray,
     est_rows: int,
 ) -> int:
-    """Several blocks back to back in one call, exactly as as many :func:`run_block` calls would run them
-    with the control vector held across them, the first starting at step ``step0`` (time ``step0 * dt``, as
-    the simulator counts it): block ``b`` has ``block_steps[b]`` steps and tail
-    ``tails[b]``; the attitude-loop noise rows follow each other, the IMU noise takes 4 rows per completed
-    sample and the estimate ``est_rows`` per block. The state keeps the last IMU sample and estimate.
-    Returns the largest sub-step count used."""
+    """Blocks of physics steps back to back, the first starting at step ``step0`` (time ``step0 * dt``, as
+    the simulator counts it), with the control vector held: block ``b`` has ``block_steps[b]`` steps.
+
+    Within a block the control vector is held except the attitude loop's inputs: the autopilot's attitude
+    and rate estimates are the truth plus the given noise at every step (``att_noise``, ``rate_noise``: one
+    row per step, the blocks' rows one after the other). ``model`` and ``state`` are the packed arrays of
+    ``sim.kernel.packing``. Writes one truth row per step (``truth[row0 + k]``), adds the IMU integrals to
+    the state's IMU accumulator and the commanded rotor speeds to ``cmd_hist``. At the end of block ``b``,
+    with ``TAIL_IMU_SAMPLE`` in ``tails[b]``, the IMU sample into the state's sample (4 rows of
+    ``imu_noise`` per sample taken), and always the autopilot's estimate with the draw plan in the low
+    bits of ``tails[b]`` (``sim.kernel.sensors.EST_*``; ``est_rows`` rows of ``est_noise`` per block). The
+    state keeps the last sample and estimate. Returns the largest sub-step count used."""
     P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, S = unpack_model(model)
     (X, CS, E, C, f_app_ned, m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias, accel_bias, sample,
      est) = unpack_state(model, state)

@@ -1,7 +1,7 @@
 """The sensors' arithmetic, compiled: the IMU sample at the end of its interval (averages of the kernel's
 integrals plus turn-on bias, white noise and the bias random walk) and the autopilot's state estimate
 (the truth plus white noise, the attitude as a small body-frame rotation). ``sim.sensors`` holds the
-models (profiles, sigmas, the pre-drawn noise); ``run_block`` calls these at the end of a block, so a
+models (profiles, sigmas, the pre-drawn noise); ``integrator.run_blocks`` calls these at the end of a block, so a
 block costs one compiled call.
 
 Sensor constants are a block of the packed model (``S_*``), their outputs part of the packed state.

@@ -66,7 +66,7 @@ def _run(sc: Scenario, listen: bool, duration_s: float) -> tuple[bytes, bytes, i
 
     def counted(*args):  # type: ignore[no-untyped-def]
         nonlocal calls
-        calls += 1
+        calls += len(args[4]) > 1  # block_steps: several blocks held together in this call
         return real(*args)
 
     integrator.run_blocks = counted

@@ -37,6 +37,10 @@ COM_OF_LOSS_T_S = 1.0  # the simulated PX4's offboard-loss timeout
 STALE_TIMEOUT_S = 0.1  # streams.stale_timeout_s (configs/companion/sim.toml)
 AGE_MARGIN_S = 0.03  # between the daemon's freshness check and the send, on a loaded machine
 HOGS = 3
+# under sustained starvation the daemon's input lag is relative to the stream's pace and forgets a backlog at
+# INPUT_LAG_SLACK (10 %) of the vehicle's time: a queue that grows over more than a second is judged only in
+# part (docs/RELIABILITY.md, D5). What is asserted there: the age stays within twice the stale timeout
+STARVED_AGE_S = 2 * STALE_TIMEOUT_S + AGE_MARGIN_S
 
 
 @dataclass
@@ -127,9 +131,10 @@ def test_a_200ms_blocking_call_in_the_loop_is_reported_and_nothing_stale_is_sent
     # (the lag monitor wakes every LOOP_LAG_PERIOD_S: a stall that began within a period shows that much less)
     assert (STALL_S - LOOP_LAG_PERIOD_S - 0.005) * 1e3 <= stats["loop_lag_max_ms"] <= (STALL_S + 0.3) * 1e3, stats
     assert stats["loop_stalls"] >= 1 and stats["input_lag_max_ms"] >= 0.5 * STALL_S * 1e3, stats
-    # AND the watchdog acts on the first queued sample: inhibited, control handed back before COM_OF_LOSS_T
-    stale = [e for e in w.of("fault", fault="stale_input") if e["t_s"] >= t_v]
-    assert stale and "late" in stale[0]["detail"], w.of("fault")
+    # AND the watchdog acts as the loop wakes: inhibited (on the first queued sample, "... ms late", or by the
+    # wall-clock IMU watchdog if its timer runs first), control handed back before COM_OF_LOSS_T
+    stale = [e for e in w.of("fault", fault="stale_input") if t_v <= e["t_s"] <= t_v + STALL_S + 0.05]
+    assert stale, w.of("fault")
     holds = [t for t in hold_times(tmp_path / "sim.log") if t >= t_v]
     assert holds and holds[0] - t_v < STALL_S + 0.3, holds
     assert "offboard lost" not in (tmp_path / "sim.log").read_text().lower()
@@ -200,9 +205,9 @@ def test_cpu_starvation_keeps_setpoints_fresh_and_gaps_bounded(tmp_path: Path) -
     assert out["lag_max_ms"] > 0.0 and stats["loop_lag_max_ms"] >= out["lag_max_ms"] - 1e-3
     assert (stats["loop_stalls"] > 0) == (stats["loop_lag_max_ms"] >= 50.0)
     assert len(w.of("fault", fault="loop_stall")) == min(stats["loop_stalls"], 10) or stats["loop_stalls"] > 10
-    # AND nothing built from stale input is sent, during or after the starvation
+    # AND nothing built from input older than STARVED_AGE_S is sent, during or after the starvation
     ages = setpoint_ages_s(w, wire, t0)
-    assert ages and max(ages) <= STALE_TIMEOUT_S + AGE_MARGIN_S, sorted(ages)[-5:]
+    assert ages and max(ages) <= STARVED_AGE_S, sorted(ages)[-5:]
     # AND the autopilot never went COM_OF_LOSS_T without a setpoint while the companion flew: the gaps on
     # the wire are bounded, and the daemon's own figure is the longest gap while it flew
     gap_s = wire.max_gap_s(t0 - 0.5, t1 + 0.5)

@@ -19,18 +19,19 @@ from __future__ import annotations
 import argparse
 import math
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from companion.config.vehicle import load_vehicle
+from companion.core.pipeline import PipelineConfig
 from companion.core.supervision.events import CollisionEvent, ContactEvent, EventType
 from companion.evaluate.harness import Harness
 from sim.scenario import Scenario, parse_scenario
 
-AIRFRAMES = ("paper-quad", "hummingbird", "hexa-x")
+AIRFRAMES = ("paper-quad", "hummingbird", "hexa-x", "x500-3kg")
 # (mean wind m/s, Dryden sigma m/s): calm, then the issue's 3-8 m/s with gusts growing with the wind
 WINDS: tuple[tuple[float, float], ...] = ((0.0, 0.0), (3.0, 1.0), (5.0, 1.5), (8.0, 2.0))
 GUST_LENGTH_M = 50.0
@@ -112,14 +113,24 @@ class CellRun:
     longest_false_s: float  # the longest false contact (its end minus start; nan when none)
     wind_error_m_s: float  # RMS of |wind estimate - the simulator's wind| over the second half, outside contacts
     wall_s: float
+    thrust_learning: bool = True  # the pipeline's in-flight thrust-model learner on (the default)
+
+
+def _config(thrust_learning: bool) -> PipelineConfig:
+    c = PipelineConfig()
+    if thrust_learning:
+        return c
+    ep = c.estimator_params
+    cal = replace(ep.calibration, learning=replace(ep.calibration.learning, enabled=False))
+    return replace(c, estimator_params=replace(ep, calibration=cal))
 
 
 def run_cell(vehicle: str, wind_m_s: float, sigma_m_s: float, duration_s: float, seed: int = 1,
-             pushes: bool = False) -> CellRun:
+             pushes: bool = False, thrust_learning: bool = True) -> CellRun:
     import time
 
     sc, plist = wind_scenario(vehicle, wind_m_s, sigma_m_s, duration_s, seed, pushes)
-    h = Harness(sc)
+    h = Harness(sc, _config(thrust_learning))
     sup = h.pipeline.supervisor
     winds: list[float] = []
     every = max(1, round(0.1 / h.sim.dt_s))
@@ -149,17 +160,19 @@ def run_cell(vehicle: str, wind_m_s: float, sigma_m_s: float, duration_s: float,
     werr = float(np.sqrt(np.mean(np.square(winds)))) if winds else math.nan
     return CellRun(vehicle, wind_m_s, sigma_m_s, pushes, duration_s,
                    sum(1 for e in events if isinstance(e, CollisionEvent)), len(starts), len(false), len(plist),
-                   len(detected), tuple(detected), max(durations) if durations else math.nan, werr, wall)
+                   len(detected), tuple(detected), max(durations) if durations else math.nan, werr, wall,
+                   thrust_learning)
 
 
-def _job(args: tuple[str, float, float, float, int, bool]) -> CellRun:
+def _job(args: tuple[str, float, float, float, int, bool, bool]) -> CellRun:
     return run_cell(*args)
 
 
 def sweep(minutes: float, push_minutes: float, workers: int = 2, seed: int = 1,
           airframes: tuple[str, ...] = AIRFRAMES, winds: tuple[tuple[float, float], ...] = WINDS) -> list[CellRun]:
-    jobs = [(v, w, s, 60.0 * minutes, seed, False) for v in airframes for w, s in winds]
-    jobs += [(v, w, s, 60.0 * push_minutes, seed + 1, True) for v in airframes for w, s in winds]
+    jobs = [(v, w, s, 60.0 * minutes, seed, False, True) for v in airframes for w, s in winds]
+    jobs += [(v, w, s, 60.0 * push_minutes, seed + 1, True, learn) for learn in (True, False) for v in airframes
+             for w, s in winds]
     # the long runs first: the pool's two workers finish together
     with ProcessPoolExecutor(max_workers=workers) as ex:
         return list(ex.map(_job, jobs))
@@ -171,18 +184,22 @@ def _f(x: float, nd: int = 2) -> str:
 
 def markdown(runs: list[CellRun]) -> list[str]:
     quiet = {(r.vehicle, r.wind_m_s): r for r in runs if not r.pushes}
-    pushed = {(r.vehicle, r.wind_m_s): r for r in runs if r.pushes}
+    pushed = {(r.vehicle, r.wind_m_s): r for r in runs if r.pushes and r.thrust_learning}
+    alone = {(r.vehicle, r.wind_m_s): r for r in runs if r.pushes and not r.thrust_learning}
     L = ["| airframe | wind m/s | gust σ m/s | flight min | collisions | contacts | longest false contact s | "
-         "wind estimate error m/s | 1 N pushes detected | push delay median s | false contacts with pushes |",
-         "|---|---|---|---|---|---|---|---|---|---|---|"]
+         "wind estimate error m/s | 1 N pushes detected | push delay median s | false contacts with pushes | "
+         "pushes detected, thrust learner off | false contacts, learner off |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for key in sorted(quiet, key=lambda k: (AIRFRAMES.index(k[0]) if k[0] in AIRFRAMES else 99, k[1])):
         q = quiet[key]
         p = pushed.get(key)
         push_cols = ("– | – | –" if p is None else
                      f"{p.pushes_detected}/{p.pushes_total} | "
                      f"{_f(float(np.median(p.delays_s)) if p.delays_s else math.nan)} | {p.false_contacts}")
+        a = alone.get(key)
+        alone_cols = "– | –" if a is None else f"{a.pushes_detected}/{a.pushes_total} | {a.false_contacts}"
         L.append(f"| {q.vehicle} | {q.wind_m_s:g} | {q.sigma_m_s:g} | {q.duration_s / 60.0:g} | {q.collisions} | "
-                 f"{q.contacts} | {_f(q.longest_false_s)} | {_f(q.wind_error_m_s)} | {push_cols} |")
+                 f"{q.contacts} | {_f(q.longest_false_s)} | {_f(q.wind_error_m_s)} | {push_cols} | {alone_cols} |")
     return L
 
 
@@ -208,7 +225,18 @@ def section(minutes: float = 10.0, push_minutes: float = 2.0, workers: int = 2) 
           "1 s). What the wind does not explain is the contact residual; a contact must stand out of the "
           "residual's measured per-axis spread (5 σ, never below the 0.4 N floor) and hold for 0.25 s, and "
           "while it is open the wind estimate is frozen. The drag model shows in the wind estimate's error; the "
-          "Dryden gusts' fast tail is what raises the bar in strong wind on the draggier airframes.", ""]
+          "Dryden gusts' fast tail is what raises the bar in strong wind on the draggier airframes.", "",
+          "Limits (what the supervisor cannot tell apart, with IMU, motor outputs, attitude and position alone):",
+          "",
+          "- a push that builds up slower than the wind tracker (over more than ~1 s) is learnt as wind, and a "
+          "contact already present at a take-off or when a learned thrust model is applied is taken for wind;",
+          "- under an open contact the wind estimate is held: in strong gusts the wind can change under a long "
+          "push by more than the bar, so the contact may end late (when its remainder falls below half the bar "
+          "or the wind comes back) or a gust may open a second contact on top of it;",
+          "- the drag coefficients are the vehicle file's (not identified online); a wrong drag shows as a wind "
+          "estimate that changes with the vehicle's own velocity;",
+          "- the wind estimate has a vertical component (bounded only by `max_wind_m_s`), so a standing vertical "
+          "bias is taken for vertical wind until the thrust model's calibration removes it.", ""]
     return L
 
 

@@ -297,8 +297,10 @@ class Supervisor:
                 aero.learn(t_s, f_slow, q_last, r, self.contacts.scale_ned)
         elif not was_open:
             aero.hold(t_s)
-        # ---- the detection signal's noise on quiet samples (thresholds.py)
-        if impacts.impact is None and self.detector.armed and not self.contacts.in_contact:
+        # ---- the detection signal's noise on samples no impact is being measured in (thresholds.py): disarmed
+        # ones too (noise above the threshold keeps the detector from re-arming), in a contact too (the band-pass
+        # does not see a slow force)
+        if impacts.impact is None:
             self.noise.update(dt_s, band)
 
     def _q_last(self) -> Quat:

@@ -8,8 +8,9 @@ wander of the band-passed force. Two rules, both only ever raising the configure
 - **weight**: ``f_c,i >= collision_weight_frac * m g`` and ``f_contact >= contact_weight_frac * m g``
   (:func:`vehicle_thresholds`, fixed for the vehicle);
 - **noise**: ``f_c,i >= collision_noise_ratio * sigma_i``, ``sigma_i`` the RMS of the band-passed
-  detection signal (docs/THEORY.md, (18)) on quiet airborne samples (no impact being measured, no
-  contact open, the detector armed), with exponential forgetting (:class:`NoiseTracker`). Each
+  detection signal (docs/THEORY.md, (18)) on airborne samples no impact is being measured in (the
+  detector disarmed or a contact open included: the band-pass does not see a slow force), with exponential
+  forgetting (a running mean for its first time constant; :class:`NoiseTracker`). Each
   sample's contribution is clipped at the threshold in force, so an impact's first samples (before it
   is detected) cannot inflate it, while a noise larger than the threshold still raises it.
 
@@ -38,7 +39,7 @@ def vehicle_thresholds(weight_n: float, f_c_n: Vec3, f_contact_n: float, collisi
 class NoiseTracker:
     """Per-axis RMS of the band-passed detection force on quiet samples, and the threshold it implies."""
 
-    __slots__ = ("_alpha", "_alpha_dt", "_floor", "f_c_n", "ratio", "tau_s", "var_ned")
+    __slots__ = ("_alpha", "_alpha_dt", "_elapsed_s", "_floor", "f_c_n", "ratio", "tau_s", "var_ned")
 
     def __init__(self, floor_f_c_n: Vec3, ratio: float, tau_s: float) -> None:
         if not (math.isfinite(ratio) and ratio > 0.0 and math.isfinite(tau_s) and tau_s > 0.0):
@@ -56,6 +57,7 @@ class NoiseTracker:
         """Forget the measured noise: the threshold is the floor again."""
         self.var_ned: Vec3 = (0.0, 0.0, 0.0)
         self.f_c_n: Vec3 = self._floor  # the collision threshold in force now (N, per NED axis)
+        self._elapsed_s = 0.0  # time measured since the reset (a running mean until tau_s)
 
     @property
     def sigma_ned(self) -> Vec3:
@@ -68,6 +70,9 @@ class NoiseTracker:
             self._alpha_dt = dt_s
             self._alpha = -math.expm1(-dt_s / self.tau_s)
         a = self._alpha
+        self._elapsed_s += dt_s
+        if self._elapsed_s < self.tau_s:  # a running mean until the time constant is reached
+            a = max(a, dt_s / self._elapsed_s)
         fc = self.f_c_n
         v = self.var_ned
         x0 = min(abs(band_ned[0]), fc[0])

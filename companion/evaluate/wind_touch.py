@@ -206,7 +206,11 @@ def markdown(runs: list[CellRun]) -> list[str]:
 def section(minutes: float = 10.0, push_minutes: float = 2.0, workers: int = 2) -> list[str]:
     """The docs/SUPERVISION.md section "Wind is not touch" (a section builder of ``companion report
     supervision``)."""
-    runs = sweep(minutes, push_minutes, workers)
+    return section_text(sweep(minutes, push_minutes, workers), minutes, push_minutes)
+
+
+def section_text(runs: list[CellRun], minutes: float, push_minutes: float) -> list[str]:
+    """The section's markdown from the runs of :func:`sweep`."""
     L = ["## Wind is not touch", "",
          f"Produced by `python -m companion.evaluate.wind_touch --minutes {minutes:g} --push-minutes "
          f"{push_minutes:g}` (also `companion report supervision --only wind`). Each airframe hovers at "
@@ -221,11 +225,15 @@ def section(minutes: float = 10.0, push_minutes: float = 2.0, workers: int = 2) 
     L += markdown(runs)
     L += ["", "Method (`companion/core/supervision/aero.py`, `contacts.py`): the aerodynamic force is the "
           "vehicle file's linear drag on the air-relative velocity, with the wind estimated online from the "
-          "slow external force, the attitude and LOCAL_POSITION_NED's velocity on quiet samples (time constant "
-          "1 s). What the wind does not explain is the contact residual; a contact must stand out of the "
-          "residual's measured per-axis spread (5 σ, never below the 0.4 N floor) and hold for 0.25 s, and "
-          "while it is open the wind estimate is frozen. The drag model shows in the wind estimate's error; the "
-          "Dryden gusts' fast tail is what raises the bar in strong wind on the draggier airframes.", "",
+          "slow external force, the attitude and LOCAL_POSITION_NED's velocity on contact-free samples (time "
+          "constant 0.5 s); the contact residual (what the wind does not explain) is taken against the wind "
+          "estimate of 0.5 s before, so a push's ramp is not learnt as wind before it is confirmed. A contact "
+          "is a step of the residual that stands out of its measured per-axis spread (5 σ, never below the "
+          "0.4 N floor: the still-air behaviour) and holds for 0.25 s; while a contact is open the wind "
+          "estimate is held, and a step on top of an open contact is a contact of its own (docs/EVENTS.md). "
+          "The Dryden gusts' fast tail (their spectrum falls as 1/ω² above V/L, so a tracked wind still wanders) "
+          "is what raises the bar in strong wind on the draggier airframes. The last two columns repeat the "
+          "push runs with the pipeline's in-flight thrust-model learner off: the separation alone.", "",
           "Limits (what the supervisor cannot tell apart, with IMU, motor outputs, attitude and position alone):",
           "",
           "- a push that builds up slower than the wind tracker (over more than ~1 s) is learnt as wind, and a "

@@ -84,6 +84,11 @@ class ContactTracker:
         return bool(self.open)
 
     @property
+    def pending(self) -> bool:
+        """A deviation above the bar is being timed (a contact, or its end, may be confirmed shortly)."""
+        return self._dev_since >= 0.0
+
+    @property
     def force_ned(self) -> Vec3:
         """The open contacts' forces together (N, NED; zero without a contact)."""
         x = y = z = 0.0

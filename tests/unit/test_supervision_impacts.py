@@ -93,3 +93,13 @@ def test_repeated_touches_give_the_plane_whatever_the_friction() -> None:
     cm2.add(0.0, pts[0], tilted[0], normal_uncertainty_deg=32.0)
     s2 = cm2.add(1.0, (1.0, 0.6, -1.0), tilted[0], normal_uncertainty_deg=32.0)
     assert s2.normal_source == "line" and abs(s2.normal_ned[1]) < 1e-9
+
+
+def test_a_standing_force_after_an_impact_does_not_hide_the_next_one() -> None:
+    # GIVEN the 3 kg quad climbing into a ceiling 20 deg off, mu 0.6: after the first hit the force stands off the
+    # frozen baseline (the drag of the climb is gone), so that pulse never falls below 5 % of its peak
+    scores = run_impacts("x500-3kg", "ceiling", 20.0, 0.6, "icm42688", 250.0, 1, 1.0)
+    assert len(scores) >= 3
+    # THEN the next impact (0.33 m/s, 0.18 s later) still ends it and is its own event
+    assert all(s.detected for s in scores)
+    assert all(s.covered for s in scores)

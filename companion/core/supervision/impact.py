@@ -36,6 +36,9 @@ PULSE_END_FRAC = 0.05  # of the peak: the pulse has ended after two samples belo
 # against the frozen baseline, can keep a pulse above PULSE_END_FRAC)
 PULSE_SPLIT_FRAC = 0.25
 
+# an impact's band-passed detection signal decays as e^{-K_det t}: for this many time constants after its
+# detection it is the impact's, not the sensor's noise (the supervisor's noise tracker skips those samples)
+IMPACT_TAIL_TIME_CONSTANTS = 10.0
 RawSample = tuple[float, Vec3, Vec3, Quat]  # (t_s, force_ned, torque_b, q_ned_b) of one supervisor sample
 HISTORY_SAMPLES = 4  # attitudes and velocities kept from before the current sample (pre-impact state)
 
@@ -105,11 +108,13 @@ class ImpactTracker:
         self.impact: _Impact | None = None
         self._detections: list[Detection] = []
         self._hist: list[tuple[float, Quat, Vec3 | None, float]] = []
+        self.last_detect_t_s = -math.inf  # detection time of the latest impact
 
     def reset(self) -> None:
         self.impact = None
         self._detections = []
         self._hist = []
+        self.last_detect_t_s = -math.inf
 
     def note(self, t_s: float, q: Quat, vel_ned: Vec3 | None, vel_t_s: float | None) -> None:
         """One processed sample's attitude and the velocity then known (taken at ``vel_t_s``): the state
@@ -154,6 +159,7 @@ class ImpactTracker:
               prev: RawSample | None, filters: WrenchFilters) -> None:
         """A detection at ``t_s``: freeze the baseline, rewind it to before the impact's first sample."""
         filters.freeze(t_s)
+        self.last_detect_t_s = t_s
         # the baseline before this sample, or before the previous one if the impact began there
         began_before = False
         fc = self.f_c_n

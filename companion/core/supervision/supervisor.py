@@ -35,7 +35,7 @@ from companion.core.supervision.detection import CollisionDetector, threshold_ra
 from companion.core.supervision.events import Event, EventType, FaultEvent, FaultKind, SupervisorSettings
 from companion.core.supervision.filters import WrenchFilters
 from companion.core.supervision.friction_normal import MU_MAX_DEFAULT
-from companion.core.supervision.impact import Detection, ImpactTracker, RawSample
+from companion.core.supervision.impact import IMPACT_TAIL_TIME_CONSTANTS, Detection, ImpactTracker, RawSample
 from companion.core.supervision.phase import FlightPhase, PhaseTracker
 from companion.core.supervision.thresholds import NoiseTracker, vehicle_thresholds
 from companion.core.vehicle import VehicleParams
@@ -153,6 +153,7 @@ class Supervisor:
         self.aero = AeroEstimator((float(d[0]), float(d[1]), float(d[2])), k_slow_rad_s=p.k_contact_rad_s,
                                   track_tau_s=p.wind_track_tau_s, spread_tau_s=p.wind_spread_tau_s,
                                   max_wind_m_s=p.max_wind_m_s, lag_s=p.wind_lag_s)
+        self._impact_tail_s = IMPACT_TAIL_TIME_CONSTANTS / p.k_detect_rad_s
         self.counters = {t: 0 for t in EventType}
         self.reset()
 
@@ -300,8 +301,8 @@ class Supervisor:
         # ---- the detection signal's noise on samples no impact is being measured in (thresholds.py): disarmed
         # ones too (noise above the threshold keeps the detector from re-arming), in a contact too (the band-pass
         # does not see a slow force)
-        if impacts.impact is None:
-            self.noise.update(dt_s, band)
+        if impacts.impact is None and t_s - impacts.last_detect_t_s >= self._impact_tail_s:
+            self.noise.update(dt_s, band)  # (not an impact's decaying tail: impact.IMPACT_TAIL_TIME_CONSTANTS)
 
     def _q_last(self) -> Quat:
         """The previous sample's attitude (the slow wrench's last rotation)."""

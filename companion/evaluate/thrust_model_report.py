@@ -41,6 +41,7 @@ from sim.scenario import Scenario, parse_scenario
 SCALES = (0.9, 1.1)
 STARTS = ("landed", "hover")
 SCALE_AIRFRAMES = ("paper-quad", "x500-3kg")
+NOISY_SCALE = 1.1  # also flown with the noisy IMU profile (MPU-6000 and frame vibration), outside the acceptance
 PUSH_N = 1.0
 PUSH_AFTER_FLIGHT_S = 13.0  # the push starts this long after the start of flight
 PUSH_S = 3.0
@@ -125,9 +126,9 @@ def _run(sc: Scenario, apply: CalibrationApply) -> _Run:
     return _Run(h, res.estimates, cal, t_flight)
 
 
-def scale_job(args: tuple[str, float, str]) -> dict[str, Any]:
-    vehicle, scale, start = args
-    sc = scale_scenario(vehicle, scale, start)
+def scale_job(args: tuple[str, float, str, str]) -> dict[str, Any]:
+    vehicle, scale, start, imu = args
+    sc = scale_scenario(vehicle, scale, start, imu)
     r = _run(sc, CalibrationApply.AUTO)
     finding = [c for c in r.calibration if c.status is CalibrationStatus.THRUST_SCALE_ERROR
                and c.kind in (CalibrationKind.THRUST_MODEL, CalibrationKind.THRUST_SCALE)]
@@ -136,7 +137,7 @@ def scale_job(args: tuple[str, float, str]) -> dict[str, Any]:
     push = [e for e in contacts if push_t <= e.t_s <= push_t + PUSH_S]
     applied = [c for c in r.calibration if c.kind is CalibrationKind.THRUST_MODEL_APPLIED]
     return {
-        "vehicle": vehicle, "scale": scale, "start": start,
+        "vehicle": vehicle, "scale": scale, "start": start, "imu": imu,
         "report_s": finding[0].t_s - r.t_flight_s if finding else math.nan,
         "found_scale": finding[0].thrust_scale if finding else math.nan,
         "applied_scale": applied[-1].thrust_scale if applied else math.nan,
@@ -206,7 +207,8 @@ def _f(x: float, scale: float = 1.0, nd: int = 1) -> str:
 def build_thrust_section(out_dir: Path, workers: int) -> str:
     t0 = time.perf_counter()
     frames = airframes()
-    scale_jobs = [(v, s, st) for v in SCALE_AIRFRAMES if v in frames for s in SCALES for st in STARTS]
+    scale_jobs = [(v, s, st, "icm42688") for v in SCALE_AIRFRAMES if v in frames for s in SCALES for st in STARTS]
+    scale_jobs += [(v, NOISY_SCALE, st, "noisy") for v in SCALE_AIRFRAMES if v in frames for st in STARTS]
     curve_jobs = [(v, a) for v in frames for a in ("auto", "report")]
     with ProcessPoolExecutor(max_workers=workers) as ex:
         scale_rows = list(ex.map(scale_job, scale_jobs))
@@ -226,18 +228,20 @@ def markdown(scale_rows: list[dict[str, Any]], curve_rows: list[dict[str, Any]],
          "is a contact", "",
          "Flight starts at the take-off (1 s) or, starting in hover, at 0. The push is "
          f"{PUSH_N:.0f} N along north for {PUSH_S:.0f} s, {PUSH_AFTER_FLIGHT_S:.0f} s into the flight.", "",
-         "| airframe | true scale | start | finding after s | scale found | applied (scale, THR_MDL_FAC) | "
+         "| airframe | IMU | true scale | start | finding after s | scale found | applied (scale, THR_MDL_FAC) | "
          "push a contact | its force N | other contacts | collisions |",
-         "|---|---|---|---|---|---|---|---|---|---|"]
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in scale_rows:
-        L.append(f"| {r['vehicle']} | {r['scale']:.2f} | {r['start']} | {_f(r['report_s'], nd=2)} | "
+        L.append(f"| {r['vehicle']} | {r['imu']} | {r['scale']:.2f} | {r['start']} | {_f(r['report_s'], nd=2)} | "
                  f"{_f(r['found_scale'], nd=3)} | {_f(r['applied_scale'], nd=3)}, {_f(r['applied_fac'], nd=2)} | "
                  f"{'yes' if r['push_contact'] else 'no'} | {_f(r['push_force_n'], nd=2)} | "
                  f"{r['false_contacts']} | {r['collisions']} |")
     ok_scale = all(r["report_s"] <= REPORT_BAR_S and r["push_contact"] and r["false_contacts"] == 0
-                   for r in scale_rows)
-    L += ["", f"All found within {REPORT_BAR_S:.0f} s, every push a contact and no other: "
-          f"**{'yes' if ok_scale else 'no'}**.", "",
+                   for r in scale_rows if r["imu"] == "icm42688")
+    L += ["", f"ICM-42688: all found within {REPORT_BAR_S:.0f} s, every push a contact and no other: "
+          f"**{'yes' if ok_scale else 'no'}**. The `noisy` rows (MPU-6000 densities and frame vibration, scaled "
+          "with the airframe) are outside the acceptance: on the 3 kg airframe the contact tracker's bar, raised "
+          "by the measured spread, stands above a 1 N push.", "",
           f"### Wrong-shape thrust curve: vertical force error under {ERROR_BAR_FRAC:.0%} of the weight after "
           "a minute; no contact in climbs, descents or after landing", "",
           f"{CURVE_FLIGHT_S:.0f} s: take-off, climbs and descents of 1.5 m, legs of 2-3 m (waypoints 3.5 s apart), "
@@ -268,7 +272,7 @@ def markdown(scale_rows: list[dict[str, Any]], curve_rows: list[dict[str, Any]],
           "### Thresholds that follow the vehicle", "",
           "The configured thresholds (`f_c_n` 0.6 N, `f_contact_n` 0.4 N) raised to the vehicle's weight "
           "(`collision_weight_frac` 3 %, `contact_weight_frac` 2 %) and `f_c` to 5 x the RMS of the band-passed "
-          "force measured on quiet airborne samples (companion/core/supervision/thresholds.py); the contact "
+          "force measured on airborne samples outside impacts (companion/core/supervision/thresholds.py); the contact "
           "tracker raises its bar further with its own measured spread (the wind's). At the end of each learned "
           "flight above:", "",
           "| airframe | weight N | f_c from the weight N | measured RMS N | f_c in force N | f_contact N |",

@@ -327,7 +327,9 @@ class Simulator:
 
         The autopilot, the scenario and the listeners run at block boundaries, which fall on every IMU
         sample, position-loop tick, scenario action and applied-wrench edge; within a block only the
-        attitude loop (at every step, on a fresh noisy estimate) and the physics run.
+        attitude loop (at every step, on a fresh noisy estimate) and the physics run. When nothing needs
+        Python at the IMU samples up to the next such event (see :meth:`_held_blocks`), those blocks run
+        in the same compiled call, with the same result.
         """
         for hook in self.pre_step_hooks:
             hook(self)
@@ -389,14 +391,14 @@ class Simulator:
 
     def _held_blocks(self, max_steps: int, n: int) -> list[int] | None:
         """The blocks (step counts) that block-by-block stepping would run, from this one (``n`` steps) on,
-        while nothing needs Python at their boundaries: no IMU listener or pre-step hook, no applied wrench, an
-        estimate whose draws are fixed, an autopilot whose updates there would change nothing
+        while nothing needs Python at their boundaries: no IMU or step listener or pre-step hook, no applied
+        wrench, an estimate whose draws are fixed, an autopilot whose updates there would change nothing
         (:meth:`Autopilot.held_until_s`), no wind update or scenario action there, and no contact episode
         that could close there. They then run in one compiled call, exactly as block by block. None: one
         block only."""
         imu = self.imu
-        if (self.imu_listeners or self.pre_step_hooks or self.scenario.applied or max_steps <= n
-                or not self.estimate_model.plan_is_fixed):
+        if (self.imu_listeners or self.step_listeners or self.pre_step_hooks or self.scenario.applied
+                or max_steps <= n or not self.estimate_model.plan_is_fixed):
             return None
         held_until = self.autopilot.held_until_s(self.est)
         dt = self.dt_s
@@ -425,7 +427,7 @@ class Simulator:
 
     def _advance_held(self, blocks: list[int]) -> int:
         """Run ``blocks`` (see :meth:`_held_blocks`) in one compiled call; the autopilot's skipped updates are
-        noted, the listeners and the bookkeeping run as after single blocks."""
+        noted, the bookkeeping runs as after a single block."""
         em = self.estimate_model
         imu = self.imu
         plan = em.plan(imu.gyro_bias)
@@ -464,14 +466,6 @@ class Simulator:
             truth.commit(n)
         if max_sub > self.max_substeps_used:
             self.max_substeps_used = max_sub
-        if self.step_listeners:
-            k0 = 0
-            for nb in blocks:
-                tb = (i0 + k0) * self.dt_s
-                for k in range(nb):
-                    for f in self.step_listeners:
-                        f(tb + k * self.dt_s, cmd[k0 + k])
-                k0 += nb
         self.autopilot.note_held_updates((i0 + n - blocks[-1]) * self.dt_s)
         self.close_episodes(self.t_s)
         if imu.add_steps(n):

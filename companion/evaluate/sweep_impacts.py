@@ -58,13 +58,19 @@ def airframes(config_dir: Path | None = None) -> tuple[str, ...]:
 
 
 @dataclass(frozen=True, slots=True)
-class ImpactScore:
+class RunCell:
+    """The sweep cell and seed a score belongs to (the first fields of every score)."""
+
     airframe: str
     surface: str
     angle_deg: float
     friction: float
     imu: str
     seed: int
+
+
+@dataclass(frozen=True, slots=True)
+class ImpactScore(RunCell):
     impact_speed_m_s: float
     t_truth_s: float
     detected: bool
@@ -77,15 +83,9 @@ class ImpactScore:
 
 
 @dataclass(frozen=True, slots=True)
-class MapScore:
+class MapScore(RunCell):
     """The contact map after one run: its most-touched surface against the true plane."""
 
-    airframe: str
-    surface: str
-    angle_deg: float
-    friction: float
-    imu: str
-    seed: int
     hits: int
     normal_source: str  # impulse | line | points (contact_map.py)
     normal_error_deg: float  # the map's normal for that surface

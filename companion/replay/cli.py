@@ -14,19 +14,22 @@ import logging
 import os
 import sys
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from companion.replay.logdata import LOG_SUFFIXES
-
+# Nothing heavy at import: ``companion`` imports this module for every subcommand (numpy through
+# companion.replay.logdata alone was ~0.1 s of each start-up), so the rest is imported where it is used.
 if TYPE_CHECKING:
+    from concurrent.futures import ProcessPoolExecutor
+
     from companion.replay.driver import ReplayOptions
 
 log = logging.getLogger(__name__)
 
 
 def find_logs(inputs: list[str]) -> list[Path]:
+    from companion.replay.logdata import LOG_SUFFIXES
+
     logs: list[Path] = []
     for s in inputs:
         p = Path(s)
@@ -107,6 +110,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     with Progress(*cols, console=con, transient=False) as prog:
         task = prog.add_task("replay", total=len(jobs))
         if pool is not None:
+            from concurrent.futures import as_completed
+
             with pool as ex:
                 futs = {ex.submit(run_one, lp, out, options, args.plot): i for i, (lp, out) in enumerate(jobs)}
                 done: dict[int, dict[str, Any]] = {}
@@ -150,6 +155,7 @@ def _start_pool(workers: int) -> ProcessPoolExecutor:
     here first (numpy, scipy, pyulog, pymavlink: ~1 s per process otherwise) and the workers are started
     before the progress bar's thread exists, so each inherits them instead of importing them again."""
     import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
 
     ctx = None
     if "fork" in multiprocessing.get_all_start_methods():

@@ -153,6 +153,8 @@ class HybridEstimator(StreamingEstimator):
         term the two share (the body force before drag, ``I w``, ``w x I w``, the mean external torque when
         their previous momenta are the same objects) computed once: the same arithmetic as two
         :meth:`_update` calls (tests/unit/test_estimation_hybrid.py compares them bit for bit)."""
+        # Unrolled on purpose, like _update: the pipeline's per-sample hot path (docs/PERFORMANCE.md), where a
+        # Python helper per rotation costs ~50 ns more a call than the inline lines (timeit on this machine).
         m = self._m  # == o._m: one vehicle (step_pair's condition)
         ax, ay, az = a
         f0, f1, f2, m0, m1, m2 = avg

@@ -340,6 +340,7 @@ class ControlSection(_Strict):
     setpoint_rate_hz: float = Field(100.0, ge=50, le=500)  # SET_ATTITUDE_TARGET stream, also in MONITOR
     after_reflex: AfterReflex = _CP.after_reflex
     bounce_distance_m: float = _pos(_CP.bounce_distance_m, 10)  # delta_c
+    stop_clearance_m: float = Field(_CP.stop_clearance_m, ge=0, le=1)  # the stop reflex's hold point off the surface
     virtual_mass_kg: float = _pos(_CP.m_v_kg, 100)  # of the reflexes
     admittance_damping_n_s_m: float = _pos(_CP.admittance_damping_n_s_m, 1000)
     impedance_damping_n_s_m: float = _pos(_CP.impedance_damping_n_s_m, 1000)
@@ -361,7 +362,8 @@ class ControlSection(_Strict):
         d, k = self.interaction_damping_n_s_m, self.interaction_stiffness_n_m
         return ControllerParams(
             rate_hz=self.rate_hz, reaction=self.reaction, interaction=_INTERACTION[self.mode],
-            after_reflex=self.after_reflex, bounce_distance_m=self.bounce_distance_m, m_v_kg=self.virtual_mass_kg,
+            after_reflex=self.after_reflex, bounce_distance_m=self.bounce_distance_m,
+            stop_clearance_m=self.stop_clearance_m, m_v_kg=self.virtual_mass_kg,
             admittance_damping_n_s_m=self.admittance_damping_n_s_m,
             impedance_damping_n_s_m=self.impedance_damping_n_s_m,
             k_r=self.k_r, settle_speed_m_s=self.settle_speed_m_s, settle_time_s=self.settle_time_s,

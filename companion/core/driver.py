@@ -133,7 +133,8 @@ class Driver:
         if pos is not None:
             self._pos = (pos.t_s, pos.pos_ned, pos.vel_ned)
         for d in out.detections:
-            self._pending.append(Collision(d.t_s, d.plane_normal_ned, d.plane_point_ned))
+            self._pending.append(Collision(d.t_s, d.plane_normal_ned, d.plane_point_ned,
+                                           contact_point_b=d.contact_point_b))
         t = out.t_s
         if out.armed is False:
             return None  # nothing to fly: no setpoint stream, no reflex (detections wait for the next tick)

@@ -100,6 +100,32 @@ def test_state_machine_reflex_settles_into_hold_and_counts_second_collisions() -
     assert Reason.SETTLED in reasons
 
 
+def test_stop_hold_point_keeps_the_hull_clear_of_the_struck_plane() -> None:
+    # GIVEN a wall at x = 1 m hit on the front arm tip (0.27 m), the position estimate 1.5 cm inside the wall
+    wall = dict(normal_ned=(-1.0, 0.0, 0.0), plane_point_ned=(1.0, 0.0, -1.0), contact_point_b=(0.27, 0.0, 0.0))
+    p = ControllerParams(reaction=ReactionKind.STOP)
+    c = InteractionController(V, p)
+    c.collide(Collision(1.0, **wall), _state(1.0, x=0.745, vx=1.0))  # type: ignore[arg-type]
+    ref = c.reflex_reference
+    # THEN the hold point moves out until the tip is stop_clearance_m off the wall
+    assert ref is not None and ref.pos_ned[0] == pytest.approx(1.0 - 0.27 - p.stop_clearance_m, abs=1e-12)
+    assert ref.pos_ned[1:] == (0.0, -1.0)
+    # AND a hold point already clear of the wall is kept as it is; an unlocated collision holds where it is
+    for x, kw in ((0.70, wall), (0.745, {"normal_ned": (-1.0, 0.0, 0.0)})):
+        c = InteractionController(V, p)
+        c.collide(Collision(1.0, **kw), _state(1.0, x=x))  # type: ignore[arg-type]
+        assert c.reflex_reference is not None and c.reflex_reference.pos_ned[0] == x
+    # AND a tilted vehicle: the lever is taken at its attitude (pitched 90 deg nose up: the tip points up, -z)
+    q = (math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0)
+    c = InteractionController(V, p)
+    ceiling = dict(normal_ned=(0.0, 0.0, 1.0), plane_point_ned=(0.0, 0.0, -2.0), contact_point_b=(0.27, 0.0, 0.0))
+    c.collide(Collision(1.0, **ceiling), VehicleState(1.0, (0.0, 0.0, -1.74), (0.0, 0.0, 0.0), q, 0.0))  # type: ignore[arg-type]
+    assert c.reflex_reference is not None
+    assert c.reflex_reference.pos_ned[2] == pytest.approx(-2.0 + 0.27 + p.stop_clearance_m, abs=1e-9)
+    with pytest.raises(ValueError, match="stop_clearance_m"):
+        ControllerParams(stop_clearance_m=-0.1)
+
+
 def test_resume_after_reflex_returns_to_monitor() -> None:
     c = InteractionController(V, ControllerParams(reaction=ReactionKind.BOUNCE, after_reflex=AfterReflex.RESUME,
                                                   settle_time_s=0.1))

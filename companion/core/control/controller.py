@@ -27,7 +27,7 @@ from enum import Enum
 
 from companion.core.control.envelope import AttitudeThrustSetpoint, Envelope, EnvelopeParams
 from companion.core.control.laws import Reference, VirtualSystem, impedance_force, position_control, wrap_pi
-from companion.core.frames import Quat, Vec3
+from companion.core.frames import Quat, Vec3, mat_vec_f, rot_f
 from companion.core.vehicle import VehicleParams
 
 log = logging.getLogger(__name__)
@@ -89,6 +89,9 @@ class ControllerParams:
     kd_1_s: Vec3 = (3.0, 3.0, 4.5)  # m/s^2 per m/s
     reaction: ReactionKind = ReactionKind.IMPEDANCE
     bounce_distance_m: float = 0.5  # delta_c
+    # the stop reflex holds where it was, but never with the hull's contact point nearer the struck surface
+    # than this (the position estimate at a collision can lie a centimetre or more inside it); 0: the paper's hold
+    stop_clearance_m: float = 0.02
     m_v_kg: float = 0.25  # virtual mass of the reflexes and interaction modes
     admittance_damping_n_s_m: float = 3.0  # N s/m, the paper's Fig. 8 admittance reflex
     impedance_damping_n_s_m: float = 0.25  # N s/m, the paper's Fig. 8 impedance reflex
@@ -132,6 +135,9 @@ class ControllerParams:
                 raise ValueError(f"ControllerParams.{name} must be a finite number > 0, got {v!r}")
         if not 20.0 <= self.rate_hz <= 1000.0:
             raise ValueError("ControllerParams.rate_hz must be within [20, 1000]")
+        sc = self.stop_clearance_m
+        if not (isinstance(sc, int | float) and math.isfinite(sc) and 0.0 <= sc <= 1.0):
+            raise ValueError(f"ControllerParams.stop_clearance_m must be within [0, 1] m, got {sc!r}")
         g = self.ground_z_ned_m
         if not (isinstance(g, int | float) and not isinstance(g, bool) and math.isfinite(g)):
             raise ValueError(f"ControllerParams.ground_z_ned_m must be a finite number, got {g!r}")
@@ -174,6 +180,7 @@ class Collision:
     # (the detection needs the sample after the pulse): the impedance reflex's target dynamics, had they
     # started at the onset, would have integrated it; companion.core.driver.Driver fills it in
     impulse_ned: Vec3 = (0.0, 0.0, 0.0)
+    contact_point_b: Vec3 | None = None  # the isolated contact point on the hull (body axes, from the CoM)
 
 
 @dataclass(frozen=True, slots=True)
@@ -250,7 +257,7 @@ class InteractionController:
         r = s.pos_ned
         kind = self.p.reaction
         if kind is ReactionKind.STOP:
-            self._ref = Reference(r, yaw_rad=s.yaw_rad)
+            self._ref = Reference(self._clear_of_surface(r, c, s), yaw_rad=s.yaw_rad)
         elif kind is ReactionKind.BOUNCE:
             n = c.normal_ned
             d = self.p.bounce_distance_m
@@ -265,6 +272,20 @@ class InteractionController:
             g = self.p.k_r / self.p.m_v_kg
             self._imp_v0 = (g * c.impulse_ned[0], g * c.impulse_ned[1])
         self._go(s.t_s, ControlState.REFLEX, Reason.SECOND_COLLISION if second else Reason.COLLISION)
+
+    def _clear_of_surface(self, r: Vec3, c: Collision, s: VehicleState) -> Vec3:
+        """``r`` moved out along the surface normal until the hull's contact point (at the attitude of ``s``)
+        lies ``stop_clearance_m`` outside the struck plane; ``r`` itself when it already does, or when the
+        collision was not located."""
+        if c.plane_point_ned is None or c.contact_point_b is None or self.p.stop_clearance_m <= 0.0:
+            return r
+        n, pp = c.normal_ned, c.plane_point_ned
+        lever = mat_vec_f(rot_f(s.q_ned_b), c.contact_point_b)
+        gap = sum(n[i] * (r[i] + lever[i] - pp[i]) for i in range(3))
+        push = self.p.stop_clearance_m - gap
+        if not (push > 0.0 and math.isfinite(push)):
+            return r
+        return self._floor((r[0] + push * n[0], r[1] + push * n[1], r[2] + push * n[2]))
 
     def _floor(self, p: Vec3) -> Vec3:
         zmax = self.p.ground_z_ned_m - self.p.min_reflex_height_m
@@ -282,6 +303,11 @@ class InteractionController:
         self._ivs_started = False
         self._hold_ref = None  # interact around where the vehicle is now, not an old hold point
         self._go(s.t_s, ControlState.INTERACTION, Reason.INTERACTION_ON)
+
+    @property
+    def reflex_reference(self) -> Reference | None:
+        """The running reflex's reference (None outside a reflex)."""
+        return self._ref if self.state is ControlState.REFLEX else None
 
     @property
     def interaction_reference(self) -> Reference | None:

@@ -17,7 +17,9 @@ writes it to docs/SUPERVISION.md (:func:`section`).
 from __future__ import annotations
 
 import argparse
+import datetime as _dt
 import math
+import platform
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -213,7 +215,9 @@ def section_text(runs: list[CellRun], minutes: float, push_minutes: float) -> li
     """The section's markdown from the runs of :func:`sweep`."""
     L = ["## Wind is not touch", "",
          f"Produced by `python -m companion.evaluate.wind_touch --minutes {minutes:g} --push-minutes "
-         f"{push_minutes:g}` (also `companion report supervision --only wind`). Each airframe hovers at "
+         f"{push_minutes:g}` (also `companion report supervision --only wind`) on "
+         f"{_dt.datetime.now(_dt.UTC).strftime('%Y-%m-%d %H:%M UTC')} ({platform.machine()}, 2 workers on a "
+         "shared 2-core machine). Each airframe hovers at "
          f"{HOVER_ALT_M:g} m and flies slow legs of 1-3 m every {LEG_EVERY_S:g} s in a mean wind from a random "
          f"horizontal direction with Dryden gusts (L = {GUST_LENGTH_M:g} m), ICM-42688 IMU at 250 Hz. "
          "Wind only: every `collision` or `contact` is false. With pushes: the same flight with a 1 N push "
@@ -244,7 +248,15 @@ def section_text(runs: list[CellRun], minutes: float, push_minutes: float) -> li
           "- the drag coefficients are the vehicle file's (not identified online); a wrong drag shows as a wind "
           "estimate that changes with the vehicle's own velocity;",
           "- the wind estimate has a vertical component (bounded only by `max_wind_m_s`), so a standing vertical "
-          "bias is taken for vertical wind until the thrust model's calibration removes it.", ""]
+          "bias is taken for vertical wind until the thrust model's calibration removes it;",
+          "- the bar grows with the airframe's drag: on the x500-3kg (0.25 / 0.4 N/(m/s)) the gusts' wander in "
+          "5-8 m/s puts it above 1 N, so a 1 N push is not separable by the force alone; where the force acts "
+          "(a push at a hull point has a torque r × f, drag acting near the centre of pressure has little) is "
+          "not used yet;",
+          "- with the in-flight thrust-model learner on (the default), a learned model applied while a push is "
+          "building up restarts the slow filters and the wind estimate with the push in them: the push is then "
+          "no contact, and its release can open one (the push columns with and without the learner show it).",
+          ""]
     return L
 
 

@@ -40,6 +40,10 @@ def test_a_sliding_point_impact_is_covered_by_the_stated_cone() -> None:
     assert none.regime is FrictionRegime.NONE and none.uncertainty_deg < 2.0
     with pytest.raises(ValueError, match="impulse"):
         estimate_normal((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), None, None, m, inv_i)
+    with pytest.raises(ValueError, match="mu_max"):
+        estimate_normal(tuple(J), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), tuple(v), None, m, inv_i, -0.1)
+    with pytest.raises(ValueError, match="mass_kg"):
+        estimate_normal(tuple(J), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), tuple(v), None, 0.0, inv_i)
 
 
 def test_frictional_oblique_impact_in_the_simulator_is_covered() -> None:

@@ -29,7 +29,7 @@ from companion.core.frames import Vec3
 MAP_SCHEMA_VERSION = 1
 PLANE_MIN_SPREAD_M = 0.05  # touch points spread this far in two directions span a plane
 # ... and lie on it closely enough that its tilt is known to this (rms off-plane / in-plane spread), and it
-# agrees with the collisions' normals within their widest uncertainty (else the points are misplaced)
+# agrees with the collisions' mean normal within MERGE_MAX_TILT_DEG (else the points are misplaced)
 PLANE_MAX_FIT_DEG = 8.0
 MERGE_MAX_TILT_DEG = 40.0  # a collision's stated normal uncertainty widens the merge tests up to this
 

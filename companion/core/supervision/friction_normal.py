@@ -86,6 +86,10 @@ def estimate_normal(impulse_ned: Vec3, contact_point_b: Vec3, q_ned_b: Quat, vel
     """The normal of an impact with impulse ``impulse_ned`` (N s, into the body) at ``contact_point_b``.
 
     ``vel_ned``: the vehicle's pre-impact velocity; ``omega_b``: its pre-impact body rate (rad/s)."""
+    if not (math.isfinite(mu_max) and mu_max >= 0.0):
+        raise ValueError(f"estimate_normal: mu_max must be finite and >= 0, got {mu_max!r}")
+    if not (math.isfinite(mass_kg) and mass_kg > 0.0):
+        raise ValueError(f"estimate_normal: mass_kg must be finite and > 0, got {mass_kg!r}")
     J = np.asarray(impulse_ned, dtype=float)
     jn = float(np.linalg.norm(J))
     if not (jn > 0.0 and math.isfinite(jn)):

@@ -41,6 +41,7 @@ PULSE_SPLIT_FRAC = 0.25
 IMPACT_TAIL_TIME_CONSTANTS = 10.0
 RawSample = tuple[float, Vec3, Vec3, Quat]  # (t_s, force_ned, torque_b, q_ned_b) of one supervisor sample
 HISTORY_SAMPLES = 4  # attitudes and velocities kept from before the current sample (pre-impact state)
+TIME_EPS_S = 1e-9  # sample times this close are the same instant (float rounding of t0 + k dt)
 
 
 @dataclass(frozen=True, slots=True)
@@ -128,10 +129,10 @@ class ImpactTracker:
         """Velocity (NED) and body rate from the samples ending at or before ``t_before_s`` (the start of
         the impact's first sample interval): the velocity measured before then, the rate between the last
         two attitudes."""
-        h = [x for x in self._hist if x[0] <= t_before_s + 1e-9]
+        h = [x for x in self._hist if x[0] <= t_before_s + TIME_EPS_S]
         vel = None
         for _, _, v, tv in reversed(h):
-            if v is not None and tv <= t_before_s + 1e-9:
+            if v is not None and tv <= t_before_s + TIME_EPS_S:
                 vel = v
                 break
         omega = None
@@ -173,7 +174,7 @@ class ImpactTracker:
                       imp_f_b=[0.0, 0.0, 0.0], imp_m_b=[0.0, 0.0, 0.0], imp_f_ned=[0.0, 0.0, 0.0],
                       first_f_ned=(0.0, 0.0, 0.0), first_m_b=(0.0, 0.0, 0.0), q=q, pos_ned=pos, vel_ned=vel,
                       omega_b=None,
-                      window_end=t_s + max(self.isolation_window_s, dt_s) - 1e-9, pulse=[], pulse_dir_ned=None,
+                      window_end=t_s + max(self.isolation_window_s, dt_s) - TIME_EPS_S, pulse=[], pulse_dir_ned=None,
                       pulse_end=t_s + self.pulse_window_max_s)
         # the impact may have begun in the previous sample (its share was below f_c): include it
         if began_before and prev is not None:
@@ -266,8 +267,8 @@ class ImpactTracker:
         plane_point = None
         if imp.pos_ned is not None:
             plane_point = (imp.pos_ned[0] + rc_ned[0], imp.pos_ned[1] + rc_ned[1], imp.pos_ned[2] + rc_ned[2])
-        # the normal: the impulse direction turned by the friction the contact point's slip implies
-        # (companion.core.supervision.friction_normal), with the bound that covers the truth
+        # the normal: the impulse direction, with the friction-cone bound (narrowed by the contact point's
+        # approach and rebound) that covers the truth (companion.core.supervision.friction_normal)
         ne = estimate_normal((imp.imp_f_ned[0], imp.imp_f_ned[1], imp.imp_f_ned[2]), iso.contact_point_b, imp.q,
                              imp.vel_ned, imp.omega_b, self.vehicle.mass_kg, self._inertia_inv_np,
                              self.friction_max)

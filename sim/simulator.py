@@ -28,7 +28,7 @@ from sim.materials import Material, material
 from sim.scenario import ActionKind, InitialState, Scenario
 from sim.sensors import IMU_PROFILES, EstimateModel, ImuModel
 from sim.trajectory import WaypointTrajectory
-from sim.truth import ContactEpisode, TruthRecorder
+from sim.truth import TRUTH_COLUMNS, ContactEpisode, TruthRecorder
 from sim.wind import WindModel
 
 log = logging.getLogger(__name__)
@@ -358,12 +358,7 @@ class Simulator:
             tail |= integrator.TAIL_IMU_SAMPLE
             imu_rows = imu.noise_rows()
         truth = self.truth
-        if truth is not None:
-            rows, row0 = truth.block(n)
-        else:
-            rows, row0 = self._scratch_rows(n), 0
-        cmd = self._cmd_hist if self._cmd_hist.shape[0] >= n else np.zeros((n, self.vehicle.n_rotors))
-        self._cmd_hist = cmd
+        rows, row0, cmd = self._block_buffers(n)
         # the kernel adds this block's IMU integrals straight into the IMU model's accumulator
         self._one_block[0] = n
         self._one_tail[0] = tail
@@ -451,12 +446,7 @@ class Simulator:
         imu_rows = imu.noise_rows(samples) if samples else NO_IMU_NOISE
         n = sum(blocks)
         truth = self.truth
-        if truth is not None:
-            rows, row0 = truth.block(n)
-        else:
-            rows, row0 = self._scratch_rows(n), 0
-        cmd = self._cmd_hist if self._cmd_hist.shape[0] >= n else np.zeros((n, self.vehicle.n_rotors))
-        self._cmd_hist = cmd
+        rows, row0, cmd = self._block_buffers(n)
         i0 = self.step_index
         max_sub = integrator.run_blocks(self.model, self.state, i0, self.dt_s, np.array(blocks), att, rate, rows,
                                         row0, cmd, imu_rows, est_rows, np.array(tails),
@@ -474,10 +464,18 @@ class Simulator:
         self.est = self._last_estimate()
         return n
 
-    def _scratch_rows(self, n: int) -> np.ndarray:
-        if self._scratch is None or self._scratch.shape[0] < n:
-            self._scratch = np.zeros((max(n, MAX_BLOCK_STEPS), 23 + 2 * self.vehicle.n_rotors))
-        return self._scratch
+    def _block_buffers(self, n: int) -> tuple[np.ndarray, int, np.ndarray]:
+        """The rows the kernel writes ``n`` steps of truth into (the recorder's, or scratch without one), the
+        first row's index, and the per-step motor command history (at least ``n`` rows)."""
+        if self.truth is not None:
+            rows, row0 = self.truth.block(n)
+        else:
+            if self._scratch is None or self._scratch.shape[0] < n:
+                self._scratch = np.zeros((max(n, MAX_BLOCK_STEPS), len(TRUTH_COLUMNS) + 2 * self.vehicle.n_rotors))
+            rows, row0 = self._scratch, 0
+        if self._cmd_hist.shape[0] < n:
+            self._cmd_hist = np.zeros((n, self.vehicle.n_rotors))
+        return rows, row0, self._cmd_hist
 
     def close_episodes(self, t: float) -> None:
         """Record every contact episode whose last touch is more than ``EPISODE_MERGE_GAP_S`` before ``t``

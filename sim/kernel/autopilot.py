@@ -42,6 +42,17 @@ ATT_SCRATCH_LEN = 9  # floats of scratch attitude_control needs (besides two 3x3
 
 
 @njit(cache=True)
+def _half_attitude_error(Rd: np.ndarray, R: np.ndarray, i: int, j: int) -> float:
+    """``E[i, j] / 2`` with E = R_d^T R - R^T R_d (one entry, without forming E)."""
+    a = 0.0
+    b = 0.0
+    for k in range(3):
+        a += Rd[k, i] * R[k, j]
+        b += R[k, i] * Rd[k, j]
+    return 0.5 * (a - b)
+
+
+@njit(cache=True)
 def attitude_control(
     P: np.ndarray, inertia: np.ndarray, C: np.ndarray, m_out: np.ndarray, R: np.ndarray, Rd: np.ndarray,
     W: np.ndarray
@@ -61,24 +72,9 @@ def attitude_control(
     if mode == MODE_ATTITUDE:
         quat_to_rot(C[C_QD : C_QD + 4], Rd)
         # the three entries of E = R_d^T R - R^T R_d that vee() takes: E[2, 1], E[0, 2], E[1, 0]
-        a = 0.0
-        b = 0.0
-        for k in range(3):
-            a += Rd[k, 2] * R[k, 1]
-            b += R[k, 2] * Rd[k, 1]
-        e0 = 0.5 * (a - b)
-        a = 0.0
-        b = 0.0
-        for k in range(3):
-            a += Rd[k, 0] * R[k, 2]
-            b += R[k, 0] * Rd[k, 2]
-        e1 = 0.5 * (a - b)
-        a = 0.0
-        b = 0.0
-        for k in range(3):
-            a += Rd[k, 1] * R[k, 0]
-            b += R[k, 1] * Rd[k, 0]
-        e2 = 0.5 * (a - b)
+        e0 = _half_attitude_error(Rd, R, 2, 1)
+        e1 = _half_attitude_error(Rd, R, 0, 2)
+        e2 = _half_attitude_error(Rd, R, 1, 0)
     else:
         wr0 = C[C_WD]
         wr1 = C[C_WD + 1]

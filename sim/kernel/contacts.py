@@ -48,6 +48,20 @@ E_LEN = 19
 
 
 @njit(cache=True, inline="always")
+def point_velocity_ned(X: np.ndarray, R: np.ndarray, rb: np.ndarray) -> tuple[float, float, float]:
+    """Velocity (NED, m/s) of the body point ``rb`` (body axes, m): v + R (w x r_b), ``R`` the body-to-NED
+    rotation of ``X``'s attitude."""
+    w0, w1, w2 = X[X_W], X[X_W + 1], X[X_W + 2]
+    cxb = w1 * rb[2] - w2 * rb[1]
+    cyb = w2 * rb[0] - w0 * rb[2]
+    czb = w0 * rb[1] - w1 * rb[0]
+    vx = X[3] + R[0, 0] * cxb + R[0, 1] * cyb + R[0, 2] * czb
+    vy = X[4] + R[1, 0] * cxb + R[1, 1] * cyb + R[1, 2] * czb
+    vz = X[5] + R[2, 0] * cxb + R[2, 1] * cyb + R[2, 2] * czb
+    return vx, vy, vz
+
+
+@njit(cache=True, inline="always")
 def contact_forces(
     P: np.ndarray,
     X: np.ndarray,
@@ -109,13 +123,7 @@ def contact_forces(
                     CS[i, j, 0] = 0.0
                 continue
             # w x r_b in body, then to NED, plus translational velocity
-            w0, w1, w2 = X[X_W], X[X_W + 1], X[X_W + 2]
-            cxb = w1 * rb[2] - w2 * rb[1]
-            cyb = w2 * rb[0] - w0 * rb[2]
-            czb = w0 * rb[1] - w1 * rb[0]
-            vx = X[3] + R[0, 0] * cxb + R[0, 1] * cyb + R[0, 2] * czb
-            vy = X[4] + R[1, 0] * cxb + R[1, 1] * cyb + R[1, 2] * czb
-            vz = X[5] + R[2, 0] * cxb + R[2, 1] * cyb + R[2, 2] * czb
+            vx, vy, vz = point_velocity_ned(X, R, rb)
             vn = vx * nx + vy * ny + vz * nz  # > 0: separating
             ddepth = -vn
             k = O[j, O_K]
@@ -203,7 +211,6 @@ def contact_forces(
 def substeps_needed(P: np.ndarray, X: np.ndarray, pts: np.ndarray, O: np.ndarray, dt: float, R: np.ndarray) -> int:
     """Sub-steps for this physics step: resolve the stiffest contact that can occur in it (``R``: 3x3 scratch)."""
     quat_to_rot(X[X_Q : X_Q + 4], R)
-    w0, w1, w2 = X[X_W], X[X_W + 1], X[X_W + 2]
     best_dt = dt
     m_eff = 0.5 * P[P_MASS]
     for i in range(pts.shape[0]):
@@ -211,12 +218,7 @@ def substeps_needed(P: np.ndarray, X: np.ndarray, pts: np.ndarray, O: np.ndarray
         px = X[0] + R[0, 0] * rb[0] + R[0, 1] * rb[1] + R[0, 2] * rb[2]
         py = X[1] + R[1, 0] * rb[0] + R[1, 1] * rb[1] + R[1, 2] * rb[2]
         pz = X[2] + R[2, 0] * rb[0] + R[2, 1] * rb[1] + R[2, 2] * rb[2]
-        cxb = w1 * rb[2] - w2 * rb[1]
-        cyb = w2 * rb[0] - w0 * rb[2]
-        czb = w0 * rb[1] - w1 * rb[0]
-        vx = X[3] + R[0, 0] * cxb + R[0, 1] * cyb + R[0, 2] * czb
-        vy = X[4] + R[1, 0] * cxb + R[1, 1] * cyb + R[1, 2] * czb
-        vz = X[5] + R[2, 0] * cxb + R[2, 1] * cyb + R[2, 2] * czb
+        vx, vy, vz = point_velocity_ned(X, R, rb)
         speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         for j in range(O.shape[0]):
             typ = int(O[j, O_TYPE])

@@ -65,6 +65,18 @@ def step_scratch_len(n_rotors: int) -> int:
 
 
 @njit(cache=True)
+def _accumulate_half(Y, X, h, sf, fext, mext, fdrag, fcon):
+    """One half of a sub-step's trapezoid: ``h / 2`` times the integrands at one end added into ``Y``."""
+    for a in range(3):
+        Y[Y_DV_B + a] += 0.5 * h * sf[a]
+        Y[Y_DTHETA_B + a] += 0.5 * h * X[X_W + a]
+        Y[Y_FEXT_NED + a] += 0.5 * h * fext[a]
+        Y[Y_MEXT_B + a] += 0.5 * h * mext[a]
+        Y[Y_FDRAG_NED + a] += 0.5 * h * fdrag[a]
+        Y[Y_FCONTACT + a] += 0.5 * h * fcon[a]
+
+
+@njit(cache=True)
 def step(
     P: np.ndarray,
     inertia: np.ndarray,
@@ -140,13 +152,7 @@ def step(
     t = t0
     for _s in range(nsub):
         # trapezoid accumulation, first half
-        for a in range(3):
-            Y[Y_DV_B + a] += 0.5 * h * sf[a]
-            Y[Y_DTHETA_B + a] += 0.5 * h * X[X_W + a]
-            Y[Y_FEXT_NED + a] += 0.5 * h * fext[a]
-            Y[Y_MEXT_B + a] += 0.5 * h * mext[a]
-            Y[Y_FDRAG_NED + a] += 0.5 * h * fdrag[a]
-            Y[Y_FCONTACT + a] += 0.5 * h * fcon[a]
+        _accumulate_half(Y, X, h, sf, fext, mext, fdrag, fcon)
         # leapfrog: half kick, drift
         for a in range(3):
             X[X_VEL + a] += 0.5 * h * acc[a]
@@ -195,13 +201,7 @@ def step(
         for a in range(3):
             X[X_W + a] = we[a]
         specific_force_at_imu(P, X, acc, wdot, sf, R)
-        for a in range(3):
-            Y[Y_DV_B + a] += 0.5 * h * sf[a]
-            Y[Y_DTHETA_B + a] += 0.5 * h * X[X_W + a]
-            Y[Y_FEXT_NED + a] += 0.5 * h * fext[a]
-            Y[Y_MEXT_B + a] += 0.5 * h * mext[a]
-            Y[Y_FDRAG_NED + a] += 0.5 * h * fdrag[a]
-            Y[Y_FCONTACT + a] += 0.5 * h * fcon[a]
+        _accumulate_half(Y, X, h, sf, fext, mext, fdrag, fcon)
 
 
 @njit(cache=True)

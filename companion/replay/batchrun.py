@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import numpy.typing as npt
 
-from companion.core.estimation import CalibrationEvent, EstimatorKind, RejectReason
+from companion.core.estimation import CalibrationApply, CalibrationEvent, EstimatorKind, RejectReason
 from companion.core.estimation.batch import REASONS, BatchInputs, BatchResult, estimate_batch
 from companion.core.estimation.calibration import ThrustScaleCalibrator
 from companion.core.estimation.outputs import EstimatorStats
@@ -209,9 +209,7 @@ def streaming_only(params: EstimatorParams) -> str | None:
     A pipeline that applies a thrust model its calibrator learned in flight changes both estimators'
     models in the middle of a run; the batch form runs one model over the whole log."""
     cal = params.calibration
-    apply = getattr(cal, "apply", None)
-    learning = getattr(cal, "learning", None)
-    if cal.enabled and getattr(apply, "value", None) == "auto" and getattr(learning, "enabled", False):
+    if cal.enabled and cal.apply is CalibrationApply.AUTO and cal.learning.enabled:
         return "the configuration applies a thrust model learned in flight (calibration apply = auto)"
     return None
 
@@ -339,7 +337,7 @@ def _sum_stats(stats: list[EstimatorStats]) -> EstimatorStats:
     def total(name: str) -> int:
         return sum(int(getattr(s, name)) for s in stats)
 
-    def by_reason(name: str) -> dict:  # type: ignore[type-arg]
+    def by_reason(name: str) -> dict[RejectReason, int]:
         out = dict(getattr(first, name))
         for s in stats[1:]:
             for k, v in getattr(s, name).items():

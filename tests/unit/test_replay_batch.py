@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 
 from companion.config.vehicle import load_vehicle
-from companion.core.estimation import EstimatorKind, make_estimator
+from companion.core.estimation import CalibrationApply, EstimatorKind, make_estimator
 from companion.core.estimation.batch import estimate_batch
 from companion.core.estimation.calibration import ThrustScaleCalibrator
+from companion.core.estimation.params import EstimatorParams
 from companion.core.pipeline import Pipeline, PipelineConfig
 from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs
 from companion.core.supervision.events import CollisionEvent, Event, event_to_dict
-from companion.replay.batchrun import per_sample_params, segments_from_aligned, segments_from_tlog
+from companion.replay.batchrun import per_sample_params, segments_from_aligned, segments_from_tlog, streaming_only
 from companion.replay.driver import REPLAY_GATING, ReplayOptions, read_log, replay_data, replay_log
 from companion.replay.logdata import TlogSamples
 from companion.replay.outputs import write_outputs
@@ -277,3 +278,15 @@ def test_late_motor_output_after_a_rejected_imu_sample_falls_back(sim_tlog: Path
     assert res.summary["engine"] == "streaming (a motor-output sample arrived late after a rejected IMU sample)"
     assert [e.type for e in res.events] == [e.type for e in ref.events]
     assert res.summary["samples"]["rejected_steps"].get("out_of_range", 0) >= 1
+
+
+def test_a_learned_thrust_model_applied_in_flight_needs_the_streaming_engine() -> None:
+    # GIVEN the default parameters (calibrator on, learner on, apply = auto) THEN only streaming follows them
+    p = EstimatorParams()
+    assert p.calibration.apply is CalibrationApply.AUTO and p.calibration.learning.enabled
+    assert streaming_only(p) is not None
+    # WHEN the learned model is only reported, or the learner or the calibrator is off THEN the batch form can
+    for cal in (replace(p.calibration, apply=CalibrationApply.REPORT),
+                replace(p.calibration, learning=replace(p.calibration.learning, enabled=False)),
+                replace(p.calibration, enabled=False)):
+        assert streaming_only(replace(p, calibration=cal)) is None

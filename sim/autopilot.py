@@ -51,6 +51,10 @@ LAND_DETECT_THRUST_FRAC = 0.7  # ... and only below this thrust (of the weight),
 # how far above the land detector's height the estimate must be for updates to be held over several IMU
 # samples: far more than the estimate's noise (at most 0.03 m) and the motion within a block
 HOLD_CLEARANCE_M = 0.25
+# a landed vehicle counts as airborne again once its commanded thrust exceeds this share of the weight: an
+# offboard attitude / rates setpoint's, or the position controller's (outside LAND)
+OFFBOARD_LIFTOFF_THRUST_FRAC = 0.6
+LIFTOFF_THRUST_FRAC = 0.9
 
 
 class FlightMode(Enum):
@@ -351,7 +355,7 @@ class Autopilot:
                     return
                 thrust_n = self._climb_rate_thrust(est, dt, sp.climb_rate_m_s)
             C[C_THRUST] = min(max(thrust_n, 0.0), self._thrust_max_n)
-            if self.landed and thrust_n > 0.6 * self._weight_n:
+            if self.landed and thrust_n > OFFBOARD_LIFTOFF_THRUST_FRAC * self._weight_n:
                 self.landed = False
             return
         if (self.mode is FlightMode.TAKEOFF and self.takeoff_profile is not None and self.landed
@@ -429,13 +433,13 @@ class Autopilot:
             self._set_mode(FlightMode.HOLD, est.t_s)
 
     def _position_control(self, est: EstimatedState) -> None:
-        """Paper (5) and the attitude/thrust extraction (compiled: ``sim.kernel.position_control``)."""
+        """Paper (5) and the attitude/thrust extraction (compiled: ``sim.kernel.autopilot.position_control``)."""
         T = position_control(self.vehicle.mass_kg, G_M_S2, self.kp, self.kd, self.tilt_max_rad, self.yaw_d,
                                self.r_d, self.v_d, self.a_d, est.pos_ned, est.vel_ned, est.q_ned_b, self._q_d)
         if self.mode is FlightMode.LAND and self.landed:
             T = 0.0
         self._thrust_n = min(max(T, 0.0), self._thrust_max_n)
-        if self.landed and self.mode is not FlightMode.LAND and self._thrust_n > 0.9 * self._weight_n:
+        if self.landed and self.mode is not FlightMode.LAND and self._thrust_n > LIFTOFF_THRUST_FRAC * self._weight_n:
             self.landed = False
 
     def _update_land_detector(self, est: EstimatedState, dt: float) -> None:

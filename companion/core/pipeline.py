@@ -251,8 +251,11 @@ class Pipeline:
                     or imu.t_s - self._gate_t >= LEARN_GATE_PERIOD_S):
                 self._update_learning_gate(imu.t_s, events)
             fit = calib.due
+            # never while a contact of the flight's own is open or one is being timed: applying restarts the
+            # supervisor's slow filters and its wind estimate, which would take the push in as the new normal
             if (fit is not None and self._apply and self._flying and calib.steady
-                    and self._model_restart_t == math.inf and sup.thrust_model_changing()):
+                    and self._model_restart_t == math.inf and not sup.contact_pending
+                    and not (self._contact_own and sup.in_contact) and sup.thrust_model_changing()):
                 # the learned rotor model, applied to both estimators (logged and reported by the calibrator);
                 # the force steps by the bias it removes, which the supervisor does not take for a force. Only
                 # while the vehicle is steady: the supervisor's slow states restart from the force of that moment

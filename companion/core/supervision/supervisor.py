@@ -322,6 +322,11 @@ class Supervisor:
         return self.contacts.in_contact
 
     @property
+    def contact_pending(self) -> bool:
+        """A deviation above the contact bar is being timed: a contact (or its end) may be confirmed shortly."""
+        return self.contacts.pending
+
+    @property
     def aero_force_ned(self) -> Vec3:
         """The aerodynamic force estimate (N, NED): drag on the air-relative velocity with the online wind."""
         return self.aero.aero_force_ned

@@ -35,7 +35,7 @@ from companion.core.estimation.factory import make_estimator, parse_kind
 from companion.core.estimation.inputs import allocations, motor_commands_batch, setpoint_command_batch
 from companion.core.estimation.outputs import CalibrationEvent, EstimatorStats
 from companion.core.estimation.params import EstimatorParams
-from companion.core.estimation.streaming import _CALIB_PERIOD_S
+from companion.core.estimation.streaming import CALIB_PERIOD_S
 from companion.core.frames import G_M_S2, FloatArray, quat_to_rot_batch
 from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs, ThrustSetpoint
 from companion.core.vehicle import VehicleParams
@@ -656,7 +656,7 @@ def _estimate_batch(k: EstimatorKind, vehicle: VehicleParams, p: EstimatorParams
 
 class _CalibFeed:
     """The thrust-scale calibrator of one run, fed as StreamingEstimator._finish feeds it: every update
-    (not the start) adds its interval, and once the sum reaches _CALIB_PERIOD_S the calibrator gets that
+    (not the start) adds its interval, and once the sum reaches CALIB_PERIOD_S the calibrator gets that
     sample (centre-of-mass specific force, rates, attitude, modelled thrust, speed) with the summed interval."""
 
     __slots__ = ("T", "acc_dt", "cal", "events")
@@ -680,7 +680,7 @@ class _CalibFeed:
         picks: list[tuple[int, float]] = []
         for j, d in enumerate((T[lo:b1] - T[lo - 1 : b1 - 1]).tolist()):  # the running sum, as streaming adds it
             acc_dt += d
-            if acc_dt >= _CALIB_PERIOD_S:
+            if acc_dt >= CALIB_PERIOD_S:
                 picks.append((j + lo - b0, acc_dt))
                 acc_dt = 0.0
         self.acc_dt = acc_dt

@@ -52,7 +52,7 @@ from companion.core.vehicle import VehicleParams
 log = logging.getLogger(__name__)
 
 _INF = math.inf
-_CALIB_PERIOD_S = 0.01  # the thrust-scale phase detector runs at <= 100 Hz
+CALIB_PERIOD_S = 0.01  # the thrust-scale phase detector runs at <= 100 Hz (the batch form feeds it alike)
 InputSample = AttitudeSample | MotorOutputs | LocalPosition | ThrustSetpoint
 # what the front end hands the kind-specific part: t, dt, first sample of a run, after a gap, q, R_ned_b,
 # specific force at the centre of mass, gyro, velocity (None: stale), its time, position sequence number,
@@ -618,7 +618,7 @@ class StreamingEstimator:
             # The phase detector needs ~100 Hz, not the IMU rate: sub-sample it, each update
             # weighted by the time since the previous one.
             self._calib_dt += dt
-            if self._calib_dt >= _CALIB_PERIOD_S:
+            if self._calib_dt >= CALIB_PERIOD_S:
                 speed2 = None if vel is None else vel[0] * vel[0] + vel[1] * vel[1] + vel[2] * vel[2]
                 calib.update(t, self._calib_dt, a, g, R, -w[2], speed2)
                 ch = self._motors

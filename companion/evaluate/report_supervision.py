@@ -107,7 +107,7 @@ def merge_sections(old: str, new: dict[str, str]) -> str:
 
     out = _SECTION_RE.sub(sub, old) if old else ""
     order = section_names()
-    for name in sorted((n for n in new if n not in seen), key=lambda n: order.index(n) if n in order else 99):
+    for name in sorted((n for n in new if n not in seen), key=lambda n: order.index(n) if n in order else len(order)):
         out = (out.rstrip() + "\n\n" if out.strip() else "") + _marked(name, new[name])
     return out.rstrip() + "\n"
 

@@ -109,9 +109,33 @@ def test_takeoff_needs_the_load_gone_and_a_climb() -> None:
     assert ph.phase is FlightPhase.LANDED and ph.z_ground == 0.0
     dt = 1e-3
     assert ph.step_landed(0.0, dt, Z3, (0.0, 0.0, 0.0)) is None  # unloaded, not climbed
-    assert ph.step_landed(0.06, dt, Z3, (0.0, 0.0, -0.01)) is None  # confirmed in time, not high enough
-    ev = ph.step_landed(0.07, dt, Z3, (0.0, 0.0, -0.05))
+    # a climb at 0.5 m/s: confirmed once the low-passed height (GROUND_HEIGHT_TAU_S) is takeoff_climb_m up
+    ev = None
+    k = 0
+    while ev is None and k < 1000:
+        k += 1
+        ev = ph.step_landed(k * dt, dt, Z3, (0.0, 0.0, -0.5 * k * dt))
     assert ev is not None and ev.type is EventType.TAKEOFF and ev.t_s == 0.0 and ph.phase is FlightPhase.AIRBORNE
+    assert ev.t_detected_s >= 0.05  # takeoff_confirm_s
+    # (the low-passed height lags a climb at v by v GROUND_HEIGHT_TAU_S)
+    z_lp = 0.5 * (ev.t_detected_s - GROUND_HEIGHT_TAU_S * (1.0 - math.exp(-ev.t_detected_s / GROUND_HEIGHT_TAU_S)))
+    assert z_lp == pytest.approx(0.03, abs=0.002)
+
+
+def test_takeoff_is_not_found_in_the_noise_of_the_position_estimate() -> None:
+    # GIVEN a vehicle resting with the ground carrying little of its weight (a slow landing, the thrust not cut)
+    # and a position estimate jumping by +-4 cm (noisy profile at 100 Hz): no take-off
+    ph = _phases()
+    mg = PAPER.weight_n
+    ph.initial((0.0, 0.0, -mg), (0.0, 0.0, 0.0))
+    rng = np.random.default_rng(3)
+    dt = 2e-3
+    z = 0.0
+    for k in range(2000):
+        if k % 5 == 0:
+            z = float(rng.uniform(-0.04, 0.04))
+        assert ph.step_landed(k * dt, dt, (0.0, 0.0, -0.05 * mg), (0.0, 0.0, z)) is None, k
+    assert ph.phase is FlightPhase.LANDED
 
 
 @pytest.mark.parametrize("rate_hz", [1000.0, 250.0])

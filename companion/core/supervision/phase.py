@@ -78,13 +78,34 @@ class PhaseTracker:
         self._touch_last_loaded = -1.0
         self._dt_alpha = math.nan
         self._alpha_ground = 0.0
+        # the position's z low-passed (GROUND_HEIGHT_TAU_S) on the ground and in a touchdown: a take-off's climb
+        # and the resting height are judged on it, not on one sample of a noisy estimate (cm of noise)
+        self._z_lp: float | None = None
+        self._z_t = -math.inf
+        self._z_dt = math.nan
+        self._z_alpha = 0.0
+
+    def _track_z(self, t_s: float, pos_ned: Vec3 | None) -> None:
+        if pos_ned is None:
+            return
+        dt_s = t_s - self._z_t
+        self._z_t = t_s
+        if self._z_lp is None:
+            self._z_lp = pos_ned[2]
+            return
+        if not 0.0 < dt_s < math.inf:
+            return
+        if dt_s != self._z_dt:
+            self._z_dt = dt_s
+            self._z_alpha = -math.expm1(-dt_s / GROUND_HEIGHT_TAU_S)
+        self._z_lp += self._z_alpha * (pos_ned[2] - self._z_lp)
 
     def initial(self, f_det_ned: Vec3, pos_ned: Vec3 | None) -> None:
         """After the warm-up: landed if the ground holds the weight up, else airborne."""
         if -f_det_ned[2] > INITIAL_LANDED_LOAD_FRAC * self.mg:
             self.phase = FlightPhase.LANDED
             if pos_ned is not None:
-                self.z_ground = self.z_rest = pos_ned[2]
+                self.z_ground = self.z_rest = self._z_lp = pos_ned[2]
         else:
             self.phase = FlightPhase.AIRBORNE
 
@@ -92,6 +113,7 @@ class PhaseTracker:
     def step_landed(self, t_s: float, dt_s: float, f_det_ned: Vec3, pos_ned: Vec3 | None) -> TakeoffEvent | None:
         """One sample on the ground; the TakeoffEvent when the take-off is confirmed (then AIRBORNE)."""
         load = -f_det_ned[2]
+        self._track_z(t_s, pos_ned)
         if pos_ned is not None:
             if self.z_rest is None:
                 self.z_rest = pos_ned[2]
@@ -109,8 +131,8 @@ class PhaseTracker:
             if self._takeoff_t < 0.0:
                 self._takeoff_t = t_s
             climbed = True
-            if pos_ned is not None and self.z_ground is not None:
-                climbed = self.z_ground - pos_ned[2] > self.takeoff_climb_m
+            if self._z_lp is not None and self.z_ground is not None:
+                climbed = self.z_ground - self._z_lp > self.takeoff_climb_m
             if t_s - self._takeoff_t >= self.takeoff_confirm_s and climbed:
                 ev = TakeoffEvent(self._takeoff_t, t_s, self.settings)
                 log.info("t=%.3f take-off (lift-off at %.3f)", t_s, self._takeoff_t)
@@ -154,7 +176,9 @@ class PhaseTracker:
         ``impact_onset_s``: an impact being measured began then (the touchdown began with it)."""
         if self._touch_t < 0.0 or t_s - self._touch_last_loaded > self.landing_retouch_s:
             self._touch_t = t_s if impact_onset_s is None else min(t_s, impact_onset_s)
+            self._z_lp = None  # the height is tracked from this touchdown on
         self._touch_last_loaded = t_s
+        self._track_z(t_s, pos_ned)
         slow_load = -f_slow_ned[2]
         still = vel_ned is None or abs(vel_ned[2]) < LANDING_STILL_SPEED_M_S
         if not (t_s - self._touch_t >= self.landing_confirm_s and still
@@ -170,6 +194,7 @@ class PhaseTracker:
         log.info("t=%.3f landing (touchdown at %.3f), consistent=%s", t_s, self._touch_t, consistent)
         self.phase = FlightPhase.LANDED
         self._touch_t = -1.0
-        if pos_ned is not None:
-            self.z_ground = self.z_rest = pos_ned[2]
+        z = self._z_lp if self._z_lp is not None else (None if pos_ned is None else pos_ned[2])
+        if z is not None:
+            self.z_ground = self.z_rest = z
         return True

@@ -253,9 +253,11 @@ def section_text(runs: list[CellRun], minutes: float, push_minutes: float) -> li
           "5-8 m/s puts it above 1 N, so a 1 N push is not separable by the force alone; where the force acts "
           "(a push at a hull point has a torque r × f, drag acting near the centre of pressure has little) is "
           "not used yet;",
-          "- with the in-flight thrust-model learner on (the default), a learned model applied while a push is "
-          "building up restarts the slow filters and the wind estimate with the push in them: the push is then "
-          "no contact, and its release can open one (the push columns with and without the learner show it).",
+          "- applying a learned thrust model restarts the slow filters and the wind estimate, so the pipeline "
+          "applies one only while no contact of the flight's own is open or being timed "
+          "(`companion/core/pipeline.py`); a push that begins while a model is being applied "
+          "(within ~0.5 s of it) is still taken in (the push columns with and without the learner show the two "
+          "together).",
           ""]
     return L
 

@@ -60,7 +60,10 @@ CLIMB_RATE_GAIN_1_S = 1.0  # climb-rate form: vertical position error (m) to cli
 # a few IMU periods of the onset; a reflex that could not start for longer begins from what it finds)
 ONSET_IMPULSE_WINDOW_S = 0.05
 ONSET_IMPULSE_MAX_STEP_S = 0.02  # no integration across a longer gap between estimates
-_HISTORY_SAMPLES = 64  # latched estimates kept for it (0.05 s of a 1 kHz stream fits)
+# latched estimates kept for it: the window and the step before it, by time whatever the IMU rate; the count
+# bounds the memory against a stream with bad timestamps (0.07 s of a 50 kHz stream fits)
+_HISTORY_S = ONSET_IMPULSE_WINDOW_S + ONSET_IMPULSE_MAX_STEP_S
+_HISTORY_MAX_SAMPLES = 4096
 
 ReferenceSource = Callable[[float], Reference | None]
 
@@ -110,7 +113,7 @@ class Driver:
         self._t_stream0: float | None = None
         self._pos: tuple[float, Vec3, Vec3] | None = None  # t, pos, vel
         # (t, f_hat_ned) of the latest valid estimates, for the onset impulse
-        self._f_hist: deque[tuple[float, Vec3]] = deque(maxlen=_HISTORY_SAMPLES)
+        self._f_hist: deque[tuple[float, Vec3]] = deque(maxlen=_HISTORY_MAX_SAMPLES)
         self.last: DriverTick | None = None
 
     # ---------------------------------------------------------------- inputs
@@ -126,7 +129,10 @@ class Driver:
             self._f_hat = e.force_ned
             self._m_hat_z = e.torque_ned[2]
             self._m_hat_b = e.torque_b
-            self._f_hist.append((e.t_s, e.force_ned))
+            h = self._f_hist
+            h.append((e.t_s, e.force_ned))
+            while h[0][0] < e.t_s - _HISTORY_S:
+                h.popleft()
         if out.per_sample is not None:
             self._att = out.per_sample.q_ned_b
         pos = out.position

@@ -93,3 +93,18 @@ def test_a_pre_empting_tick_does_not_delay_the_next_scheduled_one(vehicle) -> No
     ticks_hit = [t for t in samples if hit.on_output(output(t, detections=[det] if t == t_det else [])) is not None]
     # THEN the reflex's tick comes in addition to the schedule, which stays as it was
     assert sorted(ticks_hit) == sorted([*ticks_plain, t_det])
+
+
+@pytest.mark.parametrize("rate_hz", [250.0, 4000.0])
+def test_the_onset_impulse_covers_its_whole_window_at_any_imu_rate(vehicle, rate_hz: float) -> None:  # type: ignore[no-untyped-def]
+    # GIVEN a constant force estimate at a fast or slow IMU rate (the history is kept by time, not by count)
+    d = Driver(vehicle, ControllerParams(reaction=ReactionKind.IMPEDANCE))
+    dt = 1.0 / rate_hz
+    n = round(1.0 / dt)
+    for i in range(n + 1):
+        d.on_output(output(i * dt, f=(F_X_N, 0.0, 0.0)))
+    t = n * dt
+    # THEN the impulse over the whole window is the force times the window (and the interval that reaches into
+    # it from the estimate before), whatever the rate
+    ix = d.onset_impulse(0.0, t)[0]
+    assert F_X_N * (ONSET_IMPULSE_WINDOW_S + dt) - 1e-9 <= ix <= F_X_N * ONSET_IMPULSE_WINDOW_S + 1e-9

@@ -8,6 +8,9 @@ from enum import Enum
 
 from companion.core.estimation.enums import InputModel
 
+THRUST_SCALE_MIN = 0.1  # a modelled or learned thrust scale outside [MIN, MAX] is refused as implausible
+THRUST_SCALE_MAX = 10.0
+
 
 def _bad(obj: object, name: str, what: str, value: object) -> ValueError:
     return ValueError(f"{type(obj).__name__}.{name} must be {what}, got {value!r}")
@@ -205,8 +208,8 @@ class EstimatorParams:
         _positive(self, "k_i_force_rad_s")
         _positive(self, "k_i_torque_rad_s")
         _positive(self, "thrust_scale")
-        if not 0.1 <= self.thrust_scale <= 10.0:
-            raise _bad(self, "thrust_scale", "within [0.1, 10]", self.thrust_scale)
+        if not THRUST_SCALE_MIN <= self.thrust_scale <= THRUST_SCALE_MAX:
+            raise _bad(self, "thrust_scale", f"within [{THRUST_SCALE_MIN:g}, {THRUST_SCALE_MAX:g}]", self.thrust_scale)
         if not isinstance(self.input_model, InputModel):
             raise _bad(self, "input_model", "an InputModel", self.input_model)
         _boolean(self, "motor_lag")

@@ -44,7 +44,7 @@ from companion.core.estimation.inputs import (
     setpoint_command,
 )
 from companion.core.estimation.outputs import CalibrationEvent, EstimatorStats, WrenchEstimate, make_wrench_estimate
-from companion.core.estimation.params import EstimatorParams
+from companion.core.estimation.params import THRUST_SCALE_MAX, THRUST_SCALE_MIN, EstimatorParams
 from companion.core.frames import FloatArray, Mat3, Quat, Vec3, rot_f
 from companion.core.samples import AttitudeSample, ImuSample, LocalPosition, MotorOutputs, ThrustSetpoint
 from companion.core.vehicle import VehicleParams
@@ -705,8 +705,9 @@ class StreamingEstimator:
         """Model the rotors as ``scale`` x the vehicle file's thrust on the curve ``fac`` from now on (a learned
         model applied in flight; the calibrator's learner follows it). Channels shared with a leader or
         follower are set once."""
-        if not (math.isfinite(scale) and 0.1 <= scale <= 10.0):
-            raise ValueError(f"thrust model scale must be within [0.1, 10], got {scale!r}")
+        if not (math.isfinite(scale) and THRUST_SCALE_MIN <= scale <= THRUST_SCALE_MAX):
+            raise ValueError(f"thrust model scale must be within [{THRUST_SCALE_MIN:g}, {THRUST_SCALE_MAX:g}], "
+                             f"got {scale!r}")
         self._motor_map.set_fac(fac)
         self._model_ratio = scale / self.params.thrust_scale
         for ch in (self._motors, self._setpoint):

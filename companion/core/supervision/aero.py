@@ -50,6 +50,7 @@ class AeroEstimator:
     """Online wind and aerodynamic force from the slow external force (one airborne sample at a time)."""
 
     __slots__ = ("_alpha_dt", "_alphas", "_bounded", "_d", "_dinv", "_hist", "_k_slow", "_t_first", "_t_start",
+                 "_vb_cache",
                  "aero_force_ned", "lag_s", "max_wind_m_s", "spread_tau_s", "track_tau_s", "v_slow_ned", "var_ned",
                  "wind_ned")
 
@@ -86,6 +87,8 @@ class AeroEstimator:
         self._hist.clear()
         self._alpha_dt = math.nan
         self._alphas = (0.0, 0.0, 0.0)  # velocity low-pass, wind tracker, spread
+        # (R, v_slow, R^T v_slow) of the last residual(): learn() on the same sample reuses it
+        self._vb_cache: tuple[Mat3, Vec3, float, float, float] | None = None
 
     def restart(self) -> None:
         """A new flight (after a take-off) or a new thrust model: the wind is seeded again from the next
@@ -112,19 +115,24 @@ class AeroEstimator:
         v = self.var_ned
         return (math.sqrt(v[0]), math.sqrt(v[1]), math.sqrt(v[2]))
 
-    def residual(self, t_s: float, dt_s: float, f_slow_ned: Vec3, q_ned_b: Quat, vel_ned: Vec3 | None) -> Vec3:
+    def residual(self, t_s: float, dt_s: float, f_slow_ned: Vec3, q_ned_b: Quat, vel_ned: Vec3 | None, *,
+                 rot_ned_b: Mat3 | None = None) -> Vec3:
         """The slow force minus the aerodynamic force of the current wind estimate (N, NED); also updates
-        :attr:`aero_force_ned` and the slow velocity. Starts the tracker on its first sample."""
+        :attr:`aero_force_ned` and the slow velocity. Starts the tracker on its first sample.
+
+        ``rot_ned_b``: ``rot_f(q_ned_b)`` when the caller has it already (the per-sample path computes it once
+        for this and :meth:`learn`). The drag model is unrolled here (same operations, same order as
+        :meth:`_force`): this runs on every airborne IMU sample."""
         if dt_s != self._alpha_dt:
             self._alpha_dt = dt_s
             self._alphas = (-math.expm1(-self._k_slow * dt_s), -math.expm1(-dt_s / self.track_tau_s),
                             -math.expm1(-dt_s / self.spread_tau_s))
-        a_v = self._alphas[0]
         vs = self.v_slow_ned
         if vel_ned is not None:
+            a_v = self._alphas[0]
             vs = self.v_slow_ned = (vs[0] + a_v * (vel_ned[0] - vs[0]), vs[1] + a_v * (vel_ned[1] - vs[1]),
                                     vs[2] + a_v * (vel_ned[2] - vs[2]))
-        R = rot_f(q_ned_b)
+        R = rot_f(q_ned_b) if rot_ned_b is None else rot_ned_b
         if not math.isfinite(self._t_start):
             self._t_start = t_s
             if not math.isfinite(self._t_first):
@@ -132,34 +140,89 @@ class AeroEstimator:
             self.wind_ned = self._implied(R, f_slow_ned, vs)
             self._hist.clear()
         h = self._hist
-        while len(h) > 1 and h[1][0] <= t_s - self.lag_s:
+        t_ref_s = t_s - self.lag_s
+        while len(h) > 1 and h[1][0] <= t_ref_s:
             h.popleft()
-        fa = self.aero_force_ned = self._force(R, h[0][1] if h else self.wind_ned, vs)
-        return (f_slow_ned[0] - fa[0], f_slow_ned[1] - fa[1], f_slow_ned[2] - fa[2])
+        w = h[0][1] if h else self.wind_ned
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = R
+        v0, v1, v2 = vs
+        w0, w1, w2 = w
+        # body-axis ground velocity (R^T v), kept for learn() on the same sample (same R, same v_slow)
+        vb0 = r0 * v0 + r3 * v1 + r6 * v2
+        vb1 = r1 * v0 + r4 * v1 + r7 * v2
+        vb2 = r2 * v0 + r5 * v1 + r8 * v2
+        self._vb_cache = (R, vs, vb0, vb1, vb2)
+        wb0 = r0 * w0 + r3 * w1 + r6 * w2
+        wb1 = r1 * w0 + r4 * w1 + r7 * w2
+        wb2 = r2 * w0 + r5 * w1 + r8 * w2
+        d0, d1, d2 = self._d
+        x0 = d0 * (wb0 - vb0) if d0 > 0.0 else wb0
+        x1 = d1 * (wb1 - vb1) if d1 > 0.0 else wb1
+        x2 = d2 * (wb2 - vb2) if d2 > 0.0 else wb2
+        fa0 = r0 * x0 + r1 * x1 + r2 * x2
+        fa1 = r3 * x0 + r4 * x1 + r5 * x2
+        fa2 = r6 * x0 + r7 * x1 + r8 * x2
+        self.aero_force_ned = (fa0, fa1, fa2)
+        return (f_slow_ned[0] - fa0, f_slow_ned[1] - fa1, f_slow_ned[2] - fa2)
 
-    def learn(self, t_s: float, f_slow_ned: Vec3, q_ned_b: Quat, r_ned: Vec3, scale_ned: Vec3) -> None:
+    def learn(self, t_s: float, f_slow_ned: Vec3, q_ned_b: Quat, r_ned: Vec3, scale_ned: Vec3, *,
+              rot_ned_b: Mat3 | None = None) -> None:
         """A sample without a contact or an impact: the wind follows the slow force, the spread takes the
-        residual ``r_ned`` that :meth:`residual` returned for it, clipped at ``SPREAD_CLIP * scale_ned``."""
+        residual ``r_ned`` that :meth:`residual` returned for it, clipped at ``SPREAD_CLIP * scale_ned``.
+
+        ``rot_ned_b`` as in :meth:`residual`. The implied wind is unrolled (same operations, same order as
+        :meth:`_implied`), reusing the body-axis velocity :meth:`residual` computed with the same rotation."""
         _, a_w, a_s = self._alphas
+        alpha_dt = self._alpha_dt
         elapsed = t_s - self._t_first
         if elapsed < self.track_tau_s:  # a running mean until the time constant is reached
-            a_w = max(a_w, self._alpha_dt / (elapsed + self._alpha_dt))
-        w = self.wind_ned
-        wi = self._implied(rot_f(q_ned_b), f_slow_ned, self.v_slow_ned)
-        w = (w[0] + a_w * (wi[0] - w[0]), w[1] + a_w * (wi[1] - w[1]), w[2] + a_w * (wi[2] - w[2]))
-        n = math.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2)
-        if self._bounded and n > self.max_wind_m_s:
-            s = self.max_wind_m_s / n
-            w = (w[0] * s, w[1] * s, w[2] * s)
-        self.wind_ned = w
+            a_run = alpha_dt / (elapsed + alpha_dt)
+            if a_run > a_w:
+                a_w = a_run
+        R = rot_f(q_ned_b) if rot_ned_b is None else rot_ned_b
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = R
+        vs = self.v_slow_ned
+        c = self._vb_cache
+        if c is not None and c[0] is R and c[1] is vs:
+            vb0, vb1, vb2 = c[2], c[3], c[4]
+        else:
+            v0, v1, v2 = vs
+            vb0 = r0 * v0 + r3 * v1 + r6 * v2
+            vb1 = r1 * v0 + r4 * v1 + r7 * v2
+            vb2 = r2 * v0 + r5 * v1 + r8 * v2
+        f0, f1, f2 = f_slow_ned
+        fb0 = r0 * f0 + r3 * f1 + r6 * f2
+        fb1 = r1 * f0 + r4 * f1 + r7 * f2
+        fb2 = r2 * f0 + r5 * f1 + r8 * f2
+        d0, d1, d2 = self._d
+        di = self._dinv
+        x0 = vb0 + di[0] * fb0 if d0 > 0.0 else fb0
+        x1 = vb1 + di[1] * fb1 if d1 > 0.0 else fb1
+        x2 = vb2 + di[2] * fb2 if d2 > 0.0 else fb2
+        wi0 = r0 * x0 + r1 * x1 + r2 * x2
+        wi1 = r3 * x0 + r4 * x1 + r5 * x2
+        wi2 = r6 * x0 + r7 * x1 + r8 * x2
+        w0, w1, w2 = self.wind_ned
+        w0 = w0 + a_w * (wi0 - w0)
+        w1 = w1 + a_w * (wi1 - w1)
+        w2 = w2 + a_w * (wi2 - w2)
+        if self._bounded:
+            n = math.sqrt(w0 ** 2 + w1 ** 2 + w2 ** 2)
+            if n > self.max_wind_m_s:
+                s = self.max_wind_m_s / n
+                w0, w1, w2 = w0 * s, w1 * s, w2 * s
+        w = self.wind_ned = (w0, w1, w2)
         self._hist.append((t_s, w))
         if self.spread_tau_s > elapsed:
-            a_s = max(a_s, self._alpha_dt / (elapsed + self._alpha_dt))
+            a_run = alpha_dt / (elapsed + alpha_dt)
+            if a_run > a_s:
+                a_s = a_run
         v = self.var_ned
         k = SPREAD_CLIP * SPREAD_CLIP
         c0, c1, c2 = k * scale_ned[0] ** 2, k * scale_ned[1] ** 2, k * scale_ned[2] ** 2
-        self.var_ned = (v[0] + a_s * (min(r_ned[0] ** 2, c0) - v[0]), v[1] + a_s * (min(r_ned[1] ** 2, c1) - v[1]),
-                        v[2] + a_s * (min(r_ned[2] ** 2, c2) - v[2]))
+        e0, e1, e2 = r_ned[0] ** 2, r_ned[1] ** 2, r_ned[2] ** 2
+        self.var_ned = (v[0] + a_s * ((c0 if c0 < e0 else e0) - v[0]), v[1] + a_s * ((c1 if c1 < e1 else e1) - v[1]),
+                        v[2] + a_s * ((c2 if c2 < e2 else e2) - v[2]))
 
     # ------------------------------------------------------------------ the drag model
     def _implied(self, R: Mat3, f_ned: Vec3, v_ned: Vec3) -> Vec3:

@@ -114,19 +114,32 @@ class ContactTracker:
         whether no contact is open after it (see the module's doc)."""
         k = self.sigma_ratio
         floor = self.f_contact_n / k
-        self._scale = (max(spread_ned[0], floor), max(spread_ned[1], floor), max(spread_ned[2], floor))
+        # unrolled (this runs on every airborne sample): max() and size() written out, the same values
+        s0, s1, s2 = spread_ned
+        if floor > s0:
+            s0 = floor
+        if floor > s1:
+            s1 = floor
+        if floor > s2:
+            s2 = floor
+        self._scale = (s0, s1, s2)
         opened = self.open
-        fx = fy = fz = mx = my = mz = 0.0
-        for c in opened:
-            fx += c.force_ned[0]
-            fy += c.force_ned[1]
-            fz += c.force_ned[2]
-            mx += c.torque_b[0]
-            my += c.torque_b[1]
-            mz += c.torque_b[2]
-        d = (r_ned[0] - fx, r_ned[1] - fy, r_ned[2] - fz)
-        dm = (m_slow_b[0] - mx, m_slow_b[1] - my, m_slow_b[2] - mz)
-        nd = self.size(d)
+        if opened:
+            fx = fy = fz = mx = my = mz = 0.0
+            for c in opened:
+                fx += c.force_ned[0]
+                fy += c.force_ned[1]
+                fz += c.force_ned[2]
+                mx += c.torque_b[0]
+                my += c.torque_b[1]
+                mz += c.torque_b[2]
+            d = (r_ned[0] - fx, r_ned[1] - fy, r_ned[2] - fz)
+            dm = (m_slow_b[0] - mx, m_slow_b[1] - my, m_slow_b[2] - mz)
+        else:  # nothing open: the deviation is the residual itself (x - 0.0 is x)
+            fx = fy = fz = 0.0
+            d = r_ned
+            dm = m_slow_b
+        nd = math.sqrt((d[0] / s0) ** 2 + (d[1] / s1) ** 2 + (d[2] / s2) ** 2)
         if nd > k:
             if self._dev_since < 0.0:
                 self._dev_since = t_s

@@ -27,7 +27,7 @@ import logging
 import math
 from dataclasses import dataclass
 
-from companion.core.frames import Quat, Vec3
+from companion.core.frames import Quat, Vec3, rot_f
 from companion.core.supervision.aero import AeroEstimator
 from companion.core.supervision.contact_map import ContactMap
 from companion.core.supervision.contacts import ContactTracker
@@ -289,13 +289,15 @@ class Supervisor:
                              ev.normal_uncertainty_deg)
         # ---- sustained contact, apart from the wind: only quiet samples teach the wind estimate
         q_last = self._q_last()
+        rot_last = rot_f(q_last)  # once per sample: the residual and the wind's learning share it
         aero = self.aero
+        contacts = self.contacts
         f_slow = filters.f_slow
-        r = aero.residual(t_s, dt_s, f_slow, q_last, vel)
-        was_open = self.contacts.in_contact
-        if self.contacts.step(t_s, dt_s, r, filters.m_slow, q_last, aero.spread_ned, aero.aero_force_ned, out):
+        r = aero.residual(t_s, dt_s, f_slow, q_last, vel, rot_ned_b=rot_last)
+        was_open = contacts.in_contact
+        if contacts.step(t_s, dt_s, r, filters.m_slow, q_last, aero.spread_ned, aero.aero_force_ned, out):
             if impacts.impact is None:
-                aero.learn(t_s, f_slow, q_last, r, self.contacts.scale_ned)
+                aero.learn(t_s, f_slow, q_last, r, contacts.scale_ned, rot_ned_b=rot_last)
         elif not was_open:
             aero.hold(t_s)
         # ---- the detection signal's noise on samples no impact is being measured in (thresholds.py): disarmed

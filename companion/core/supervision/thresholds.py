@@ -65,21 +65,38 @@ class NoiseTracker:
         return (math.sqrt(v[0]), math.sqrt(v[1]), math.sqrt(v[2]))
 
     def update(self, dt_s: float, band_ned: Vec3) -> None:
-        """One quiet sample of the band-passed detection force (N, NED)."""
+        """One quiet sample of the band-passed detection force (N, NED).
+
+        Unrolled per axis with conditionals in place of ``min``/``max`` calls (the same values: each keeps
+        its first argument unless the second is strictly beyond it): this runs on nearly every airborne
+        IMU sample."""
         if dt_s != self._alpha_dt:
             self._alpha_dt = dt_s
             self._alpha = -math.expm1(-dt_s / self.tau_s)
         a = self._alpha
-        self._elapsed_s += dt_s
-        if self._elapsed_s < self.tau_s:  # a running mean until the time constant is reached
-            a = max(a, dt_s / self._elapsed_s)
-        fc = self.f_c_n
-        v = self.var_ned
-        x0 = min(abs(band_ned[0]), fc[0])
-        x1 = min(abs(band_ned[1]), fc[1])
-        x2 = min(abs(band_ned[2]), fc[2])
-        v = self.var_ned = (v[0] + a * (x0 * x0 - v[0]), v[1] + a * (x1 * x1 - v[1]), v[2] + a * (x2 * x2 - v[2]))
+        elapsed_s = self._elapsed_s = self._elapsed_s + dt_s
+        if elapsed_s < self.tau_s:  # a running mean until the time constant is reached
+            a_run = dt_s / elapsed_s
+            if a_run > a:
+                a = a_run
+        fc0, fc1, fc2 = self.f_c_n
+        v0, v1, v2 = self.var_ned
+        x0 = abs(band_ned[0])
+        x1 = abs(band_ned[1])
+        x2 = abs(band_ned[2])
+        if fc0 < x0:
+            x0 = fc0
+        if fc1 < x1:
+            x1 = fc1
+        if fc2 < x2:
+            x2 = fc2
+        v0 = v0 + a * (x0 * x0 - v0)
+        v1 = v1 + a * (x1 * x1 - v1)
+        v2 = v2 + a * (x2 * x2 - v2)
+        self.var_ned = (v0, v1, v2)
         k = self.ratio
-        fl = self._floor
-        self.f_c_n = (max(fl[0], k * math.sqrt(v[0])), max(fl[1], k * math.sqrt(v[1])),
-                      max(fl[2], k * math.sqrt(v[2])))
+        fl0, fl1, fl2 = self._floor
+        s0 = k * math.sqrt(v0)
+        s1 = k * math.sqrt(v1)
+        s2 = k * math.sqrt(v2)
+        self.f_c_n = (s0 if s0 > fl0 else fl0, s1 if s1 > fl1 else fl1, s2 if s2 > fl2 else fl2)

@@ -26,8 +26,18 @@ FRESH_IMPACT_RATIO = 3.0
 
 
 def threshold_ratio(s_ned: Vec3, f_c_n: tuple[float, float, float]) -> float:
-    """``max_i |s_i| / f_c,i``: (18) fires at 1."""
-    return max(abs(s_ned[0]) / f_c_n[0], abs(s_ned[1]) / f_c_n[1], abs(s_ned[2]) / f_c_n[2])
+    """``max_i |s_i| / f_c,i``: (18) fires at 1.
+
+    The ``max`` is written out (twice per airborne sample): like ``max``, it keeps the first of equal
+    values and a later value only when strictly larger."""
+    ratio = abs(s_ned[0]) / f_c_n[0]
+    r = abs(s_ned[1]) / f_c_n[1]
+    if r > ratio:
+        ratio = r
+    r = abs(s_ned[2]) / f_c_n[2]
+    if r > ratio:
+        ratio = r
+    return ratio
 
 
 class CollisionDetector:

@@ -271,10 +271,12 @@ class Supervisor:
         if self._model_changing:
             return  # the force steps by a bias being removed (thrust_model_changing)
         # ---- collision detection (18), with hysteresis and re-arm
-        ratio = threshold_ratio(band, self.noise.f_c_n)  # f_c raised to the vehicle's weight and measured noise
+        f_c_n = self.noise.f_c_n  # f_c raised to the vehicle's weight and measured noise
+        ratio = threshold_ratio(band, f_c_n)
         fb = filters.f_base
-        fresh = threshold_ratio((f_ned[0] - fb[0], f_ned[1] - fb[1], f_ned[2] - fb[2]), self.noise.f_c_n)
-        ended = impacts.split(t_s, dt_s, fresh, out)  # a new impact in the tail of the previous one ends it
+        fresh = threshold_ratio((f_ned[0] - fb[0], f_ned[1] - fb[1], f_ned[2] - fb[2]), f_c_n)
+        # a new impact in the tail of the previous one ends it (split() is a no-op without an impact)
+        ended = impacts.split(t_s, dt_s, fresh, out) if impacts.impact is not None else None
         if ended is not None and math.isfinite(ended.plane_point_ned[0]):
             self.map.add(ended.t_s, ended.plane_point_ned, ended.plane_normal_ned, ended.surface_class.value,
                          ended.normal_uncertainty_deg)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -108,22 +109,20 @@ class ImpactTracker:
         self._inertia_inv_np = np.asarray(inv, dtype=float)
         self.impact: _Impact | None = None
         self._detections: list[Detection] = []
-        self._hist: list[tuple[float, Quat, Vec3 | None, float]] = []
+        # the last HISTORY_SAMPLES processed samples (a bounded deque: no per-sample trimming)
+        self._hist: deque[tuple[float, Quat, Vec3 | None, float]] = deque(maxlen=HISTORY_SAMPLES)
         self.last_detect_t_s = -math.inf  # detection time of the latest impact
 
     def reset(self) -> None:
         self.impact = None
         self._detections = []
-        self._hist = []
+        self._hist.clear()
         self.last_detect_t_s = -math.inf
 
     def note(self, t_s: float, q: Quat, vel_ned: Vec3 | None, vel_t_s: float | None) -> None:
         """One processed sample's attitude and the velocity then known (taken at ``vel_t_s``): the state
         before an impact is read from these (the gyro's body rate from successive attitudes)."""
-        h = self._hist
-        h.append((t_s, q, vel_ned, vel_t_s if vel_t_s is not None else t_s))
-        if len(h) > HISTORY_SAMPLES:
-            del h[0]
+        self._hist.append((t_s, q, vel_ned, vel_t_s if vel_t_s is not None else t_s))
 
     def _pre_impact_state(self, t_before_s: float) -> tuple[Vec3 | None, Vec3 | None]:
         """Velocity (NED) and body rate from the samples ending at or before ``t_before_s`` (the start of

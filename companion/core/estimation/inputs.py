@@ -290,7 +290,7 @@ class InputChannel:
         if not pend or pend[0][0] > t_s:  # the common case: one piece, the held command
             if not self.lag:
                 return self.held_w
-            return self._lag_single(t_s - t_prev)
+            return self._lag_piece(t_s - t_prev, self.held_cmd)
         if self.lag and (len(pend) == 1 or pend[1][0] > t_s):
             # one new sample in the interval, stamped at either end of it (a stream at the IMU rate): one piece
             ts = pend[0][0]
@@ -369,7 +369,8 @@ class InputChannel:
         return self._q_up, self._q_down
 
     def _lag_piece(self, h: float, cmd: tuple[float, ...]) -> Wrench6:
-        """The general lag integral of :meth:`advance` for a single piece (same arithmetic), ``h > 0``."""
+        """The lag integral of :meth:`advance` for a single piece of length ``h > 0`` under the command ``cmd``
+        (the general path's arithmetic): the hot path when one command holds over the IMU interval."""
         tau_up = self._tau_up
         tau_down = self._tau_down
         q_up, q_down = self._q(h)
@@ -397,31 +398,6 @@ class InputChannel:
             mz += c[5] * u_int
         inv = 1.0 / h
         return (fx * inv, fy * inv, fz * inv, mx * inv, my * inv, mz * inv)
-
-    def _lag_single(self, h: float) -> Wrench6:
-        """:meth:`advance` for one piece of length ``h`` (the held command): the hot path."""
-        tau_up = self._tau_up
-        tau_down = self._tau_down
-        q_up, q_down = self._q(h)
-        omega = self.omega
-        fx = fy = fz = mx = my = mz = 0.0
-        for i, (oc, c) in enumerate(zip(self.held_cmd, self._cols)):
-            om = omega[i]
-            d = om - oc
-            if d < 0.0:
-                q, tau = q_up, tau_up
-            else:
-                q, tau = q_down, tau_down
-            # int Omega^2 / h (discrete.lag_piece); tau = 0 or d = 0 leave oc^2
-            u = oc * oc + (tau * q * d * (2.0 * oc + d * (1.0 - 0.5 * q))) / h if tau > 0.0 else oc * oc
-            omega[i] = oc + d * (1.0 - q) if tau > 0.0 else oc
-            fx += c[0] * u
-            fy += c[1] * u
-            fz += c[2] * u
-            mx += c[3] * u
-            my += c[4] * u
-            mz += c[5] * u
-        return (fx, fy, fz, mx, my, mz)
 
 
 class HeldStream(Generic[T]):

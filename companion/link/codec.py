@@ -11,7 +11,7 @@ from dataclasses import dataclass, fields
 from typing import ClassVar
 
 from companion.link._mav import MAVLink, Message, mav
-from companion.link.signing import SigningTimestampStore, signing_timestamp_now
+from companion.link.signing import SigningTimestampStore, sign_outgoing, signing_timestamp_now
 
 log = logging.getLogger(__name__)
 
@@ -80,11 +80,7 @@ class MavCodec:
         self.signing_timestamps = signing_timestamps
         self._tx = MAVLink(None, srcSystem=sysid, srcComponent=compid)
         if signing_key is not None:
-            s = self._tx.signing
-            s.secret_key = signing_key
-            s.sign_outgoing = True
-            s.link_id = 0
-            s.timestamp = signing_timestamps.start() if signing_timestamps is not None else signing_timestamp_now()
+            sign_outgoing(self._tx, signing_key, signing_timestamps.start() if signing_timestamps is not None else None)
         self._frames: list[bytes] = []
         self._stamps: list[int] = []
         # the last signing timestamp accepted per (link id, system, component), shared by every peer's

@@ -12,6 +12,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +50,16 @@ def signing_timestamp_at(t_unix_s: float) -> int:
 def signing_timestamp_now() -> int:
     """Current signing timestamp (wall clock: a peer accepts a new stream only near its own time)."""
     return signing_timestamp_at(time.time())
+
+
+def sign_outgoing(mav: Any, key: bytes, timestamp: int | None = None, link_id: int = 0) -> None:
+    """Sign every frame the pymavlink ``MAVLink`` object ``mav`` packs from now on with ``key``, on ``link_id``,
+    its timestamps starting at ``timestamp`` (default: the wall clock's, :func:`signing_timestamp_now`)."""
+    s = mav.signing
+    s.secret_key = key
+    s.sign_outgoing = True
+    s.link_id = link_id
+    s.timestamp = signing_timestamp_now() if timestamp is None else timestamp
 
 
 class SigningTimestampStore:

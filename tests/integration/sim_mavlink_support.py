@@ -11,7 +11,6 @@ import asyncio
 import math
 import os
 import signal
-import time
 from collections.abc import Callable
 from typing import cast
 
@@ -19,6 +18,7 @@ os.environ["MAVLINK20"] = "1"
 
 from pymavlink.dialects.v20 import common as mav
 
+from companion.link.signing import sign_outgoing
 from sim import harness
 from sim.harness import READY_TIMEOUT_S, REPO, free_udp_port, url_port
 
@@ -53,11 +53,7 @@ class MavClient(asyncio.DatagramProtocol):
         self.mav = mav.MAVLink(self, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
         if signing_key is not None:
-            s = self.mav.signing
-            s.secret_key = signing_key
-            s.sign_outgoing = True
-            s.link_id = 1
-            s.timestamp = int((time.time() - 1420070400) * 100_000)
+            sign_outgoing(self.mav, signing_key, link_id=1)
         self.history: list[Message] = []
         self.bad = 0
         self._waiters: list[tuple[Pred, asyncio.Future[Message]]] = []

@@ -80,13 +80,9 @@ class Autopilot:
     def __init__(self, sysid: int = 1, compid: int = 1, signing_key: bytes | None = None) -> None:
         self.mav = MAVLink(None, srcSystem=sysid, srcComponent=compid)
         if signing_key is not None:
-            from companion.link.signing import signing_timestamp_now
+            from companion.link.signing import sign_outgoing
 
-            s = self.mav.signing
-            s.secret_key = signing_key
-            s.sign_outgoing = True
-            s.link_id = 0
-            s.timestamp = signing_timestamp_now()
+            sign_outgoing(self.mav, signing_key)
         self.t_us = 10_000_000
         self.k = 0
 

@@ -17,7 +17,7 @@ import pytest
 
 import companion.link.signing as signing_mod
 from companion.link._mav import MAVLink, mav
-from companion.link.signing import SigningTimestampStore, load_signing_key, signing_timestamp_now
+from companion.link.signing import SigningTimestampStore, load_signing_key, sign_outgoing, signing_timestamp_now
 from tests.reliability.harness import Autopilot, attach, follow, make_daemon, shutdown, udp_peer
 
 PASSPHRASE = "correct horse battery staple"
@@ -37,11 +37,7 @@ def _signed_ts(frame: bytes) -> int:
 def _packer(key: bytes | None, sysid: int = 1, compid: int = 1, link_id: int = 0, ts: int | None = None) -> MAVLink:
     m = MAVLink(None, srcSystem=sysid, srcComponent=compid)
     if key is not None:
-        s = m.signing
-        s.secret_key = key
-        s.sign_outgoing = True
-        s.link_id = link_id
-        s.timestamp = signing_timestamp_now() if ts is None else ts
+        sign_outgoing(m, key, ts, link_id)
     return m
 
 

@@ -71,6 +71,8 @@ class Simulator:
         P[layout.P_THRUST_SCALE] = ph.thrust_scale
         P[layout.P_DRAG : layout.P_DRAG + 3] = v.drag_lin_b
         P[layout.P_ROTOR_DRAG] = v.rotor_drag_coeff
+        if v.drag_cp_b is not None:
+            P[layout.P_CP : layout.P_CP + 3] = v.drag_cp_b
         P[layout.P_OMEGA_MIN] = v.omega_min_rad_s
         P[layout.P_OMEGA_MAX] = v.omega_max_rad_s
         g = scenario.autopilot

@@ -98,6 +98,10 @@ class ImuSpec(_Strict):
 class DragSpec(_Strict):
     linear_b_n_per_m_s: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
     rotor_drag_n_per_m_s_per_rad_s: float = Field(0.0, ge=0.0)
+    # where the aerodynamic force acts, relative to the centre of mass (body FRD, m): a multirotor's drag is
+    # mostly its rotors' (induced drag, blade flapping), at the rotor hubs, above the centre of mass
+    center_of_pressure_b_m: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+    _fin_cp = field_validator("center_of_pressure_b_m")(_finite)
 
     @field_validator("linear_b_n_per_m_s")
     @classmethod
@@ -173,6 +177,7 @@ def _to_params(spec: VehicleFile, source: str) -> VehicleParams:
         imu_pos_b=np.array(spec.imu.pos_b_m),
         drag_lin_b=np.array(spec.drag.linear_b_n_per_m_s),
         rotor_drag_coeff=spec.drag.rotor_drag_n_per_m_s_per_rad_s,
+        drag_cp_b=np.array(spec.drag.center_of_pressure_b_m),
     )
     B = params.allocation_matrix()
     # Rows f_z, m_x, m_y, m_z must be controllable for a multirotor.

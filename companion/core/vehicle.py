@@ -107,6 +107,8 @@ class VehicleParams:
     imu_pos_b: FloatArray  # (3,) accelerometer position relative to the centre of mass, m
     drag_lin_b: FloatArray  # (3,) linear body drag, N/(m/s): f_drag_b = -diag(d) v_b
     rotor_drag_coeff: float = 0.0  # N/(m/s) per (rad/s) of rotor speed, horizontal induced drag
+    # (3,) where the aerodynamic force acts relative to the centre of mass (body), m (None: at it)
+    drag_cp_b: FloatArray | None = None
     motor_order: tuple[int, ...] = field(default=())  # autopilot output index for each rotor
 
     # ------------------------------------------------------------------ derived

@@ -22,7 +22,8 @@ P_ATT_C = 14
 P_KW = 15  # 15, 16, 17
 P_IMU = 18  # 18, 19, 20
 P_MAX_SUB = 21
-P_LEN = 22
+P_CP = 22  # 22, 23, 24: where the aerodynamic force acts (body, m)
+P_LEN = 25
 
 # ---- state vector X: position, velocity (NED), quaternion body->NED, body rates, rotor speeds
 X_POS = 0

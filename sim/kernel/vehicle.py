@@ -11,6 +11,7 @@ from numba import njit
 
 from sim.kernel.contacts import contact_forces
 from sim.kernel.layout import (
+    P_CP,
     P_DRAG,
     P_G,
     P_IMU,
@@ -115,6 +116,12 @@ def rigid_body_derivatives(
     tau = W[27:30]
     for a in range(3):
         mext_b[a] = mc[a] + m_app_b[a]
+    cx, cy, cz = P[P_CP], P[P_CP + 1], P[P_CP + 2]
+    if cx != 0.0 or cy != 0.0 or cz != 0.0:  # the aerodynamic force's torque about the centre of mass
+        mext_b[0] += cy * faero_b[2] - cz * faero_b[1]
+        mext_b[1] += cz * faero_b[0] - cx * faero_b[2]
+        mext_b[2] += cx * faero_b[1] - cy * faero_b[0]
+    for a in range(3):
         tau[a] = mrot[a] + mext_b[a]
     # I w' = -w x (I w) + m
     tau[0] -= w[1] * Iw[2] - w[2] * Iw[1]

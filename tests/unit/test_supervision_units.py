@@ -181,25 +181,84 @@ def test_touchdown_confirms_a_landing_and_reports_inconsistency() -> None:
 
 # ------------------------------------------------------------------- contacts
 def test_contact_starts_and_ends_with_hysteresis() -> None:
-    c = ContactTracker(PAPER.hull, SETTINGS, f_contact_n=0.4, contact_on_s=0.25, contact_off_s=0.25,
-                       sigma_ratio=5.0, level_tau_s=1.0)
+    c = _tracker()
     out: list[Event] = []
     f_push = (-1.0, 0.0, 0.0)
     m_push = tuple(np.cross((0.27, 0.0, 0.0), f_push))
     for k in range(300):
-        c.step(1.0 + k * 1e-3, 1e-3, f_push, m_push, ID_Q, Z3, Z3, out)  # type: ignore[arg-type]
+        c.step(1.0 + k * 1e-3, 1e-3, f_push, m_push, ID_Q, Z3, 0.0, Z3, out)  # type: ignore[arg-type]
     assert c.in_contact and [e.type for e in out] == [EventType.CONTACT_START]
     assert out[0].t_s == 1.0
     np.testing.assert_allclose(out[0].contact_point_b, (0.27, 0.0, 0.0), atol=1e-9)  # type: ignore[attr-defined]
     for k in range(300):
         # below f_contact but above half: still on
-        c.step(2.0 + k * 1e-3, 1e-3, (-0.3, 0.0, 0.0), Z3, ID_Q, Z3, Z3, out)
+        c.step(2.0 + k * 1e-3, 1e-3, (-0.3, 0.0, 0.0), Z3, ID_Q, Z3, 0.0, Z3, out)
     assert c.in_contact
     for k in range(300):
-        c.step(3.0 + k * 1e-3, 1e-3, Z3, Z3, ID_Q, Z3, Z3, out)
+        c.step(3.0 + k * 1e-3, 1e-3, Z3, Z3, ID_Q, Z3, 0.0, Z3, out)
     assert not c.in_contact and out[-1].type is EventType.CONTACT_END and out[-1].t_s == 3.0
     c.end(4.0, ID_Q, out)  # idempotent
     assert len(out) == 2
+
+
+def _tracker(settle_s: float = 0.0) -> ContactTracker:
+    # the paper quad: rim radius 0.27 m, half of it the lever of the torque bar (SupervisorParams.contact_lever_frac)
+    return ContactTracker(PAPER.hull, SETTINGS, f_contact_n=0.4, contact_on_s=0.25, contact_off_s=0.25,
+                          sigma_ratio=5.0, level_tau_s=1.0, lever_m=0.135, settle_s=settle_s)
+
+
+GUSTY = (0.3, 0.3, 0.3)  # a measured force spread: the bar is 1.5 N per axis
+
+
+def test_a_push_lost_in_the_gusts_is_found_by_its_twist() -> None:
+    """1 N tangential at the rim in a 1.5 N gust bar: the force does not stand out, the yaw torque does (bar
+    0.4 N x 0.135 m = 0.054 N m); it ends when the twist goes."""
+    c = _tracker(settle_s=0.6)
+    out: list[Event] = []
+    f_push = (0.0, 1.0, 0.0)
+    m_push = tuple(float(x) for x in np.cross((0.27, 0.0, 0.0), f_push))  # 0.27 N m of yaw
+    for k in range(1000):
+        c.step(1.0 + k * 1e-3, 1e-3, f_push, m_push, ID_Q, GUSTY, 0.0, Z3, out)  # type: ignore[arg-type]
+    assert [e.type for e in out] == [EventType.CONTACT_START] and c.open[0].by_torque
+    np.testing.assert_allclose(out[0].torque_ned, m_push, atol=1e-12)  # type: ignore[attr-defined]
+    for k in range(1000):  # the push ends
+        c.step(2.0 + k * 1e-3, 1e-3, Z3, Z3, ID_Q, GUSTY, 0.0, Z3, out)
+    assert [e.type for e in out] == [EventType.CONTACT_START, EventType.CONTACT_END] and not c.in_contact
+    assert 2.0 <= out[1].t_s < 2.3
+
+
+def test_roll_and_pitch_torque_is_not_a_twist() -> None:
+    """The wind acts about the centre of pressure on the body z axis: its torque (here 0.3 N m of roll and
+    pitch, far above the yaw bar) opens no contact."""
+    c = _tracker()
+    out: list[Event] = []
+    for k in range(1000):
+        c.step(1.0 + k * 1e-3, 1e-3, (0.5, 0.0, 0.0), (0.3, -0.3, 0.0), ID_Q, GUSTY, 0.0, Z3, out)
+    assert out == [] and not c.in_contact
+
+
+def test_a_twist_that_changes_under_an_open_push_is_no_new_contact() -> None:
+    """A vehicle yawing under a push turns the push's lever arm: the twist changes, the force stays; the open
+    contact's level changes, no contact starts on top of it, and it ends with the push."""
+    c = _tracker()
+    out: list[Event] = []
+    f_push = (-1.0, 0.0, 0.0)  # radial: stands out by its force (still air), no twist
+    for k in range(500):
+        c.step(1.0 + k * 1e-3, 1e-3, f_push, Z3, ID_Q, Z3, 0.0, Z3, out)
+    assert [e.type for e in out] == [EventType.CONTACT_START]
+    for k in range(1000):  # the lever arm turns: 0.2 N m of yaw appears, same force
+        c.step(1.5 + k * 1e-3, 1e-3, f_push, (0.0, 0.0, 0.2), ID_Q, Z3, 0.0, Z3, out)
+    assert [e.type for e in out] == [EventType.CONTACT_START] and len(c.open) == 1
+    assert c.open[0].torque_b[2] == pytest.approx(0.2, abs=0.05)
+    for k in range(1000):
+        c.step(2.5 + k * 1e-3, 1e-3, Z3, Z3, ID_Q, Z3, 0.0, Z3, out)
+    assert [e.type for e in out] == [EventType.CONTACT_START, EventType.CONTACT_END]
+
+
+def test_contact_tracker_rejects_a_bad_lever() -> None:
+    with pytest.raises(ValueError, match="lever_m"):
+        ContactTracker(PAPER.hull, SETTINGS, f_contact_n=0.4, contact_on_s=0.25, contact_off_s=0.25,
+                       sigma_ratio=5.0, level_tau_s=1.0, lever_m=0.0)
 
 
 # --------------------------------------------------------------------- impact

@@ -31,6 +31,14 @@ two are compared at the same lag. Without a velocity the vehicle is taken as sti
 coefficient is not positive carries no drag model: along it the tracked quantity is the slow force itself
 (the estimate is then a slowly varying force, not a wind).
 
+Where the force acts: wind acts on the whole airframe, about its centre of pressure (near the rotor plane),
+a touch on the hull, a lever arm away from the centre of mass. So the slow torque is tracked the same way
+as the force (``torque_bias_b``: a slowly varying torque — the wind's about the centre of pressure, a
+centre-of-mass offset, a model error — learnt on quiet samples with the same time constant, against the
+estimate of ``lag_s`` before, held under a contact), with its own measured spread (``spread_m_b``); the torque
+residual ``r_m = m_slow - torque_bias`` lets :mod:`companion.core.supervision.contacts` see a push whose
+force alone is lost in the gusts' wander.
+
 Nothing here is the simulator's: the wind is estimated from the external force, the attitude and the
 ground velocity alone (docs/SUPERVISION.md, "Wind is not touch").
 """
@@ -51,8 +59,8 @@ class AeroEstimator:
 
     __slots__ = ("_alpha_dt", "_alphas", "_bounded", "_d", "_dinv", "_hist", "_k_slow", "_t_first", "_t_start",
                  "_vb_cache",
-                 "aero_force_ned", "lag_s", "max_wind_m_s", "spread_tau_s", "track_tau_s", "v_slow_ned", "var_ned",
-                 "wind_ned")
+                 "aero_force_ned", "lag_s", "max_wind_m_s", "spread_tau_s", "torque_bias_b", "torque_residual_b",
+                 "track_tau_s", "v_slow_ned", "var_m_b", "var_ned", "wind_ned")
 
     def __init__(self, drag_b: Vec3, *, k_slow_rad_s: float, track_tau_s: float, spread_tau_s: float,
                  max_wind_m_s: float, lag_s: float) -> None:
@@ -73,7 +81,8 @@ class AeroEstimator:
         self.spread_tau_s = spread_tau_s
         self.max_wind_m_s = max_wind_m_s
         self.lag_s = lag_s
-        self._hist: deque[tuple[float, Vec3]] = deque()  # (t, wind) of the last lag_s: the oldest is the reference
+        # (t, wind, torque bias) of the last lag_s: the oldest is the reference
+        self._hist: deque[tuple[float, Vec3, Vec3]] = deque()
         self.reset()
 
     def reset(self) -> None:
@@ -82,6 +91,9 @@ class AeroEstimator:
         self.aero_force_ned: Vec3 = _Z3  # N, the aerodynamic force at the last sample
         self.v_slow_ned: Vec3 = _Z3
         self.var_ned: Vec3 = _Z3  # per-axis mean square of the quiet residual, N^2
+        self.torque_bias_b: Vec3 = _Z3  # the slowly varying torque learnt on quiet samples (N m, body)
+        self.torque_residual_b: Vec3 = _Z3  # the slow torque less the reference torque bias, last sample
+        self.var_m_b: Vec3 = _Z3  # per-axis mean square of the quiet torque residual, (N m)^2
         self._t_start = math.nan  # first sample of the current tracking (nan: seed it on the next sample)
         self._t_first = math.nan  # first sample since the reset (the running means count from it)
         self._hist.clear()
@@ -100,14 +112,25 @@ class AeroEstimator:
         """A contact opened at ``t_s``: the wind goes back to the reference its residual was measured against
         (the contact's force was not yet learnt as wind), until :meth:`learn` is called again."""
         if self._hist:
-            self.wind_ned = self._hist[0][1]
+            _, self.wind_ned, self.torque_bias_b = self._hist[0]
             self._hist.clear()
-        self._hist.append((t_s, self.wind_ned))
+        self._hist.append((t_s, self.wind_ned, self.torque_bias_b))
 
     @property
     def reference_wind_ned(self) -> Vec3:
         """The wind estimate of ``lag_s`` before: the one the residual is taken against (m/s, NED)."""
         return self._hist[0][1] if self._hist else self.wind_ned
+
+    @property
+    def reference_torque_bias_b(self) -> Vec3:
+        """The torque bias of ``lag_s`` before: the one the torque residual is taken against (N m, body)."""
+        return self._hist[0][2] if self._hist else self.torque_bias_b
+
+    @property
+    def spread_m_b(self) -> Vec3:
+        """Per-axis RMS of the torque residual on quiet samples, N m."""
+        v = self.var_m_b
+        return (math.sqrt(v[0]), math.sqrt(v[1]), math.sqrt(v[2]))
 
     @property
     def spread_ned(self) -> Vec3:
@@ -116,9 +139,10 @@ class AeroEstimator:
         return (math.sqrt(v[0]), math.sqrt(v[1]), math.sqrt(v[2]))
 
     def residual(self, t_s: float, dt_s: float, f_slow_ned: Vec3, q_ned_b: Quat, vel_ned: Vec3 | None, *,
-                 rot_ned_b: Mat3 | None = None) -> Vec3:
+                 rot_ned_b: Mat3 | None = None, m_slow_b: Vec3 = _Z3) -> Vec3:
         """The slow force minus the aerodynamic force of the current wind estimate (N, NED); also updates
-        :attr:`aero_force_ned` and the slow velocity. Starts the tracker on its first sample.
+        :attr:`aero_force_ned`, the slow velocity and :attr:`torque_residual_b` (the slow torque ``m_slow_b``
+        less the reference torque bias). Starts the tracker on its first sample.
 
         ``rot_ned_b``: ``rot_f(q_ned_b)`` when the caller has it already (the per-sample path computes it once
         for this and :meth:`learn`). The drag model is unrolled here (same operations, same order as
@@ -138,12 +162,17 @@ class AeroEstimator:
             if not math.isfinite(self._t_first):
                 self._t_first = t_s
             self.wind_ned = self._implied(R, f_slow_ned, vs)
+            self.torque_bias_b = m_slow_b
             self._hist.clear()
         h = self._hist
         t_ref_s = t_s - self.lag_s
         while len(h) > 1 and h[1][0] <= t_ref_s:
             h.popleft()
-        w = h[0][1] if h else self.wind_ned
+        if h:
+            _, w, mb = h[0]
+        else:
+            w, mb = self.wind_ned, self.torque_bias_b
+        self.torque_residual_b = (m_slow_b[0] - mb[0], m_slow_b[1] - mb[1], m_slow_b[2] - mb[2])
         r0, r1, r2, r3, r4, r5, r6, r7, r8 = R
         v0, v1, v2 = vs
         w0, w1, w2 = w
@@ -166,9 +195,11 @@ class AeroEstimator:
         return (f_slow_ned[0] - fa0, f_slow_ned[1] - fa1, f_slow_ned[2] - fa2)
 
     def learn(self, t_s: float, f_slow_ned: Vec3, q_ned_b: Quat, r_ned: Vec3, scale_ned: Vec3, *,
-              rot_ned_b: Mat3 | None = None) -> None:
-        """A sample without a contact or an impact: the wind follows the slow force, the spread takes the
-        residual ``r_ned`` that :meth:`residual` returned for it, clipped at ``SPREAD_CLIP * scale_ned``.
+              rot_ned_b: Mat3 | None = None, m_slow_b: Vec3 = _Z3, scale_m: float | None = None) -> None:
+        """A sample without a contact or an impact: the wind follows the slow force and the torque bias the
+        slow torque ``m_slow_b``; the spreads take the residuals :meth:`residual` computed for it, clipped at
+        ``SPREAD_CLIP`` times ``scale_ned`` (force, per axis) and ``scale_m`` (torque, every axis; None: the
+        torque spread is not updated).
 
         ``rot_ned_b`` as in :meth:`residual`. The implied wind is unrolled (same operations, same order as
         :meth:`_implied`), reusing the body-axis velocity :meth:`residual` computed with the same rotation."""
@@ -212,7 +243,10 @@ class AeroEstimator:
                 s = self.max_wind_m_s / n
                 w0, w1, w2 = w0 * s, w1 * s, w2 * s
         w = self.wind_ned = (w0, w1, w2)
-        self._hist.append((t_s, w))
+        b = self.torque_bias_b
+        b = self.torque_bias_b = (b[0] + a_w * (m_slow_b[0] - b[0]), b[1] + a_w * (m_slow_b[1] - b[1]),
+                                  b[2] + a_w * (m_slow_b[2] - b[2]))
+        self._hist.append((t_s, w, b))
         if self.spread_tau_s > elapsed:
             a_run = alpha_dt / (elapsed + alpha_dt)
             if a_run > a_s:
@@ -223,6 +257,14 @@ class AeroEstimator:
         e0, e1, e2 = r_ned[0] ** 2, r_ned[1] ** 2, r_ned[2] ** 2
         self.var_ned = (v[0] + a_s * ((c0 if c0 < e0 else e0) - v[0]), v[1] + a_s * ((c1 if c1 < e1 else e1) - v[1]),
                         v[2] + a_s * ((c2 if c2 < e2 else e2) - v[2]))
+        if scale_m is not None:
+            v = self.var_m_b
+            rm = self.torque_residual_b
+            c0 = k * scale_m * scale_m
+            e0, e1, e2 = rm[0] ** 2, rm[1] ** 2, rm[2] ** 2
+            self.var_m_b = (v[0] + a_s * ((c0 if c0 < e0 else e0) - v[0]),
+                            v[1] + a_s * ((c0 if c0 < e1 else e1) - v[1]),
+                            v[2] + a_s * ((c0 if c0 < e2 else e2) - v[2]))
 
     # ------------------------------------------------------------------ the drag model
     def _implied(self, R: Mat3, f_ned: Vec3, v_ned: Vec3) -> Vec3:

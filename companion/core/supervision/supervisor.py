@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from companion.core.frames import Quat, Vec3, rot_f
 from companion.core.supervision.aero import AeroEstimator
 from companion.core.supervision.contact_map import ContactMap
-from companion.core.supervision.contacts import ContactTracker
+from companion.core.supervision.contacts import SETTLE_TIME_CONSTANTS, ContactTracker
 from companion.core.supervision.detection import CollisionDetector, threshold_ratio
 from companion.core.supervision.events import Event, EventType, FaultEvent, FaultKind, SupervisorSettings
 from companion.core.supervision.filters import WrenchFilters
@@ -42,6 +42,7 @@ from companion.core.vehicle import VehicleParams
 
 log = logging.getLogger(__name__)
 
+MIN_RIM_RADIUS_M = 0.05  # a hull smaller than this (or none) is taken as this wide for the contact torque bar
 POSITION_MAX_EXTRAPOLATION_S = 0.5  # a position older than this is used as it is, not moved by its velocity
 _IDENTITY: Quat = (1.0, 0.0, 0.0, 0.0)
 FRICTION_MAX_LIMIT = 2.0  # the simulator's and any plausible bumper's Coulomb coefficient stays below this
@@ -72,6 +73,9 @@ class SupervisorParams:
     max_wind_m_s: float = 25.0
     contact_sigma_ratio: float = 5.0
     contact_level_tau_s: float = 1.0  # an open contact's force level follows a slowly changing push
+    # where the force acts (contacts.py): a torque residual of f_contact_n at this fraction of the hull's rim
+    # radius (the contact points' largest horizontal distance from the centre of mass) is at the contact bar
+    contact_lever_frac: float = 0.5
     takeoff_load_frac: float = 0.1  # ground carries less than this fraction of the weight: lifted off
     takeoff_confirm_s: float = 0.05
     takeoff_climb_m: float = 0.03
@@ -101,7 +105,8 @@ class SupervisorParams:
         for name in ("k_detect_rad_s", "k_baseline_rad_s", "rearm_s", "isolation_window_s", "f_contact_n",
                      "k_contact_rad_s", "contact_on_s", "contact_off_s", "takeoff_confirm_s",
                      "landing_confirm_s", "ground_gate_m", "pulse_window_max_s", "freeze_max_s", "wind_track_tau_s",
-                     "wind_lag_s", "wind_spread_tau_s", "max_wind_m_s", "contact_sigma_ratio", "contact_level_tau_s"):
+                     "wind_lag_s", "wind_spread_tau_s", "max_wind_m_s", "contact_sigma_ratio", "contact_level_tau_s",
+                     "contact_lever_frac"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"SupervisorParams.{name} must be a finite number > 0, got {v!r}")
@@ -121,6 +126,14 @@ class SupervisorParams:
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"SupervisorParams.{name} must be a finite number > 0, got {v!r}")
 
+
+
+def rim_radius_m(vehicle: VehicleParams) -> float:
+    """The hull's rim radius: the largest horizontal distance of a contact point from the centre of mass, m
+    (at least ``MIN_RIM_RADIUS_M``)."""
+    pts = vehicle.contact_points_b
+    r = max((math.hypot(float(x[0]), float(x[1])) for x in pts), default=0.0)
+    return max(r, MIN_RIM_RADIUS_M)
 
 
 class Supervisor:
@@ -148,7 +161,9 @@ class Supervisor:
                                      p.friction_max)
         self.contacts = ContactTracker(vehicle.hull, self.settings, f_contact_n=self.f_contact_n,
                                        contact_on_s=p.contact_on_s, contact_off_s=p.contact_off_s,
-                                       sigma_ratio=p.contact_sigma_ratio, level_tau_s=p.contact_level_tau_s)
+                                       sigma_ratio=p.contact_sigma_ratio, level_tau_s=p.contact_level_tau_s,
+                                       lever_m=p.contact_lever_frac * rim_radius_m(vehicle),
+                                       settle_s=SETTLE_TIME_CONSTANTS / p.k_contact_rad_s)
         d = vehicle.drag_lin_b
         self.aero = AeroEstimator((float(d[0]), float(d[1]), float(d[2])), k_slow_rad_s=p.k_contact_rad_s,
                                   track_tau_s=p.wind_track_tau_s, spread_tau_s=p.wind_spread_tau_s,
@@ -295,11 +310,18 @@ class Supervisor:
         aero = self.aero
         contacts = self.contacts
         f_slow = filters.f_slow
-        r = aero.residual(t_s, dt_s, f_slow, q_last, vel, rot_ned_b=rot_last)
+        m_slow = filters.m_slow
+        r = aero.residual(t_s, dt_s, f_slow, q_last, vel, rot_ned_b=rot_last, m_slow_b=m_slow)
         was_open = contacts.in_contact
-        if contacts.step(t_s, dt_s, r, filters.m_slow, q_last, aero.spread_ned, aero.aero_force_ned, out):
-            if impacts.impact is None:
-                aero.learn(t_s, f_slow, q_last, r, contacts.scale_ned, rot_ned_b=rot_last)
+        if contacts.step(t_s, dt_s, r, aero.torque_residual_b, q_last, aero.spread_ned, aero.spread_m_b[2],
+                         aero.aero_force_ned, out):
+            if was_open:
+                # the last contact ended: the wind estimate held under it has drifted with the gusts since, so
+                # it starts again from the force now (else its stale reference would open a contact of its own)
+                aero.restart()
+            elif impacts.impact is None:
+                aero.learn(t_s, f_slow, q_last, r, contacts.scale_ned, rot_ned_b=rot_last, m_slow_b=m_slow,
+                           scale_m=contacts.scale_m)
         elif not was_open:
             aero.hold(t_s)
         # ---- the detection signal's noise on samples no impact is being measured in (thresholds.py): disarmed

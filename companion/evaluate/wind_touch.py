@@ -236,8 +236,15 @@ def section_text(runs: list[CellRun], minutes: float, push_minutes: float) -> li
           "0.4 N floor: the still-air behaviour) and holds for 0.25 s; while a contact is open the wind "
           "estimate is held, and a step on top of an open contact is a contact of its own (docs/EVENTS.md). "
           "The Dryden gusts' fast tail (their spectrum falls as 1/ω² above V/L, so a tracked wind still wanders) "
-          "is what raises the bar in strong wind on the draggier airframes. The last two columns repeat the "
-          "push runs with the pipeline's in-flight thrust-model learner off: the separation alone.", "",
+          "is what raises the bar in strong wind on the draggier airframes. Where the force acts is the second "
+          "test: the wind acts about the centre of pressure, on the body z axis of a symmetric airframe, so its "
+          "torque is roll and pitch only, while a push on the hull's rim twists the vehicle about z; the yaw "
+          "torque residual (the slow yaw torque less a torque bias learnt like the wind) against its own "
+          "measured spread (5 σ, never below f_contact times half the rim radius) opens a contact too, and such "
+          "a contact ends when its twist and its force have gone. The simulator applies the drag's torque about "
+          "the vehicle file's centre of pressure (the x500-3kg's 6 cm above its centre of mass; the others' at "
+          "it). The last two columns repeat the push runs with the pipeline's in-flight thrust-model learner "
+          "off: the separation alone.", "",
           "Limits (what the supervisor cannot tell apart, with IMU, motor outputs, attitude and position alone):",
           "",
           "- a push that builds up slower than the wind tracker (over more than ~1 s) is learnt as wind, and a "
@@ -249,10 +256,11 @@ def section_text(runs: list[CellRun], minutes: float, push_minutes: float) -> li
           "estimate that changes with the vehicle's own velocity;",
           "- the wind estimate has a vertical component (bounded only by `max_wind_m_s`), so a standing vertical "
           "bias is taken for vertical wind until the thrust model's calibration removes it;",
-          "- the bar grows with the airframe's drag: on the x500-3kg (0.25 / 0.4 N/(m/s)) the gusts' wander in "
-          "5-8 m/s puts it above 1 N, so a 1 N push is not separable by the force alone; where the force acts "
-          "(a push at a hull point has a torque r × f, drag acting near the centre of pressure has little) is "
-          "not used yet;",
+          "- the force bar grows with the airframe's drag: on the x500-3kg (0.25 / 0.4 N/(m/s)) the gusts' wander "
+          "in 5-8 m/s puts it above 1 N, so a 1 N push is found there only by its twist: one that points at "
+          "the centre of mass (radial) has none and is missed in 8 m/s; a vehicle that cannot hold its yaw "
+          "against a push's twist (weak yaw authority) turns under it, and its changing twist is taken for the "
+          "same contact's level;",
           "- applying a learned thrust model restarts the slow filters and the wind estimate, so the pipeline "
           "applies one only while no contact of the flight's own is open or being timed "
           "(`companion/core/pipeline.py`); a push that begins while a model is being applied "

@@ -43,6 +43,9 @@ OPERATING_RANGE = (0.7, 1.3)  # of the recent mean output: where a learned curve
 # a difference this many times apply_min_change is applied without waiting apply_confirm_s (gusts make the fit
 # wander by about apply_min_change, not by several times it)
 LARGE_CHANGE_RATIO = 2.0
+# the learner's fit (and whether it differs from the applied model) is judged this often; its data enter at every
+# sub-sampled step. A tenth of a second is the learner's own low-pass time constant (ThrustLearningParams.lowpass_s)
+FIT_PERIOD_S = 0.1
 
 
 class _Phase(Enum):
@@ -74,6 +77,7 @@ class ThrustScaleCalibrator:
         self._last_apply_t = -math.inf
         self._differs_since = -1.0  # since when the learned model has differed from the applied one (< 0: not)
         self._last_report_t = -math.inf
+        self._fit_t = -math.inf  # the learner's fit was last judged then (every FIT_PERIOD_S)
         self._found = False  # a confident fit has been reported
         self._cos_learn = math.cos(lp.max_tilt_rad)
         self._s_mean = 0.0  # low-passed mean output
@@ -149,6 +153,9 @@ class ThrustScaleCalibrator:
         learner.update(dt_s, -self._m * a_b_z + drag_b_z + self.accel_offset_n, outs)
         al = -math.expm1(-dt_s / lp.lowpass_s)
         self._s_mean += al * (sum(outs) / len(outs) - self._s_mean) if outs else 0.0
+        if t_s - self._fit_t < FIT_PERIOD_S:
+            return  # the fit is judged at FIT_PERIOD_S; what it decided (due or not) holds meanwhile
+        self._fit_t = t_s
         fit = learner.fit()
         if fit is None or fit.data_s < lp.apply_min_data_s or not fit.hover_sigma <= lp.apply_max_sigma:
             return

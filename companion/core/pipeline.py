@@ -237,11 +237,13 @@ class Pipeline:
         sup = self.supervisor
         pos = self._pos
         if raw is not None and raw.valid and raw.dt_s > 0.0:
+            # (the per-sample estimator's rotation of that attitude: the supervisor need not compute it again)
             if pos is not None:
                 events = sup.step(raw.t_s, raw.dt_s, raw.force_ned, raw.torque_b, raw.q_ned_b,
-                                  pos.pos_ned, pos.vel_ned, pos.t_s)
+                                  pos.pos_ned, pos.vel_ned, pos.t_s, self.raw.rotation_ned_b)
             else:
-                events = sup.step(raw.t_s, raw.dt_s, raw.force_ned, raw.torque_b, raw.q_ned_b, None, None, None)
+                events = sup.step(raw.t_s, raw.dt_s, raw.force_ned, raw.torque_b, raw.q_ned_b, None, None, None,
+                                  self.raw.rotation_ned_b)
         detections = sup.drain_detections()
         calib = self._calib
         if calib is not None:

@@ -692,6 +692,11 @@ class StreamingEstimator:
         )
 
     @property
+    def rotation_ned_b(self) -> Mat3:
+        """``rot_f`` of the attitude of the last accepted step (its estimate's ``q_ned_b``), body to NED."""
+        return self._R_prev
+
+    @property
     def calibrator(self) -> ThrustScaleCalibrator | None:
         """The thrust-scale check and thrust-model learner (None: calibration disabled)."""
         return self._calib

@@ -27,7 +27,7 @@ import logging
 import math
 from dataclasses import dataclass
 
-from companion.core.frames import Quat, Vec3, rot_f
+from companion.core.frames import Mat3, Quat, Vec3, rot_f
 from companion.core.supervision.aero import AeroEstimator
 from companion.core.supervision.contact_map import ContactMap
 from companion.core.supervision.contacts import SETTLE_TIME_CONSTANTS, ContactTracker
@@ -177,6 +177,7 @@ class Supervisor:
         self._t_prev = math.nan
         self._started = False
         self._prev_raw: RawSample | None = None
+        self._prev_rot: Mat3 | None = None  # rot_f of the previous sample's attitude, when the caller had it
         self.filters.reset()
         self.phases.reset()
         self.detector.reset()
@@ -207,11 +208,13 @@ class Supervisor:
 
     # --------------------------------------------------------------- main step
     def step(self, t_s: float, dt_s: float, force_ned: Vec3, torque_b: Vec3, q_ned_b: Quat,
-             pos_ned: Vec3 | None = None, vel_ned: Vec3 | None = None, pos_t_s: float | None = None) -> list[Event]:
+             pos_ned: Vec3 | None = None, vel_ned: Vec3 | None = None, pos_t_s: float | None = None,
+             rot_ned_b: Mat3 | None = None) -> list[Event]:
         """One IMU sample of per-sample mean external wrench. Returns the events it completes.
 
         ``pos_ned``/``vel_ned`` are the latest local position and velocity, taken at ``pos_t_s``
         (default ``t_s``); the position is extrapolated to the sample time with that velocity.
+        ``rot_ned_b``: ``rot_f(q_ned_b)`` when the caller has it already (the pipeline's estimator does).
         """
         out: list[Event] = []
         isfinite = math.isfinite
@@ -264,6 +267,7 @@ class Supervisor:
         else:
             self._step_airborne(t_s, dt_s, force_ned, torque_b, q_ned_b, pos_ned, vel_ned, band, out)
         self._prev_raw = (t_s, force_ned, torque_b, q_ned_b)
+        self._prev_rot = rot_ned_b
         self.impacts.note(t_s, q_ned_b, vel_ned, pos_t_s if vel_ned is not None else None)
         for ev in out:
             self.counters[ev.type] += 1
@@ -306,7 +310,9 @@ class Supervisor:
                              ev.normal_uncertainty_deg)
         # ---- sustained contact, apart from the wind: only quiet samples teach the wind estimate
         q_last = self._q_last()
-        rot_last = rot_f(q_last)  # once per sample: the residual and the wind's learning share it
+        rot_last = self._prev_rot  # the residual and the wind's learning share it
+        if rot_last is None:
+            rot_last = rot_f(q_last)
         aero = self.aero
         contacts = self.contacts
         f_slow = filters.f_slow

@@ -9,7 +9,8 @@ and sends what it returns. The driver
 - turns the supervisor's prompt detections into reflex :class:`Collision` s;
 - runs a control tick every ``1 / rate_hz`` of *vehicle* time, or at once when a
   collision is pending (a collision pre-empts the schedule: the reflex's first
-  setpoint leaves with the IMU sample that detected it);
+  setpoint leaves with the IMU sample that detected it, and its later ticks
+  follow that one a period apart);
 - hands the reflex the estimated force's impulse from the collision's onset to
   that tick (the detection comes one IMU period or more after the onset: what the
   impedance reflex's target dynamics would have integrated meanwhile, so that its
@@ -54,6 +55,7 @@ from companion.core.pipeline import PipelineOutput
 from companion.core.vehicle import VehicleParams
 
 PRESTREAM_S = 1.1  # PX4: setpoints for more than 1 s before OFFBOARD is accepted
+PRESTREAM_MAX_GAP_S = 0.5  # PX4 counts a stream faster than 2 Hz: a longer gap between ticks restarts the count
 POSITION_MAX_EXTRAPOLATION_S = 0.5  # older positions are used as they are (the stream has stalled)
 CLIMB_RATE_GAIN_1_S = 1.0  # climb-rate form: vertical position error (m) to climb rate (m/s)
 # the onset impulse: the estimates of at most this long before the reflex's tick (a detection is due within
@@ -111,6 +113,7 @@ class Driver:
         self._att: Quat | None = None
         self._pending: list[Collision] = []
         self._t_stream0: float | None = None
+        self._t_stream0_last = -math.inf  # the latest tick's time, for the stream's gaps
         self._pos: tuple[float, Vec3, Vec3] | None = None  # t, pos, vel
         # (t, f_hat_ned) of the latest valid estimates, for the onset impulse
         self._f_hist: deque[tuple[float, Vec3]] = deque(maxlen=_HISTORY_MAX_SAMPLES)
@@ -170,10 +173,14 @@ class Driver:
         s = self.state(t_s)
         if s is None:
             return None
-        # anchored schedule: the mean rate is rate_hz even when the IMU period does not divide the control period;
-        # a tick a collision pre-empts comes in addition (the one due next still comes when due: the reflex's
-        # first setpoint is not held for longer than a period)
-        if t_s + 1e-9 >= self._next_t:
+        # anchored schedule: the mean rate is rate_hz even when the IMU period does not divide the control period.
+        # A tick a collision pre-empts starts the schedule anew: the reflex's ticks follow it a period apart,
+        # whatever the phase of the stream before it (the first setpoint is held for one period, never longer; the
+        # interaction reflexes integrate every difference in those first ticks: an impedance glide's rest point
+        # moved 3.5 cm with the phase of the old schedule)
+        if self._pending:
+            self._next_t = t_s + self.period_s
+        elif t_s + 1e-9 >= self._next_t:
             nxt = self._next_t + self.period_s
             self._next_t = nxt if nxt > t_s else t_s + self.period_s
         ctrl = self.controller
@@ -192,8 +199,9 @@ class Driver:
         r = out.reference
         climb = -(r.vel_ned[2] + CLIMB_RATE_GAIN_1_S * (r.pos_ned[2] - s.pos_ned[2]))
         cmd = SetpointCommand(t_s, sp.q_ned_b, sp.thrust_n, sp.thrust_norm, climb, out.rates_b, out.engaged)
-        if self._t_stream0 is None:
-            self._t_stream0 = t_s
+        if self._t_stream0 is None or t_s - self._t_stream0_last > PRESTREAM_MAX_GAP_S:
+            self._t_stream0 = t_s  # (no ticks while the daemon's input was inhibited: the autopilot saw no stream)
+        self._t_stream0_last = t_s
         # engaged, and setpoints have streamed long enough for the autopilot to accept the switch
         want = out.engaged and t_s - self._t_stream0 >= self.dp.prestream_s - 1e-9
         self.ticks += 1

@@ -6,12 +6,21 @@ would carry them.
 Monitor mode (default): the autopilot flies the scenario; the companion streams
 hold-here setpoints and takes over (OFFBOARD) on a collision. ``offboard=True``:
 the companion flies the scenario's reference from the start.
+
+By default the link is ideal: the pipeline sees the scenario's IMU, and every
+setpoint and mode request takes effect in the step of the tick that made it. A
+:class:`LinkModel` makes the run what ``companion run`` sees over MAVLink from
+``companion sim``: a HIGHRES_IMU stream of interval means below the sensor's rate,
+and commands that reach the autopilot some time after their tick (the round trip;
+on a loaded machine the simulator's late reading of its socket). It is how a run
+over the wire is compared with one in process on equal terms.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -29,6 +38,33 @@ from companion.evaluate.harness import EvaluationResult, Harness
 from sim.autopilot import FlightMode, OffboardSetpoint, SetpointKind
 from sim.scenario import Scenario
 
+MAX_LINK_DELAY_S = 1.0
+
+
+@dataclass(frozen=True, slots=True)
+class LinkModel:
+    """What lies between the companion and the autopilot (see the module's docstring)."""
+
+    imu_stream_hz: float | None = None  # HIGHRES_IMU as means over each interval at this rate (None: as sampled)
+    command_delay_s: float = 0.0  # each setpoint reaches the autopilot this long after its tick
+    takeover_delay_s: float = 0.0  # the OFFBOARD request reaches it this long after the tick that made it
+
+    def __post_init__(self) -> None:
+        hz = self.imu_stream_hz
+        if hz is not None and not (math.isfinite(hz) and hz > 0.0):
+            raise ValueError(f"LinkModel.imu_stream_hz must be a finite number > 0 or None, got {hz!r}")
+        for name in ("command_delay_s", "takeover_delay_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v <= MAX_LINK_DELAY_S):
+                raise ValueError(f"LinkModel.{name} must be within [0, {MAX_LINK_DELAY_S:g}] s, got {v!r}")
+
+    @property
+    def delayed(self) -> bool:
+        return self.command_delay_s > 0.0 or self.takeover_delay_s > 0.0
+
+
+IDEAL_LINK = LinkModel()
+
 
 @dataclass(slots=True)
 class ClosedLoopResult:
@@ -44,10 +80,23 @@ class ClosedLoop:
     applied as SET_ATTITUDE_TARGET would deliver them, its control requests as OFFBOARD mode switches."""
 
     def __init__(self, scenario: Scenario, config: PipelineConfig | None = None,
-                 params: ControllerParams | None = None, *, offboard: bool = False, seed: int | None = None) -> None:
+                 params: ControllerParams | None = None, *, offboard: bool = False, seed: int | None = None,
+                 link: LinkModel = IDEAL_LINK) -> None:
         self.params = params or ControllerParams()
-        self.h = Harness(scenario, config, seed=seed, position_rate_hz=self.params.rate_hz)
+        self.link = link
+        if link.imu_stream_hz is None:
+            self.h = Harness(scenario, config, seed=seed, position_rate_hz=self.params.rate_hz)
+        else:
+            from companion.evaluate.imu_rates import RateHarness, StreamKind  # (imports this module's user)
+
+            self.h = RateHarness(scenario, config, stream_hz=link.imu_stream_hz, kind=StreamKind.MEAN, seed=seed,
+                                 position_rate_hz=self.params.rate_hz)
         self.sim = self.h.sim
+        # commands on their way to the autopilot: (time due, setpoint) and the time the OFFBOARD request is due
+        self._in_flight: deque[tuple[float, OffboardSetpoint]] = deque()
+        self._takeover_due_s: float | None = None
+        if link.delayed:
+            self.sim.pre_step_hooks.append(self._deliver)
         self.driver = Driver(self.sim.vehicle, self.params, DriverParams(fly_reference=offboard),
                              reference=self._mission_reference)
         self.offboard = offboard
@@ -86,16 +135,39 @@ class ClosedLoop:
         self.transitions.extend(tick.transitions)
         cmd = tick.command
         if cmd.rates_b is not None:  # SET_ATTITUDE_TARGET with body rates (all-zero quaternion) + thrust
-            ap.set_offboard(OffboardSetpoint(kind=SetpointKind.RATES, t_s=t, rates_b=np.array(cmd.rates_b),
-                                             thrust_n=cmd.thrust_n))
+            sp = OffboardSetpoint(kind=SetpointKind.RATES, t_s=t, rates_b=np.array(cmd.rates_b), thrust_n=cmd.thrust_n)
         else:
-            ap.set_offboard(OffboardSetpoint(kind=SetpointKind.ATTITUDE, t_s=t, q_ned_b=np.array(cmd.q_ned_b),
-                                             thrust_n=cmd.thrust_n))
+            sp = OffboardSetpoint(kind=SetpointKind.ATTITUDE, t_s=t, q_ned_b=np.array(cmd.q_ned_b),
+                                  thrust_n=cmd.thrust_n)
+        link = self.link
+        if link.command_delay_s > 0.0:
+            self._in_flight.append((t + link.command_delay_s, sp))
+        else:
+            ap.set_offboard(sp)
         if tick.want_control and ap.mode is not FlightMode.OFFBOARD:
-            ap.set_mode(FlightMode.OFFBOARD, t, self.sim.est)
+            if link.takeover_delay_s > 0.0:
+                if self._takeover_due_s is None:
+                    self._takeover_due_s = t + link.takeover_delay_s
+            else:
+                ap.set_mode(FlightMode.OFFBOARD, t, self.sim.est)
         self._sp_rows.append((t, *cmd.q_ned_b, cmd.thrust_n, cmd.thrust_norm, 1.0 if cmd.engaged else 0.0))
         r = tick.output.reference
         self._ref_rows.append((t, *r.pos_ned, *r.vel_ned, r.yaw_rad))
+
+    def _deliver(self, sim: Any) -> None:
+        """Before each physics step: the commands due by its start reach the autopilot (as the simulator's
+        MAVLink server applies what it has received, stamped with its own clock)."""
+        t = sim.t_s + 1e-9
+        ap = sim.autopilot
+        q = self._in_flight
+        while q and q[0][0] <= t:
+            sp = replace(q.popleft()[1], t_s=sim.t_s)
+            ap.set_offboard(sp)
+        due = self._takeover_due_s
+        if due is not None and due <= t:
+            self._takeover_due_s = None
+            if ap.mode is not FlightMode.OFFBOARD:
+                ap.set_mode(FlightMode.OFFBOARD, sim.t_s, sim.est)
 
     def run(self, duration_s: float | None = None) -> ClosedLoopResult:
         res = self.h.run(duration_s)

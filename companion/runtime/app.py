@@ -158,6 +158,9 @@ class DaemonStats:
     loop_stalls: int = 0  # loop wake-ups LOOP_STALL_MS late or more
     input_lag_max_ms: float = 0.0  # the latest any IMU sample arrived against the stream's pace
     setpoint_gap_max_ms: float = 0.0  # longest wall time between setpoints sent (or the hand-back) while flying
+    # the longest wall time from the arrival of the IMU sample whose tick asked for control to the mode request's
+    # sendto (the companion's own share of a takeover's delay; the rest is the link and the autopilot)
+    takeover_reaction_max_ms: float = 0.0
 
     def as_dict(self) -> dict[str, Any]:
         lag = sorted(self.loop_lag_recent_ms)
@@ -170,7 +173,8 @@ class DaemonStats:
                 "handler_errors": self.handler_errors, "events": self.events,
                 "loop_lag_max_ms": round(self.loop_lag_max_ms, 3), "loop_lag_p99_ms": round(p99, 3),
                 "loop_stalls": self.loop_stalls, "input_lag_max_ms": round(self.input_lag_max_ms, 3),
-                "setpoint_gap_max_ms": round(self.setpoint_gap_max_ms, 3)}
+                "setpoint_gap_max_ms": round(self.setpoint_gap_max_ms, 3),
+                "takeover_reaction_max_ms": round(self.takeover_reaction_max_ms, 3)}
 
 
 class Daemon:
@@ -343,15 +347,17 @@ class Daemon:
             if gap_ms > self.stats.setpoint_gap_max_ms:
                 self.stats.setpoint_gap_max_ms = gap_ms
 
-    async def _command(self, msg: Message, command: int, what: str) -> bool:
-        """Send a COMMAND_LONG and wait for its COMMAND_ACK (retried); a refusal is a fault event."""
+    async def _command(self, msg: Message, command: int, what: str, *, first_sent: bool = False) -> bool:
+        """Send a COMMAND_LONG and wait for its COMMAND_ACK (retried); a refusal is a fault event. ``first_sent``:
+        the caller sent the first attempt in this loop iteration (no acknowledgement can have been read since)."""
         assert self._loop is not None
         result: int | None = None
         t0 = time.monotonic()
         for attempt in range(COMMAND_RETRIES):
             fut: asyncio.Future[int] = self._loop.create_future()
             self._acks[command] = fut
-            self._send(msg)
+            if attempt > 0 or not first_sent:
+                self._send(msg)
             try:
                 async with asyncio.timeout(COMMAND_TIMEOUT_S):
                     result = await fut
@@ -619,15 +625,17 @@ class Daemon:
         e = out.estimate
         if e is not None and e.valid:
             self.last_estimate = (e.t_s, e.force_ned, e.torque_ned)
-            if self.bus is not None:
-                self.bus.offer_wrench(e.t_s, e.force_ned, e.torque_ned)
+        # the tick first: a collision's reflex setpoint and mode request leave before the sample's events are
+        # journaled, streamed and logged (file and pipe writes; the collision event is one of them)
+        tick = self.driver.on_output(out)
+        if tick is not None:
+            self._on_tick(tick)
+        if e is not None and e.valid and self.bus is not None:
+            self.bus.offer_wrench(e.t_s, e.force_ned, e.torque_ned)
         for ev in out.events:
             self._emit(ev)
         for c in out.calibration:
             self._emit(event_to_dict(c))
-        tick = self.driver.on_output(out)
-        if tick is not None:
-            self._on_tick(tick)
 
     # =========================================================== control
     def _on_tick(self, tick: DriverTick) -> None:
@@ -726,7 +734,15 @@ class Daemon:
             self._return_mode = st.mode
         self.authority = Authority.REQUESTING
         self.stats.mode_requests += 1
-        self._mode_task = self._spawn(self._set_mode(self._takeover_mode(), Authority.COMPANION, "take control"),
+        # the first attempt leaves now, with the tick's setpoint: before this sample's events are journaled,
+        # streamed and logged, and before the other callbacks queued in this loop iteration
+        msg = self._mode_message(self._takeover_mode())
+        self._send(msg)
+        if self._last_imu_wall > 0.0:
+            ms = (time.monotonic() - self._last_imu_wall) * 1e3
+            if ms > self.stats.takeover_reaction_max_ms:
+                self.stats.takeover_reaction_max_ms = ms
+        self._mode_task = self._spawn(self._await_mode(msg, Authority.COMPANION, "take control", first_sent=True),
                                       "mode-request")
 
     def _release(self, reason: str) -> None:
@@ -750,11 +766,18 @@ class Daemon:
         self._mode_task = self._spawn(self._set_mode(target, Authority.AUTOPILOT, f"hand back ({reason})"),
                                       "mode-release")
 
-    async def _set_mode(self, custom_mode: int, on_success: Authority, what: str) -> None:
+    def _mode_message(self, custom_mode: int) -> Message:
         assert self.target is not None and self.autopilot_kind is not None
-        msg = encode_set_mode(self.codec.mav, self.autopilot_kind, custom_mode, target_system=self.target[0],
-                              target_component=self.target[1])
-        ok = await self._command(msg, mav.MAV_CMD_DO_SET_MODE, what)
+        return encode_set_mode(self.codec.mav, self.autopilot_kind, custom_mode, target_system=self.target[0],
+                               target_component=self.target[1])
+
+    async def _set_mode(self, custom_mode: int, on_success: Authority, what: str) -> None:
+        await self._await_mode(self._mode_message(custom_mode), on_success, what)
+
+    async def _await_mode(self, msg: Message, on_success: Authority, what: str, *, first_sent: bool = False) -> None:
+        """Send the DO_SET_MODE ``msg`` (unless ``first_sent``: its first attempt has left) until acknowledged;
+        ``on_success`` is who flies then."""
+        ok = await self._command(msg, mav.MAV_CMD_DO_SET_MODE, what, first_sent=first_sent)
         if ok:
             self.authority = on_success
         elif on_success is Authority.COMPANION:

@@ -17,7 +17,7 @@ from pymavlink import mavutil
 
 from companion.core.control.controller import ReactionKind
 from companion.demo.orchestrate import DemoResult, DemoRun, DemoSpec
-from companion.evaluate.closed_loop import ClosedLoop
+from companion.evaluate.closed_loop import ClosedLoop, LinkModel
 from companion.evaluate.run import controller_params, pipeline_config
 from sim.scenario import load_scenario
 
@@ -28,8 +28,10 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(240),
 NORMAL_TOL_DEG = 2.0  # the supervisor's straight-impact normal at a 250 Hz IMU: mean 0.06°, max 0.54° (SUPERVISION.md)
 POINT_TOL_M = 0.02
 REST_TOL_M = 0.03
-IMPEDANCE_REST_TOL_M = 0.05
-IMPEDANCE_PROMPT_TAKEOVER_S = 0.005  # the simulator applied DO_SET_MODE within this of the reflex's first tick
+TAKEOVER_LAG_MAX_S = 0.2  # the simulator applied the reflex's DO_SET_MODE within this (else the run is not scored)
+# the daemon's own share of a takeover's delay: its IMU sample's arrival to the mode request's sendto (wall);
+# 0.1-0.5 ms on an idle machine
+DAEMON_TAKEOVER_REACTION_MAX_MS = 5.0
 
 
 def run(tmp_path: Path, spec: DemoSpec) -> DemoResult:
@@ -52,17 +54,17 @@ def final_position(res: DemoResult) -> np.ndarray:
 
 
 def takeover_lag_s(res: DemoResult, reflex_t_s: float) -> float:
-    """When the simulator took the daemon's first DO_SET_MODE after ``reflex_t_s`` (its tlog stamps what it
-    receives on its own clock), minus ``reflex_t_s``; inf if it never did."""
+    """When the simulator accepted the daemon's first DO_SET_MODE after ``reflex_t_s`` (its tlog stamps what it
+    receives and sends on its own clock: the COMMAND_ACK it sent), minus ``reflex_t_s``; inf if it never did."""
     m = mavutil.mavlink_connection(str(res.out_dir / "sim.tlog"))
     offset = None  # tlog stamp - vehicle time, from the first HIGHRES_IMU it sent
     while (msg := m.recv_match(blocking=False)) is not None:
         kind = msg.get_type()
         if kind == "HIGHRES_IMU" and offset is None:
             offset = msg._timestamp - msg.time_usec * 1e-6
-        elif (kind == "COMMAND_LONG" and msg.command == mavutil.mavlink.MAV_CMD_DO_SET_MODE and offset is not None
-              and msg._timestamp - offset >= reflex_t_s - 1e-6):
-            return float(msg._timestamp - offset - reflex_t_s)
+        elif (kind == "COMMAND_ACK" and msg.command == mavutil.mavlink.MAV_CMD_DO_SET_MODE and offset is not None
+              and msg.result == mavutil.mavlink.MAV_RESULT_ACCEPTED and msg._timestamp - offset >= reflex_t_s - 1e-6):
+            return max(0.0, float(msg._timestamp - offset - reflex_t_s))  # (the stamps' rounding)
     return math.inf
 
 
@@ -72,9 +74,13 @@ def angle_deg(a: Any, b: Any) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
 
 
-def in_process_rest(scenario: str, reaction: str) -> np.ndarray:
+def in_process_rest(scenario: str, reaction: str, takeover_delay_s: float = 0.0) -> np.ndarray:
+    """Where ``companion evaluate``'s run of ``scenario`` (the driver flying the simulator in process, 1 kHz IMU)
+    comes to rest, with the autopilot applying the OFFBOARD switch ``takeover_delay_s`` after the tick asking
+    for it."""
     sc = load_scenario(scenario)
-    cl = ClosedLoop(sc, pipeline_config(sc), controller_params(reaction, None, 100.0)).run()
+    cl = ClosedLoop(sc, pipeline_config(sc), controller_params(reaction, None, 100.0),
+                    link=LinkModel(takeover_delay_s=takeover_delay_s)).run()
     return cl.evaluation.sim.truth.data[-1, 1:4].copy()
 
 
@@ -105,25 +111,21 @@ def test_px4_wall_reflex_over_mavlink_matches_the_in_process_run(tmp_path: Path,
     res = run(tmp_path, DemoSpec(scenario="wall", reaction=reaction, autopilot="px4"))
     # THEN one collision at the truth's first impact, the reflex, no second impact, control handed back
     check_wall_collision(res, reaction)
-    # AND the vehicle comes to rest where the driver flying the simulator in one process brings it
-    # (the in-process run has a 1 kHz IMU, the daemon 250 Hz interval means over MAVLink)
+    # AND the vehicle comes to rest where the driver flying the simulator in one process brings it, when the
+    # autopilot there takes the switch to OFFBOARD as late after the reflex's tick as the simulator over MAVLink
+    # did (its tlog). That delay is the link's and, on a loaded machine, the simulator's: it steps in catch-up
+    # batches after being descheduled and reads no input meanwhile (measured 1-15 ms). The impedance reflex
+    # glides ~2.8 m on the force it integrates, ~0.6 cm shorter per ms of it (PERFORMANCE.md, Daemon). The
+    # daemon's own share of the delay is bounded below. (The in-process run has a 1 kHz IMU, the daemon 250 Hz
+    # interval means: 1.2 cm of the impedance reflex's difference.)
+    lag = takeover_lag_s(res, reflex_t_s=res.of_type("reflex")[0]["t_s"])
+    assert lag < TAKEOVER_LAG_MAX_S, lag
     rest = final_position(res)
-    ref = in_process_rest("wall", reaction)
-    tol, why = REST_TOL_M, ""
-    if reaction == "impedance":
-        # the impedance reflex glides ~2.8 m on the force it integrates (no stiffness: every timing difference
-        # stays in its rest point). The driver hands it the impulse from the onset to its first tick (no IMU-rate
-        # dependence left) and the daemon's mode request leaves with its first setpoint: measured 0.1-1 cm from
-        # the in-process run, 3.3 cm once, on this loaded 2-core machine. When the simulator applied the mode
-        # switch late (it steps in catch-up batches after being descheduled, and reads no input meanwhile: the
-        # machine's load, not the companion) the glide is ~0.6 cm shorter per ms of delay: bounded at 10 % then.
-        lag = takeover_lag_s(res, reflex_t_s=res.of_type("reflex")[0]["t_s"])
-        tol = IMPEDANCE_REST_TOL_M
-        if lag > IMPEDANCE_PROMPT_TAKEOVER_S:
-            travel = float(np.linalg.norm(ref - np.array(truth_contacts(res)[0]["point_ned"]) + [0.27, 0.0, 0.0]))
-            tol, why = 0.10 * travel, f"mode switch applied {lag * 1e3:.1f} ms after the reflex"
-    assert np.linalg.norm(rest - ref) < tol, (rest, ref, tol, why)
-    assert res.last_status is not None and res.last_status["stats"]["unsafe_setpoints"] == 0
+    ref = in_process_rest("wall", reaction, takeover_delay_s=lag)
+    assert np.linalg.norm(rest - ref) < REST_TOL_M, (rest, ref, f"mode switch applied {lag * 1e3:.1f} ms late")
+    assert res.last_status is not None
+    assert 0.0 < res.last_status["stats"]["takeover_reaction_max_ms"] < DAEMON_TAKEOVER_REACTION_MAX_MS
+    assert res.last_status["stats"]["unsafe_setpoints"] == 0
 
 
 def test_ardupilot_wall_reflex(tmp_path: Path) -> None:

@@ -151,10 +151,12 @@ def test_every_setpoint_sent_is_finite_and_inside_the_envelope(kind, reaction, i
                 m.thrust, DAEMON.encoder.thrust_field(cmd), rel_tol=1e-6)
         if prev is not None:
             dt = cmd.t_s - prev[1]
+            if cmd.engaged and not prev[2]:  # the first flown setpoint after an unflown one: one period's change
+                dt = max(dt, 1.0 / p.rate_hz)  # (Envelope.not_flown)
             a, b = body_z(prev[0]), body_z(tuple(m.q))
             ang = math.degrees(math.acos(max(-1.0, min(1.0, sum(x * y for x, y in zip(a, b))))))
             assert ang <= env.tilt_rate_max_deg_s * dt + 2 * FLOAT32_TILT_DEG, (ang, dt)
-        prev = (tuple(m.q), cmd.t_s)
+        prev = (tuple(m.q), cmd.t_s, cmd.engaged)
 
 
 def body_z(q: tuple[float, ...]) -> tuple[float, float, float]:

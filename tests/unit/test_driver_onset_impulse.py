@@ -81,7 +81,7 @@ def test_the_impedance_glide_hardly_depends_on_the_imu_rate() -> None:
     assert np.linalg.norm(rest[0] - rest[1]) < 0.02, rest
 
 
-def test_a_pre_empting_tick_does_not_delay_the_next_scheduled_one(vehicle) -> None:  # type: ignore[no-untyped-def]
+def test_a_pre_empting_tick_starts_the_schedule_anew(vehicle) -> None:  # type: ignore[no-untyped-def]
     # GIVEN two drivers on one 250 Hz stream with a 100 Hz control rate, a detection between two scheduled ticks
     # in one of them
     samples = [0.004 * k for k in range(1, 400)]
@@ -91,8 +91,13 @@ def test_a_pre_empting_tick_does_not_delay_the_next_scheduled_one(vehicle) -> No
     det = Detection(t_det, (-1.0, 0.0, 0.0), (1.0, 0.0, -1.0), (0.27, 0.0, 0.0))
     hit = Driver(vehicle, ControllerParams(reaction=ReactionKind.STOP))
     ticks_hit = [t for t in samples if hit.on_output(output(t, detections=[det] if t == t_det else [])) is not None]
-    # THEN the reflex's tick comes in addition to the schedule, which stays as it was
-    assert sorted(ticks_hit) == sorted([*ticks_plain, t_det])
+    # THEN the schedule before it is unchanged, and the reflex's ticks follow its first a period apart (on the
+    # first sample at or after each mark): the first setpoint is held for one period, never longer
+    assert [t for t in ticks_hit if t < t_det] == [t for t in ticks_plain if t < t_det]
+    after = [t for t in ticks_hit if t >= t_det]
+    assert after[0] == t_det
+    marks = [t_det + 0.01 * k for k in range(1, 6)]
+    assert after[1:6] == [next(t for t in samples if t >= m - 1e-9) for m in marks]
 
 
 @pytest.mark.parametrize("rate_hz", [250.0, 4000.0])

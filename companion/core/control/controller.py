@@ -246,6 +246,8 @@ class InteractionController:
         if self.p.reaction is ReactionKind.NONE:
             return
         self._ref_target = None  # a reflex ends any commanded interaction reference
+        if self.state is ControlState.MONITOR:  # the hold-here stream was not flown (Envelope.not_flown)
+            self.envelope.not_flown(1.0 / self.p.rate_hz)
         second = self.state is ControlState.REFLEX
         if second:
             self.second_collisions += 1

@@ -64,11 +64,23 @@ class Envelope:
         self.tmax = self.p.thrust_max_frac * vehicle.thrust_max_n
         self._last: AttitudeThrustSetpoint | None = None
         self._last_axis: Vec3 | None = None
+        self._min_rate_dt_s = 0.0  # the next setpoint's rate limits count from at least this long
         self.counts = {c: 0 for c in EnvelopeClip}
 
     def reset(self) -> None:
         self._last = None
         self._last_axis = None
+        self._min_rate_dt_s = 0.0
+
+    def not_flown(self, period_s: float) -> None:
+        """The last setpoint was not flown (a monitor stream: the autopilot flies its own attitude and ignores
+        it): the next one's rate limits count from ``period_s`` before it, as from a setpoint of the stream's
+        schedule, however recently or long ago the last one was sent. So the first engaged setpoint does not
+        depend on the phase of the monitor stream (a collision's tick comes between two scheduled ones, one IMU
+        sample to a period or more after the last): its tilt and thrust change by one period's worth."""
+        if not (math.isfinite(period_s) and period_s >= 0.0):
+            raise ValueError(f"period_s must be a finite number >= 0, got {period_s!r}")
+        self._min_rate_dt_s = period_s
 
     def apply(self, t_s: float, f_i_ned: Vec3, yaw_rad: float, q_now: Quat | None) -> AttitudeThrustSetpoint:
         clips: list[EnvelopeClip] = []
@@ -91,6 +103,10 @@ class Envelope:
         n = math.sqrt(fx * fx + fy * fy + fz * fz)
         axis = (-fx / n, -fy / n, -fz / n)
         dt = t_s - self._last.t_s if self._last is not None else 0.0
+        if self._min_rate_dt_s > 0.0:
+            if dt > 0.0:
+                dt = self._min_rate_dt_s
+            self._min_rate_dt_s = 0.0
         if self._last_axis is not None and dt > 0.0:
             cosang = max(-1.0, min(1.0, sum(a * b for a, b in zip(axis, self._last_axis))))
             ang = math.acos(cosang)
@@ -149,12 +165,14 @@ class Envelope:
         self._last_axis = _body_z(sp.q_ned_b)
         return sp
 
-    def contains(self, sp: AttitudeThrustSetpoint, prev: AttitudeThrustSetpoint | None = None) -> bool:
+    def contains(self, sp: AttitudeThrustSetpoint, prev: AttitudeThrustSetpoint | None = None,
+                 min_dt_s: float = 0.0) -> bool:
         """Is a setpoint inside the envelope (used by tests and by the daemon before sending)?
 
         With ``prev`` (the setpoint before it from the same envelope) the rate limits are checked too:
         the thrust axis turned by at most ``tilt_rate_max_deg_s`` and the thrust changed by at most
-        ``thrust_rate_max_frac_s`` weights per second over the time between them."""
+        ``thrust_rate_max_frac_s`` weights per second over the time between them (at least
+        ``min_dt_s`` when ``prev`` was not flown: :meth:`not_flown`)."""
         w, x, y, z = sp.q_ned_b
         if not all(math.isfinite(v) for v in (w, x, y, z, sp.thrust_n, sp.thrust_norm, sp.t_s)):
             return False
@@ -169,6 +187,7 @@ class Envelope:
         dt = sp.t_s - prev.t_s
         if not dt > 0.0:
             return True  # the limits are per second: nothing to check between setpoints of the same time
+        dt = max(dt, min_dt_s)
         a, b = _body_z(prev.q_ned_b), _body_z(sp.q_ned_b)
         ang = math.degrees(math.acos(max(-1.0, min(1.0, a[0] * b[0] + a[1] * b[1] + a[2] * b[2]))))
         return (ang <= self.p.tilt_rate_max_deg_s * dt * (1 + 1e-9) + 1e-6

@@ -536,10 +536,13 @@ class Daemon:
         return lag
 
     def _update_pace(self) -> None:
-        """Wall seconds per vehicle second over at least RATE_CHECK_MIN_VEHICLE_S of the vehicle's clock."""
-        t, now = self.decoder.t_latest_s, time.monotonic()
+        """Wall seconds per vehicle second over at least RATE_CHECK_MIN_VEHICLE_S of the vehicle's clock: the
+        latest IMU sample's time against its arrival. (Not the decoder's latest time: before the first sample
+        that is 0.0, and a stream starting at 1 s of vehicle time after 1 s of wall time gave a pace of 0.5,
+        which made every later sample look late: the lag then kept the pace from being measured again.)"""
+        t, now = self._prev_imu_t, self._last_imu_wall
         ref = self._pace_ref
-        if not math.isfinite(t):
+        if t is None or not math.isfinite(t):
             return
         if ref is None or t < ref[1]:
             self._pace_ref = (now, t)

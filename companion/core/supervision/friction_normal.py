@@ -16,10 +16,18 @@ for every candidate normal ``n`` in the cone:
   ``0 <= (v_c + K J) . n <= -v_c . n``, with the collision matrix
   ``K = I/m - [r]x I_ned^-1 [r]x`` (the contact point's velocity change per unit impulse).
 
-The candidates that pass (each inequality with ``VELOCITY_MARGIN``) are the admissible normals. The
-estimate is the impulse direction; the stated uncertainty is the largest angle from it to an
-admissible normal, plus one grid step and a floor for the impulse's own noise. Without a
-velocity, the whole cone about the impulse.
+The candidates that pass (each inequality with ``VELOCITY_MARGIN``) are the admissible normals.
+
+The estimate, sticking vs sliding: if the contact point *sticks* (its tangential motion is stopped
+by friction before the contact ends), the point leaves along the normal, so the normal is the
+direction of the contact point's velocity after the impact, ``v_c + K J`` (rigid-body impulse
+relation, both measured). That direction is taken when it is itself admissible (within the cone,
+approached, restitution in [0, 1]); otherwise (sliding, or frictionless: the point leaves the
+surface with a tangential speed friction did not stop) the impulse direction is. A frictionless
+impact whose point leaves sideways has ``v_c + K J`` far outside the cone and keeps the impulse
+direction. The stated uncertainty is the largest angle from the estimate to an admissible normal,
+plus one grid step and a floor for the impulse's own noise. Without a velocity, the whole cone
+about the impulse.
 """
 
 from __future__ import annotations
@@ -37,6 +45,7 @@ NORMAL_NOISE_FLOOR_DEG = 1.0  # the impulse direction's own error (Fig. 7 realis
 VELOCITY_MARGIN_M_S = 0.05  # error allowed in the pre-impact contact-point velocity (estimate, rotation)
 VELOCITY_MARGIN_FRAC = 0.05  # ... plus this share of its magnitude
 RESTITUTION_MAX = 1.0
+SIGNIFICANT_SLIP_FRAC = 0.25
 CONE_RINGS = 24  # candidate normals: rings over [0, atan(mu_max)] ...
 CONE_AZIMUTHS = 48  # ... times azimuths
 
@@ -44,7 +53,8 @@ CONE_AZIMUTHS = 48  # ... times azimuths
 class FrictionRegime(Enum):
     NONE = "none"  # no friction allowed (friction_max = 0): the normal is the impulse direction
     UNKNOWN = "unknown"  # no usable contact-point velocity: the friction cone about the impulse
-    BOUNDED = "bounded"  # the cone narrowed by the approach and the rebound
+    BOUNDED = "bounded"  # the cone narrowed by the approach and the rebound; the normal is the impulse direction
+    STICKING = "sticking"  # ... and the contact point's departure direction is admissible: the normal is that
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,6 +66,7 @@ class NormalEstimate:
     friction_angle_max_deg: float  # largest angle between the impulse and an admissible normal
     slip_speed_m_s: float  # pre-impact speed of the contact point across the impulse (nan without a velocity)
     regime: FrictionRegime
+    departure_ned: Vec3 | None = None  # the contact point's velocity after the impact, v_c + K J (None: unknown)
 
 
 def collision_matrix_ned(r_ned: FloatArray, mass_kg: float, inertia_inv_ned: FloatArray) -> FloatArray:
@@ -126,9 +137,35 @@ def estimate_normal(impulse_ned: Vec3, contact_point_b: Vec3, q_ned_b: Quat, vel
     if not np.any(ok):
         # nothing is consistent (a bad velocity, or not one impact): the cone alone
         return NormalEstimate(jh_t, cone_deg + noise_floor_deg, jh_t, 0.0, cone_deg, slip, FrictionRegime.UNKNOWN)
-    # the estimate stays the impulse direction: the admissible set is seldom cut on one side only, and its
-    # centre was found no closer to the truth than the impulse (docs/SUPERVISION.md, the impact sweep)
     tilt_max = float(np.degrees(phi[ok]).max())
     step_deg = cone_deg / CONE_RINGS
-    return NormalEstimate(jh_t, min(cone_deg, tilt_max + step_deg) + noise_floor_deg, jh_t, 0.0, tilt_max, slip,
-                          FrictionRegime.BOUNDED)
+    dep_t: Vec3 = (float(v_after[0]), float(v_after[1]), float(v_after[2]))
+    stick = _sticking_normal(v_c, v_after, jh, cone, margin)
+    if stick is None:
+        return NormalEstimate(jh_t, min(cone_deg, tilt_max + step_deg) + noise_floor_deg, jh_t, 0.0, tilt_max, slip,
+                              FrictionRegime.BOUNDED, dep_t)
+    # sticking: the departure direction; the bound is the farthest admissible normal from it
+    cos_far = float(np.min(n[ok] @ stick))
+    far_deg = math.degrees(math.acos(max(-1.0, min(1.0, cos_far))))
+    st_t: Vec3 = (float(stick[0]), float(stick[1]), float(stick[2]))
+    tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(stick @ jh)))))
+    return NormalEstimate(st_t, far_deg + step_deg + noise_floor_deg, jh_t, tilt, tilt_max, slip,
+                          FrictionRegime.STICKING, dep_t)
+
+
+def _sticking_normal(v_c: FloatArray, v_after: FloatArray, jh: FloatArray, cone_rad: float, margin: float
+                     ) -> FloatArray | None:
+    """The departure direction ``v_after`` as the normal, if it is admissible: leaving faster than the
+    velocity's margin, within the cone about the impulse ``jh``, approached, restitution at most 1."""
+    speed = float(np.linalg.norm(v_after))
+    if not speed > margin:
+        return None  # no rebound to speak of (a plastic impact): the departure says nothing
+    d = v_after / speed
+    if float(d @ jh) < math.cos(cone_rad):
+        return None
+    if float(np.linalg.norm(v_after - float(v_after @ jh) * jh)) <= SIGNIFICANT_SLIP_FRAC * margin:
+        return None  # the departure is along the impulse within the velocity's error: nothing to correct
+    approach = -float(d @ v_c)
+    if not (approach > margin and speed <= RESTITUTION_MAX * approach + margin):
+        return None
+    return d

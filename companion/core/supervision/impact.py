@@ -41,8 +41,20 @@ PULSE_SPLIT_FRAC = 0.25
 # detection it is the impact's, not the sensor's noise (the supervisor's noise tracker skips those samples)
 IMPACT_TAIL_TIME_CONSTANTS = 10.0
 RawSample = tuple[float, Vec3, Vec3, Quat]  # (t_s, force_ned, torque_b, q_ned_b) of one supervisor sample
-HISTORY_SAMPLES = 4  # attitudes and velocities kept from before the current sample (pre-impact state)
 TIME_EPS_S = 1e-9  # sample times this close are the same instant (float rounding of t0 + k dt)
+# The pre-impact state (the contact point's velocity v + R (omega x r) decides the friction; see
+# friction_normal.py). The body rate is the least-squares slope of the attitudes over the last
+# RATE_FIT_WINDOW_S: the attitude estimate's white noise (0.05 deg on an ICM-42688-class autopilot) makes
+# a two-sample difference at 250 Hz wrong by ~0.3 rad/s, 9 cm/s at an arm tip; a fit over N samples has
+# ~(12 / N^3)^(1/2) of the single difference's noise over one interval.
+HISTORY_SAMPLES = 32  # attitudes kept from before the current sample
+RATE_FIT_WINDOW_S = 0.05
+RATE_FIT_MIN_SAMPLES = 3  # fewer attitudes since the last impact: its pre-impact rate + its angular impulse
+# The velocity is the mean of the distinct local-position velocities of the last VELOCITY_AVERAGE_S (white
+# noise of the estimate; at 50 Hz up to three samples) taken after the last impact's pulse; without one, the
+# last impact's pre-impact velocity plus its impulse over the mass (the momentum jump of a short impact).
+VELOCITY_SAMPLES = 4
+VELOCITY_AVERAGE_S = 0.05
 
 
 @dataclass(frozen=True, slots=True)
@@ -109,36 +121,64 @@ class ImpactTracker:
         self._inertia_inv_np = np.asarray(inv, dtype=float)
         self.impact: _Impact | None = None
         self._detections: list[Detection] = []
-        # the last HISTORY_SAMPLES processed samples (a bounded deque: no per-sample trimming)
-        self._hist: deque[tuple[float, Quat, Vec3 | None, float]] = deque(maxlen=HISTORY_SAMPLES)
+        # the last HISTORY_SAMPLES processed samples' (t_s, attitude) and the last distinct velocities (t, v)
+        # (bounded deques: no per-sample trimming)
+        self._hist: deque[tuple[float, Quat]] = deque(maxlen=HISTORY_SAMPLES)
+        self._vels: deque[tuple[float, Vec3]] = deque(maxlen=VELOCITY_SAMPLES)
+        # the state after the latest impact: (end of its pulse, velocity NED, body rate), from its
+        # pre-impact state and its impulse (None: no impact yet, or its state was unknown)
+        self._after: tuple[float, Vec3 | None, Vec3 | None] | None = None
         self.last_detect_t_s = -math.inf  # detection time of the latest impact
 
     def reset(self) -> None:
         self.impact = None
         self._detections = []
         self._hist.clear()
+        self._vels.clear()
+        self._after = None
         self.last_detect_t_s = -math.inf
 
     def note(self, t_s: float, q: Quat, vel_ned: Vec3 | None, vel_t_s: float | None) -> None:
         """One processed sample's attitude and the velocity then known (taken at ``vel_t_s``): the state
-        before an impact is read from these (the gyro's body rate from successive attitudes)."""
-        self._hist.append((t_s, q, vel_ned, vel_t_s if vel_t_s is not None else t_s))
+        before an impact is read from these (the body rate from successive attitudes)."""
+        self._hist.append((t_s, q))
+        if vel_ned is not None:
+            tv = vel_t_s if vel_t_s is not None else t_s
+            vels = self._vels
+            if not vels or tv > vels[-1][0] + TIME_EPS_S:
+                vels.append((tv, vel_ned))
 
     def _pre_impact_state(self, t_before_s: float) -> tuple[Vec3 | None, Vec3 | None]:
         """Velocity (NED) and body rate from the samples ending at or before ``t_before_s`` (the start of
-        the impact's first sample interval): the velocity measured before then, the rate between the last
-        two attitudes."""
-        h = [x for x in self._hist if x[0] <= t_before_s + TIME_EPS_S]
-        vel = None
-        for _, _, v, tv in reversed(h):
-            if v is not None and tv <= t_before_s + TIME_EPS_S:
-                vel = v
-                break
-        omega = None
-        if len(h) >= 2:
-            (t0, q0, _, _), (t1, q1, _, _) = h[-2], h[-1]
-            if t1 > t0:
-                omega = _body_rate(q0, q1, t1 - t0)
+        the impact's first sample interval) and after the last impact's pulse: the mean velocity of the
+        last VELOCITY_AVERAGE_S, the attitudes' fitted rate (module constants); where too few samples
+        follow the last impact, its state after (pre-impact state plus impulse)."""
+        after = self._after
+        t_after = after[0] if after is not None else -math.inf
+        t_end = t_before_s + TIME_EPS_S
+        vs = [(tv, v) for tv, v in self._vels if t_after < tv <= t_end]
+        vel: Vec3 | None = None
+        if vs and after is not None and after[1] is not None:
+            # after an impact the vehicle accelerates (the autopilot's thrust, pressing on): the line through
+            # the state just after it and the velocities since, at the start of this impact
+            vel = _line_at([(t_after, after[1]), *vs], t_before_s)
+        elif vs:
+            t_last = vs[-1][0]
+            vs = [x for x in vs if x[0] >= t_last - VELOCITY_AVERAGE_S - TIME_EPS_S]
+            k = 1.0 / len(vs)
+            vel = (sum(v[0] for _, v in vs) * k, sum(v[1] for _, v in vs) * k, sum(v[2] for _, v in vs) * k)
+        elif after is not None and after[1] is not None:
+            vel = after[1]
+        elif self._vels and self._vels[-1][0] <= t_end:
+            vel = self._vels[-1][1]  # only a velocity from before the last impact: the best there is
+        h = [x for x in self._hist if t_after < x[0] <= t_end and x[0] >= t_before_s - RATE_FIT_WINDOW_S]
+        omega: Vec3 | None = None
+        if len(h) >= RATE_FIT_MIN_SAMPLES:
+            omega = fitted_body_rate(h)
+        elif after is not None and after[2] is not None:
+            omega = after[2]
+        elif len(h) == 2 and h[1][0] > h[0][0]:
+            omega = _body_rate(h[0][1], h[1][1], h[1][0] - h[0][0])
         return vel, omega
 
     def drain_detections(self) -> list[Detection]:
@@ -218,7 +258,7 @@ class ImpactTracker:
             return None
         if imp.below_since < 0.0 and imp.pulse[-1] >= PULSE_SPLIT_FRAC * max(imp.pulse):
             return None
-        ev = self._classify(imp, dt_s)
+        ev = self._classify(imp, t_s, dt_s)
         out.append(ev)
         return ev
 
@@ -247,7 +287,7 @@ class ImpactTracker:
         else:
             imp.below_since = -1.0
         if (imp.below_since >= 0.0 and t_s - imp.below_since >= 2 * dt_s) or t_s >= imp.pulse_end:
-            ev = self._classify(imp, dt_s)
+            ev = self._classify(imp, t_s, dt_s)
             out.append(ev)
             return ev
         return None
@@ -284,6 +324,7 @@ class ImpactTracker:
         conf = (max(0.0, 1.0 - iso.miss_m / HULL_MISS_MAX_M)
                 * (1.0 - math.exp(-imp.signal / (CONFIDENCE_SIGNAL_SCALE * max(self.f_c_n)))))
         imp.pulse_dir_ned = n_ned
+        self._note_after(imp, imp.window_end)
         self._detections.append(Detection(imp.t_detect, n_ned, plane_point, iso.contact_point_b,
                                           ne.uncertainty_deg))
         # re-express the pulse so far as normal force (it was accumulated as magnitude)
@@ -305,8 +346,28 @@ class ImpactTracker:
             out.append(FaultEvent(t_s, FaultKind.ISOLATION_FAILED,
                                   f"line of action passes {iso.miss_m:.3f} m from the hull"))
 
-    def _classify(self, imp: _Impact, dt_s: float) -> CollisionEvent:
+    def _note_after(self, imp: _Impact, t_end_s: float) -> None:
+        """The state after ``imp`` (its pulse ending at ``t_end_s``): a short impact's momentum jump, the
+        impulse over the mass and the angular impulse through the inertia, on its pre-impact state."""
+        v = imp.vel_ned
+        m = self.vehicle.mass_kg
+        v_after = None if v is None else (v[0] + imp.imp_f_ned[0] / m, v[1] + imp.imp_f_ned[1] / m,
+                                          v[2] + imp.imp_f_ned[2] / m)
+        w = imp.omega_b
+        w_after = None
+        if w is not None:
+            Ii, L = self._inertia_inv, imp.imp_m_b
+            w_after = (w[0] + Ii[0][0] * L[0] + Ii[0][1] * L[1] + Ii[0][2] * L[2],
+                       w[1] + Ii[1][0] * L[0] + Ii[1][1] * L[1] + Ii[1][2] * L[2],
+                       w[2] + Ii[2][0] * L[0] + Ii[2][1] * L[1] + Ii[2][2] * L[2])
+        self._after = (t_end_s, v_after, w_after)
+
+    def _classify(self, imp: _Impact, t_s: float, dt_s: float) -> CollisionEvent:
         assert imp.event_fields is not None
+        # the pulse has ended (or is cut here): later impacts read their pre-impact state from after it
+        if self._after is not None:
+            self._after = (max(self._after[0], imp.below_since if imp.below_since >= 0.0 else t_s),
+                           self._after[1], self._after[2])
         approach = imp.event_fields["approach_speed_m_s"]
         feats = pulse_features(imp.pulse, dt_s, self._effective_mass(imp), approach)
         cls = classify(feats, dt_s)
@@ -327,6 +388,46 @@ class ImpactTracker:
         Ii = self._inertia_inv
         q = sum(c[i] * (Ii[i][0] * c[0] + Ii[i][1] * c[1] + Ii[i][2] * c[2]) for i in range(3))
         return 1.0 / (1.0 / self.vehicle.mass_kg + q)
+
+
+def _line_at(points: list[tuple[float, Vec3]], t_s: float) -> Vec3:
+    """The least-squares line through ``points`` ((t, v), at least two distinct times), at ``t_s``."""
+    n = len(points)
+    tm = sum(p[0] for p in points) / n
+    stt = sum((p[0] - tm) ** 2 for p in points)
+    out = []
+    for i in range(3):
+        vm = sum(p[1][i] for p in points) / n
+        slope = sum((p[0] - tm) * (p[1][i] - vm) for p in points) / stt if stt > 0.0 else 0.0
+        out.append(vm + slope * (t_s - tm))
+    return (out[0], out[1], out[2])
+
+
+def fitted_body_rate(samples: list[tuple[float, Quat]]) -> Vec3:
+    """Body rate (rad/s) over ``samples`` ((t_s, q_ned_b), time order, at least two distinct times): the
+    least-squares slope of the rotation vectors from the last attitude (small angles, in its body axes)."""
+    t_ref, q_ref = samples[-1]
+    w0, x0, y0, z0 = q_ref[0], -q_ref[1], -q_ref[2], -q_ref[3]
+    ts: list[float] = []
+    rv: list[tuple[float, float, float]] = []
+    for t, (w1, x1, y1, z1) in samples:
+        w = w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1
+        x = w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1
+        y = w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1
+        z = w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1
+        sgn = 2.0 if w >= 0.0 else -2.0
+        ts.append(t - t_ref)
+        rv.append((x * sgn, y * sgn, z * sgn))
+    n = len(ts)
+    tm = sum(ts) / n
+    stt = sum((t - tm) ** 2 for t in ts)
+    if not stt > 0.0:
+        raise ValueError("fitted_body_rate: the samples need two distinct times")
+    out = []
+    for i in range(3):
+        rm = sum(r[i] for r in rv) / n
+        out.append(sum((t - tm) * (r[i] - rm) for t, r in zip(ts, rv, strict=True)) / stt)
+    return (out[0], out[1], out[2])
 
 
 def _body_rate(q0: Quat, q1: Quat, dt_s: float) -> Vec3:

@@ -7,7 +7,12 @@ contact episode with the surface at >= 0.3 m/s (``sim/truth.py``: its first poin
 time) must be reported as its own collision event: matched one to one, in time order, to the first
 unused event from one IMU period before to five periods (+10 ms) after it. Scored per impact: the
 normal error of the reported normal and of the raw impulse direction, whether the stated
-``normal_uncertainty_deg`` covers the true normal, and the contact point's error (body axes).
+``normal_uncertainty_deg`` covers the true normal, and the contact point's error (body axes):
+against the truth's first point, and against the truth's centre of pressure (where the truth's
+contact wrench over the impact's first ``CENTRE_OF_PRESSURE_PERIODS`` IMU periods, the samples the
+isolation sums, acts on the surface). The two differ when several points touch at once (a level
+vehicle's flat top on a ceiling): a single wrench locates only their centre of pressure, and which of
+them the truth lists first is arbitrary.
 
 Surfaces: ``wall`` (a vertical plane, the slip sideways), ``ceiling`` (a horizontal plane above,
 flown into upwards and forwards), ``box`` (the side of a 2 m box turned about z). The surface's
@@ -26,11 +31,13 @@ import numpy as np
 
 from companion.config.vehicle import load_vehicle
 from companion.core.estimation import EstimatorParams
+from companion.core.frames import quat_to_rot
 from companion.core.pipeline import PipelineConfig
 from companion.core.supervision.events import CollisionEvent
 from companion.evaluate.harness import Harness
 from companion.evaluate.metrics import IMPACT_MIN_SPEED_M_S
 from sim.scenario import parse_scenario
+from sim.truth import TRUTH_COLUMNS
 
 SURFACES = ("wall", "ceiling", "box")
 ANGLES_DEG = (0.0, 20.0, 40.0, 60.0)
@@ -46,6 +53,8 @@ AZIMUTH_JITTER_DEG = 10.0
 MATCH_LATE_PERIODS = 5
 MATCH_LATE_EXTRA_S = 0.01
 MATERIAL = "polycarbonate"  # rigid; its friction is overridden per cell
+CENTRE_OF_PRESSURE_PERIODS = 2  # the isolation's window: the impact's first sample and the one after detection
+MULTI_POINT_M = 0.01  # a centre of pressure this far from the first point: several points touched at once
 
 
 def airframes(config_dir: Path | None = None) -> tuple[str, ...]:
@@ -78,8 +87,10 @@ class ImpactScore(RunCell):
     raw_normal_error_deg: float  # impulse direction vs truth
     uncertainty_deg: float
     covered: bool
-    point_error_m: float  # contact point, body axes
+    point_error_m: float  # contact point against the truth's first point, body axes
     first: bool  # the run's first impact
+    cop_error_m: float = math.nan  # contact point against the truth's centre of pressure, body axes
+    multi_point: bool = False  # the centre of pressure is MULTI_POINT_M or more from the first point
 
 
 @dataclass(frozen=True, slots=True)
@@ -158,6 +169,34 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, float(a @ b) / float(np.linalg.norm(a) * np.linalg.norm(b))))))
 
 
+def centre_of_pressure_b(truth: np.ndarray, t_start_s: float, window_s: float, point_b: np.ndarray,
+                         normal_ned: np.ndarray) -> np.ndarray | None:
+    """Where the truth's contact wrench over ``[t_start_s, t_start_s + window_s]`` acts on the surface, in body
+    axes at the onset: its line of action (the mean force and body torque, ``sim/truth.py`` rows) met with the
+    surface's plane through ``point_b`` (normal ``normal_ned``). None without a force or for a line along the
+    plane."""
+    c = {k: i for i, k in enumerate(TRUTH_COLUMNS)}
+    t = truth[:, c["t_s"]]
+    dt = float(t[1] - t[0]) if len(t) > 1 else 0.0
+    rows = truth[(t > t_start_s - 1e-9) & (t <= t_start_s + window_s + dt + 1e-9)]
+    if len(rows) == 0:
+        return None
+    i0 = c["q_w"]
+    R = quat_to_rot(rows[0, i0:i0 + 4])
+    f_b = R.T @ rows[:, c["force_ext_ned_x"]:c["force_ext_ned_x"] + 3].sum(axis=0)
+    m_b = rows[:, c["torque_ext_b_x"]:c["torque_ext_b_x"] + 3].sum(axis=0)
+    ff = float(f_b @ f_b)
+    n_b = R.T @ normal_ned
+    if not ff > 0.0:
+        return None
+    p0 = np.cross(f_b, m_b) / ff
+    d = f_b / math.sqrt(ff)
+    den = float(n_b @ d)
+    if abs(den) < 1e-6:
+        return None
+    return p0 + (float(n_b @ (point_b - p0)) / den) * d
+
+
 def run_impacts(airframe: str, surface: str, angle_deg: float, friction: float, imu: str, imu_rate_hz: float,
                 seed: int, normal_speed_m_s: float = NORMAL_SPEEDS_M_S[0],
                 config: PipelineConfig | None = None) -> list[ImpactScore]:
@@ -195,6 +234,7 @@ def run_with_map(airframe: str, surface: str, angle_deg: float, friction: float,
                   and e.t_start_s <= t_score_end), key=lambda e: e.t_start_s)
     used: set[int] = set()
     out: list[ImpactScore] = []
+    truth = h.sim.truth.data if h.sim.truth is not None else np.zeros((0, 1))
     for k, ep in enumerate(eps):
         match = None
         for i, ev in enumerate(events):
@@ -213,9 +253,13 @@ def run_with_map(airframe: str, surface: str, angle_deg: float, friction: float,
         raw = _angle_deg(n_true, np.asarray(ev.impulse_direction_ned)) \
             if all(math.isfinite(x) for x in ev.impulse_direction_ned) else err
         unc = ev.normal_uncertainty_deg
-        perr = float(np.linalg.norm(np.asarray(ev.contact_point_b) - np.asarray(ep.point_b)))
+        pb = np.asarray(ep.point_b, dtype=float)
+        perr = float(np.linalg.norm(np.asarray(ev.contact_point_b) - pb))
+        cop = centre_of_pressure_b(truth, ep.t_start_s, CENTRE_OF_PRESSURE_PERIODS * period, pb, n_true)
+        cop_err = float(np.linalg.norm(np.asarray(ev.contact_point_b) - cop)) if cop is not None else perr
+        multi = cop is not None and float(np.linalg.norm(cop - pb)) >= MULTI_POINT_M
         out.append(ImpactScore(airframe, surface, angle_deg, friction, imu, seed, ep.impact_speed_m_s, ep.t_start_s,
-                               True, err, raw, unc, bool(err <= unc), perr, k == 0))
+                               True, err, raw, unc, bool(err <= unc), perr, k == 0, cop_err, multi))
     return out, mapped
 
 
@@ -253,6 +297,9 @@ def summarise(scores: list[ImpactScore], keys: tuple[str, ...]) -> list[dict[str
             "coverage": sum(s.covered for s in det) / len(det) if det else math.nan,
             "median_point_error_m": float(np.median([s.point_error_m for s in det])) if det else math.nan,
             "p95_point_error_m": float(np.percentile([s.point_error_m for s in det], 95)) if det else math.nan,
+            "median_cop_error_m": float(np.median([s.cop_error_m for s in det])) if det else math.nan,
+            "p95_cop_error_m": float(np.percentile([s.cop_error_m for s in det], 95)) if det else math.nan,
+            "multi_point": sum(s.multi_point for s in det),
         })
         rows.append(row)
     return rows

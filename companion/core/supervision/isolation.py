@@ -4,6 +4,14 @@ A single contact force ``f`` (body axes) at ``r_c`` produces ``m = r_c x f``;
 the points that satisfy it lie on the line ``r(a) = (f x m)/|f|^2 + a f``. The
 force points into the body, so the contact is where the line ENTERS the convex
 hull ``{x : A x <= b}``: the smallest ``a`` of the intersection.
+
+A face the force grazes (its line of action nearly in the face's plane: more than
+``GRAZING_FACE_DEG`` from the face's inward normal) cannot have transmitted it: a surface pushes
+within its friction cone, and no bumper's friction reaches tan 60 deg. Where the line enters
+through such a face, the entry is ill-conditioned (a millimetre of torque noise moves the
+crossing of a face the line runs along by centimetres: a heavy quad's flat propeller plane, hit
+from the side at a rim point), so the entry is taken through the faces the force can load, if that
+point lies within ``GRAZING_TOLERANCE_M`` of the hull (the line passes an edge or vertex there).
 """
 
 from __future__ import annotations
@@ -15,6 +23,10 @@ import numpy as np
 
 from companion.core.frames import FloatArray, Vec3
 from companion.core.vehicle import ConvexHullModel
+
+GRAZING_FACE_DEG = 60.0  # a face whose inward normal is farther than this from the force cannot transmit it
+GRAZING_TOLERANCE_M = 0.005  # the entry through the loadable faces may lie this far outside the hull (noise)
+_GRAZING_COS = math.cos(math.radians(GRAZING_FACE_DEG))
 
 
 @dataclass(frozen=True, slots=True)
@@ -38,20 +50,17 @@ def isolate(force_b: Vec3 | FloatArray, torque_b: Vec3 | FloatArray, hull: Conve
     A, b = hull.A, hull.b
     ad = A @ d
     slack = b - A @ p0
-    lo, hi = -math.inf, math.inf
-    entry_face = -1
-    for i in range(A.shape[0]):
-        if abs(ad[i]) < 1e-12:
-            if slack[i] < 0:
-                lo, hi = math.inf, -math.inf  # parallel and outside this face: no intersection
-                break
-            continue
-        t = slack[i] / ad[i]
-        if ad[i] > 0:
-            hi = min(hi, t)
-        elif t > lo:
-            lo, entry_face = t, i
+    lo, hi, entry_face = _entry(ad, slack, None)
     if lo <= hi and math.isfinite(lo):
+        # -ad is the cosine between the force and the face's inward normal
+        if -ad[entry_face] < _GRAZING_COS:
+            loadable = -ad >= _GRAZING_COS
+            if np.any(loadable):
+                lo2, hi2, face2 = _entry(ad, slack, loadable)
+                if lo2 <= hi2 and math.isfinite(lo2):
+                    p2 = p0 + lo2 * d
+                    if float(np.max(A @ p2 - b)) <= GRAZING_TOLERANCE_M:
+                        return Isolation(_v(p2), _v(p0), _v(d), 0.0, face2)
         pc = p0 + lo * d
         return Isolation(_v(pc), _v(p0), _v(d), 0.0, entry_face)
     # The line misses the hull (noise, or a contact outside the model): take the point of the line
@@ -62,6 +71,26 @@ def isolate(force_b: Vec3 | FloatArray, torque_b: Vec3 | FloatArray, hull: Conve
     dist = np.linalg.norm(V - closest_on_line, axis=1)
     j = int(np.argmin(dist))
     return Isolation(_v(V[j]), _v(p0), _v(d), float(dist[j]), -1)
+
+
+def _entry(ad: FloatArray, slack: FloatArray, faces: FloatArray | None) -> tuple[float, float, int]:
+    """The line's parameter interval inside the half-spaces (all, or those where ``faces`` is set), and the
+    face it enters through (-1: none)."""
+    lo, hi = -math.inf, math.inf
+    entry_face = -1
+    for i in range(ad.shape[0]):
+        if faces is not None and not faces[i]:
+            continue
+        if abs(ad[i]) < 1e-12:
+            if slack[i] < 0:
+                return math.inf, -math.inf, -1  # parallel and outside this face: no intersection
+            continue
+        t = slack[i] / ad[i]
+        if ad[i] > 0:
+            hi = min(hi, t)
+        elif t > lo:
+            lo, entry_face = t, i
+    return lo, hi, entry_face
 
 
 def _v(a: FloatArray) -> Vec3:

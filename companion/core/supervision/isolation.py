@@ -73,7 +73,7 @@ def isolate(force_b: Vec3 | FloatArray, torque_b: Vec3 | FloatArray, hull: Conve
     return Isolation(_v(V[j]), _v(p0), _v(d), float(dist[j]), -1)
 
 
-def _entry(ad: FloatArray, slack: FloatArray, faces: FloatArray | None) -> tuple[float, float, int]:
+def _entry(ad: FloatArray, slack: FloatArray, faces: np.ndarray | None) -> tuple[float, float, int]:
     """The line's parameter interval inside the half-spaces (all, or those where ``faces`` is set), and the
     face it enters through (-1: none)."""
     lo, hi = -math.inf, math.inf

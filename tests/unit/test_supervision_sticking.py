@@ -125,6 +125,10 @@ def test_a_rim_hit_grazing_the_flat_top_is_located_at_the_rim() -> None:
     # THEN the entry is through the faces the force loads, at the rim point, not centimetres along the top
     assert iso is not None
     assert float(np.linalg.norm(np.asarray(iso.contact_point_b) - r)) < 0.005
+    # a line 1 cm above the point (a tumbling vehicle's noisier torque): still located at the rim, on the hull
+    iso_far = isolate(f, np.cross(r + np.array([0.0, 0.0, -0.01]), f), veh.hull)
+    assert iso_far is not None and veh.hull.contains(np.asarray(iso_far.contact_point_b))
+    assert float(np.linalg.norm(np.asarray(iso_far.contact_point_b) - r)) < 0.02
     # a ceiling push on the top face itself is still entered through the top
     fc = np.array([0.0, 0.0, 3.0])
     iso_c = isolate(fc, np.cross(np.array([0.1, 0.05, -0.03]), fc), veh.hull)

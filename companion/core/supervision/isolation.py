@@ -11,7 +11,8 @@ within its friction cone, and no bumper's friction reaches tan 60 deg. Where the
 through such a face, the entry is ill-conditioned (a millimetre of torque noise moves the
 crossing of a face the line runs along by centimetres: a heavy quad's flat propeller plane, hit
 from the side at a rim point), so the entry is taken through the faces the force can load, if that
-point lies within ``GRAZING_TOLERANCE_M`` of the hull (the line passes an edge or vertex there).
+point lies within ``GRAZING_TOLERANCE_M`` of the hull (the line passes an edge or vertex there),
+and moved back onto the grazed faces it lies outside of.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from companion.core.frames import FloatArray, Vec3
 from companion.core.vehicle import ConvexHullModel
 
 GRAZING_FACE_DEG = 60.0  # a face whose inward normal is farther than this from the force cannot transmit it
-GRAZING_TOLERANCE_M = 0.005  # the entry through the loadable faces may lie this far outside the hull (noise)
+GRAZING_TOLERANCE_M = 0.02  # the entry through the loadable faces may lie this far outside the hull (noise)
 _GRAZING_COS = math.cos(math.radians(GRAZING_FACE_DEG))
 
 
@@ -59,7 +60,11 @@ def isolate(force_b: Vec3 | FloatArray, torque_b: Vec3 | FloatArray, hull: Conve
                 lo2, hi2, face2 = _entry(ad, slack, loadable)
                 if lo2 <= hi2 and math.isfinite(lo2):
                     p2 = p0 + lo2 * d
-                    if float(np.max(A @ p2 - b)) <= GRAZING_TOLERANCE_M:
+                    over = A @ p2 - b
+                    if float(np.max(over)) <= GRAZING_TOLERANCE_M:
+                        # back onto the grazed faces it passes outside of (by the line's noise)
+                        for i in np.flatnonzero(over > 0.0):
+                            p2 = p2 - max(0.0, float(A[i] @ p2 - b[i])) * A[i]
                         return Isolation(_v(p2), _v(p0), _v(d), 0.0, face2)
         pc = p0 + lo * d
         return Isolation(_v(pc), _v(p0), _v(d), 0.0, entry_face)

@@ -166,9 +166,9 @@ def _sticking_normal(v_c: FloatArray, v_after: FloatArray, jh: FloatArray, cone_
     if float(np.linalg.norm(v_after - float(v_after @ jh) * jh)) <= SIGNIFICANT_SLIP_FRAC * margin:
         return None  # the departure is along the impulse within the velocity's error: nothing to correct
     approach = -float(d @ v_c)
-    # restitution at most 1 without the velocity's margin: a frictionless impact whose point keeps its
-    # tangential speed (a hit near the centre of mass, oblique) would read as a sticking one on a tilted
-    # plane that returned more speed than it received
-    if not (approach > margin and speed <= RESTITUTION_MAX * approach):
+    # restitution at most 1 within the velocity's noise (a quarter of its margin), not the whole margin: a
+    # frictionless impact whose point keeps its tangential speed (a hit near the centre of mass, oblique)
+    # would read as a sticking one on a tilted plane that returned more speed than it received
+    if not (approach > margin and speed <= RESTITUTION_MAX * approach + SIGNIFICANT_SLIP_FRAC * margin):
         return None
     return d

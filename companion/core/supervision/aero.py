@@ -17,9 +17,7 @@ bounded at ``max_wind_m_s`` (when every axis has a drag model). What the wind ca
 ``lag_s`` before, so a push's ramp and the slow filter's lag are not learnt as wind before the contact is
 confirmed. When a contact opens the wind estimate goes back to that one and holds
 (:meth:`AeroEstimator.hold`) until the contacts end: under a contact a slow change of the force cannot be
-told from a change of the wind, and taking it for wind would keep the contact open forever. When the last
-contact ends the estimate starts again from the force of that moment (:meth:`AeroEstimator.restart`): the
-held one has drifted from the wind meanwhile, and its stale reference would open a contact of its own.
+told from a change of the wind, and taking it for wind would keep the contact open forever.
 
 Gusts are not all slow: Dryden turbulence has a ``1/omega^2`` tail above ``V/L``, so the residual of a
 tracked wind keeps a random wander whose size grows with the wind and the airframe's drag. Its spread is

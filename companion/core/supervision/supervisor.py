@@ -321,11 +321,7 @@ class Supervisor:
         was_open = contacts.in_contact
         if contacts.step(t_s, dt_s, r, aero.torque_residual_b, q_last, aero.spread_ned, aero.spread_m_b[2],
                          aero.aero_force_ned, out):
-            if was_open:
-                # the last contact ended: the wind estimate held under it has drifted with the gusts since, so
-                # it starts again from the force now (else its stale reference would open a contact of its own)
-                aero.restart()
-            elif impacts.impact is None:
+            if impacts.impact is None and not was_open:
                 aero.learn(t_s, f_slow, q_last, r, contacts.scale_ned, rot_ned_b=rot_last, m_slow_b=m_slow,
                            scale_m=contacts.scale_m)
         elif not was_open:

@@ -5,12 +5,6 @@ Each run: the vehicle flies at the test speed along +x into a frictionless
 polycarbonate plane (the paper's simulation has a single frictionless point
 contact); the first collision event's plane is scored against the true plane:
 ``d = n^T (r_p - o)`` and ``angle = arccos(n^T n_p)``.
-
-The supervisor is told the paper's contact model, ``friction_max = 0`` (the normal is the impulse
-direction), when the plane is frictionless. With friction allowed (the default 0.6) a frictionless
-straight impact is ambiguous: its tip leaves the plane sideways (the body turns a little), which a
-sticking contact on a plane tilted that way would also give, and the supervisor takes the sticking
-reading (companion/core/supervision/friction_normal.py; docs/SUPERVISION.md, the impact sweep).
 """
 
 from __future__ import annotations
@@ -24,7 +18,6 @@ import numpy as np
 from companion.core.estimation import EstimatorParams
 from companion.core.pipeline import PipelineConfig
 from companion.core.supervision.events import CollisionEvent
-from companion.core.supervision.supervisor import SupervisorParams
 from companion.evaluate.harness import Harness
 from sim.scenario import parse_scenario
 
@@ -75,9 +68,7 @@ def fig7_scenario(config: str, speed: float, seed: int, imu: str, imu_rate_hz: f
 def run_one(config: str, speed: float, seed: int, imu: str = "ideal", imu_rate_hz: float = 1000.0,
             material: str = "polycarbonate", friction: float | None = 0.0) -> Fig7Run:
     sc = parse_scenario(fig7_scenario(config, speed, seed, imu, imu_rate_hz, material, friction))
-    sup = SupervisorParams(friction_max=0.0) if friction == 0.0 else SupervisorParams()
-    h = Harness(sc, PipelineConfig(estimator_params=EstimatorParams(k_i_force_rad_s=3.0, k_i_torque_rad_s=12.0),
-                                   supervisor=sup))
+    h = Harness(sc, PipelineConfig(estimator_params=EstimatorParams(k_i_force_rad_s=3.0, k_i_torque_rad_s=12.0)))
     sim = h.sim
     found: list[CollisionEvent] = []
     h.output_listeners.append(lambda out: found.extend(e for e in out.events if isinstance(e, CollisionEvent)))

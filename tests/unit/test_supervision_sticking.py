@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from companion.config.vehicle import load_vehicle
-from companion.core.frames import euler_to_quat
-from companion.core.supervision.friction_normal import FrictionRegime, estimate_normal
+from companion.core.frames import euler_to_quat, quat_to_rot
+from companion.core.supervision.friction_normal import FrictionRegime, collision_matrix_ned, estimate_normal
 from companion.core.supervision.impact import fitted_body_rate
 from companion.core.supervision.isolation import isolate
 from companion.core.supervision.supervisor import Supervisor
@@ -151,3 +151,24 @@ def test_the_truths_centre_of_pressure_of_two_points() -> None:
     # THEN it is the force-weighted mean of the two points
     assert cop is not None
     np.testing.assert_allclose(cop, (2 * p1 + p2) / 3, atol=1e-12)
+
+
+def test_a_straight_frictionless_tip_hit_that_turns_the_body_keeps_the_impulse() -> None:
+    # GIVEN the paper quad, pitched 0.3 deg, flying straight into a frictionless wall with its front tip: the
+    # impulse along the approach turns the body, so the tip leaves with a vertical speed (the Fig. 7 case)
+    veh = load_vehicle("paper-quad")
+    q = tuple(float(x) for x in euler_to_quat(0.0, math.radians(-0.3), 0.0))
+    R = quat_to_rot(np.asarray(q))
+    rb = np.array([0.27, 0.0, 0.0])
+    inv_i = np.linalg.inv(veh.inertia_kg_m2)
+    K = collision_matrix_ned(R @ rb, veh.mass_kg, R @ inv_i @ R.T)
+    n = np.array([-1.0, 0.0, 0.0])
+    v = np.array([1.0, 0.0, 0.0])
+    e = 0.9
+    J = (1.0 + e) * float(-(v @ n)) / float(n @ K @ n) * n
+    dep = v + K @ J
+    assert 0.05 < abs(dep[2]) < 0.9 * math.tan(math.radians(31.0))  # the tip leaves sideways, within the cone
+    ne = estimate_normal(tuple(J), tuple(rb), q, tuple(v), (0.0, 0.0, 0.0), veh.mass_kg, inv_i, 0.6)
+    # THEN the impulse direction is the normal (a sticking reading would tilt it by the departure's angle)
+    assert ne.regime is FrictionRegime.BOUNDED
+    assert _deg(np.asarray(ne.normal_ned), n) < 1e-6

@@ -25,7 +25,9 @@ relation, both measured). That direction is taken when it is itself admissible (
 approached, restitution in [0, 1]); otherwise (sliding, or frictionless: the point leaves the
 surface with a tangential speed friction did not stop) the impulse direction is. A frictionless
 impact whose point leaves sideways has ``v_c + K J`` far outside the cone and keeps the impulse
-direction. The stated uncertainty is the largest angle from the estimate to an admissible normal,
+direction, and so does an impact whose point approached along the impulse (a straight frictionless
+hit whose point leaves sideways as the body turns: friction would have to tilt the impulse exactly
+onto the approach). The stated uncertainty is the largest angle from the estimate to an admissible normal,
 plus one grid step and a floor for the impulse's own noise. Without a velocity, the whole cone
 about the impulse.
 """
@@ -46,6 +48,8 @@ VELOCITY_MARGIN_M_S = 0.05  # error allowed in the pre-impact contact-point velo
 VELOCITY_MARGIN_FRAC = 0.05  # ... plus this share of its magnitude
 RESTITUTION_MAX = 1.0
 SIGNIFICANT_SLIP_FRAC = 0.25
+# of the velocity margin: an approach across the impulse below this is along it (the velocity's noise, twice)
+APPROACH_SLIP_FRAC = 0.5
 CONE_RINGS = 24  # candidate normals: rings over [0, atan(mu_max)] ...
 CONE_AZIMUTHS = 48  # ... times azimuths
 
@@ -163,8 +167,13 @@ def _sticking_normal(v_c: FloatArray, v_after: FloatArray, jh: FloatArray, cone_
     d = v_after / speed
     if float(d @ jh) < math.cos(cone_rad):
         return None
-    if float(np.linalg.norm(v_after - float(v_after @ jh) * jh)) <= SIGNIFICANT_SLIP_FRAC * margin:
+    noise = SIGNIFICANT_SLIP_FRAC * margin
+    if float(np.linalg.norm(v_after - float(v_after @ jh) * jh)) <= noise:
         return None  # the departure is along the impulse within the velocity's error: nothing to correct
+    if float(np.linalg.norm(v_c - float(v_c @ jh) * jh)) <= APPROACH_SLIP_FRAC * margin:
+        # the point approached along the impulse: a straight frictionless hit explains that; friction would
+        # have to tilt the impulse exactly onto the approach (the departure across it is the body's turning)
+        return None
     approach = -float(d @ v_c)
     # restitution at most 1 within the velocity's noise (a quarter of its margin), not the whole margin: a
     # frictionless impact whose point keeps its tangential speed (a hit near the centre of mass, oblique)

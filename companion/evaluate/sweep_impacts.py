@@ -9,8 +9,8 @@ unused event from one IMU period before to five periods (+10 ms) after it. Score
 normal error of the reported normal and of the raw impulse direction, whether the stated
 ``normal_uncertainty_deg`` covers the true normal, and the contact point's error (body axes):
 against the truth's first point, and against the truth's centre of pressure (where the truth's
-contact wrench over the impact's first ``CENTRE_OF_PRESSURE_PERIODS`` IMU periods, the samples the
-isolation sums, acts on the surface). The two differ when several points touch at once (a level
+contact wrench over the ``CENTRE_OF_PRESSURE_PERIODS`` IMU samples the isolation sums, the one whose
+interval holds the onset and the next, acts on the surface). The two differ when several points touch at once (a level
 vehicle's flat top on a ceiling): a single wrench locates only their centre of pressure, and which of
 them the truth lists first is arbitrary.
 
@@ -171,14 +171,13 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 def centre_of_pressure_b(truth: np.ndarray, t_start_s: float, window_s: float, point_b: np.ndarray,
                          normal_ned: np.ndarray) -> np.ndarray | None:
-    """Where the truth's contact wrench over ``[t_start_s, t_start_s + window_s]`` acts on the surface, in body
+    """Where the truth's contact wrench over ``(t_start_s, t_start_s + window_s]`` acts on the surface, in body
     axes at the onset: its line of action (the mean force and body torque, ``sim/truth.py`` rows) met with the
     surface's plane through ``point_b`` (normal ``normal_ned``). None without a force or for a line along the
     plane."""
     c = {k: i for i, k in enumerate(TRUTH_COLUMNS)}
     t = truth[:, c["t_s"]]
-    dt = float(t[1] - t[0]) if len(t) > 1 else 0.0
-    rows = truth[(t > t_start_s - 1e-9) & (t <= t_start_s + window_s + dt + 1e-9)]
+    rows = truth[(t > t_start_s + 1e-9) & (t <= t_start_s + window_s + 1e-9)]
     if len(rows) == 0:
         return None
     i0 = c["q_w"]
@@ -255,7 +254,9 @@ def run_with_map(airframe: str, surface: str, angle_deg: float, friction: float,
         unc = ev.normal_uncertainty_deg
         pb = np.asarray(ep.point_b, dtype=float)
         perr = float(np.linalg.norm(np.asarray(ev.contact_point_b) - pb))
-        cop = centre_of_pressure_b(truth, ep.t_start_s, CENTRE_OF_PRESSURE_PERIODS * period, pb, n_true)
+        # the IMU samples the isolation sums: the one whose interval holds the onset, and the next
+        t_sample = math.ceil(ep.t_start_s / period - 1e-9) * period
+        cop = centre_of_pressure_b(truth, t_sample - period, CENTRE_OF_PRESSURE_PERIODS * period, pb, n_true)
         cop_err = float(np.linalg.norm(np.asarray(ev.contact_point_b) - cop)) if cop is not None else perr
         multi = cop is not None and float(np.linalg.norm(cop - pb)) >= MULTI_POINT_M
         out.append(ImpactScore(airframe, surface, angle_deg, friction, imu, seed, ep.impact_speed_m_s, ep.t_start_s,

@@ -90,7 +90,7 @@ class CollisionEvent:
     friction_angle_deg: float = math.nan  # angle between the impulse and plane_normal_ned (0: the impulse's)
     friction_angle_max_deg: float = math.nan  # the largest tilt of an admissible normal from the impulse
     slip_speed_m_s: float = math.nan  # the contact point's pre-impact speed across the impulse (nan: no velocity)
-    friction_regime: str = "unknown"  # none (friction_max 0) | unknown (no velocity: the cone) | bounded
+    friction_regime: str = "unknown"  # none (friction_max 0) | unknown (no velocity: the cone) | bounded | sticking
     type: EventType = EventType.COLLISION
 
 

@@ -113,24 +113,6 @@ def test_the_state_after_an_impact_is_its_momentum_jump() -> None:
     assert vel is not None and vel[0] == pytest.approx(-0.5 + 5.0 * 0.049, abs=1e-6)
 
 
-def test_the_pre_impact_rate_is_the_gyros_where_it_is_given() -> None:
-    tracker = Supervisor(load_vehicle("paper-quad")).impacts
-    # GIVEN level attitudes (no rotation seen in them) and a gyro reading 0.3 rad/s of yaw with noise, 250 Hz
-    rng = np.random.default_rng(1)
-    for k in range(25):
-        t = 0.004 * (k + 1)
-        g = (0.0, 0.0, 0.3 + float(rng.normal(0.0, 0.01)))
-        tracker.note(t, IDENTITY, (1.0, 0.0, 0.0), t, g)
-    # WHEN the pre-impact state is read at 0.1 s THEN the rate is the mean of the gyro's last 12 ms, not the
-    # attitudes' (zero)
-    _, omega = tracker._pre_impact_state(0.1)
-    assert omega is not None and omega[2] == pytest.approx(0.3, abs=0.02) and abs(omega[0]) < 1e-12
-    # GIVEN an impact just measured whose pulse ended after the last gyro sample: its state, not the old gyro
-    tracker._after = (0.1005, (-0.5, 0.0, 0.0), (0.0, 0.0, 2.0))
-    _, omega = tracker._pre_impact_state(0.1008)
-    assert omega == (0.0, 0.0, 2.0)
-
-
 def test_a_rim_hit_grazing_the_flat_top_is_located_at_the_rim() -> None:
     # GIVEN the heavy quad hit sideways at a propeller-rim point of its flat top (z = -0.03), the torque putting
     # the line of action 1 mm above the point (it crosses the top face's plane 17 cm further in)

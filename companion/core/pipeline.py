@@ -240,10 +240,10 @@ class Pipeline:
             # (the per-sample estimator's rotation of that attitude: the supervisor need not compute it again)
             if pos is not None:
                 events = sup.step(raw.t_s, raw.dt_s, raw.force_ned, raw.torque_b, raw.q_ned_b,
-                                  pos.pos_ned, pos.vel_ned, pos.t_s, self.raw.rotation_ned_b, imu.gyro_b)
+                                  pos.pos_ned, pos.vel_ned, pos.t_s, self.raw.rotation_ned_b)
             else:
                 events = sup.step(raw.t_s, raw.dt_s, raw.force_ned, raw.torque_b, raw.q_ned_b, None, None, None,
-                                  self.raw.rotation_ned_b, imu.gyro_b)
+                                  self.raw.rotation_ned_b)
         detections = sup.drain_detections()
         calib = self._calib
         if calib is not None:

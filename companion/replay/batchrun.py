@@ -308,15 +308,14 @@ def _supervise(pipe: Pipeline, raw: BatchResult, seg: Segment, events: list[Even
         m = list(zip(*raw.torque_b[idx].T.tolist()))
         q = list(zip(*raw.q_ned_b[idx].T.tolist()))
         pj = seg.pos_idx[idx].tolist()
-        g = list(zip(*seg.inputs.gyro_b[idx].T.tolist()))
         signal: list[tuple[float, float, float]] = []  # after each step: the band-passed force (18), the phase
         airborne: list[bool] = []
         add_sig, add_air = signal.append, airborne.append
-        for ti, dti, fi, mi, qi, j, gi in zip(t, dt, f, m, q, pj, g):
+        for ti, dti, fi, mi, qi, j in zip(t, dt, f, m, q, pj):
             if j >= 0:
-                ev = step(ti, dti, fi, mi, qi, ptup[j], vtup[j], pts[j], None, gi)
+                ev = step(ti, dti, fi, mi, qi, ptup[j], vtup[j], pts[j])
             else:
-                ev = step(ti, dti, fi, mi, qi, None, None, None, None, gi)
+                ev = step(ti, dti, fi, mi, qi, None, None, None)
             if ev:
                 extend(ev)
             add_sig(band_passed(sv))

@@ -50,11 +50,6 @@ TIME_EPS_S = 1e-9  # sample times this close are the same instant (float roundin
 HISTORY_SAMPLES = 32  # attitudes kept from before the current sample
 RATE_FIT_WINDOW_S = 0.05
 RATE_FIT_MIN_SAMPLES = 3  # fewer attitudes since the last impact: its pre-impact rate + its angular impulse
-# Where the gyro is given (the pipeline gives each IMU sample's), the body rate is its mean over the last
-# GYRO_AVERAGE_S before the impact (at most GYRO_SAMPLES samples, after the last impact's pulse): measured,
-# not differentiated (an ICM-42688's rate noise at 250 Hz is ~0.01 rad/s a sample)
-GYRO_AVERAGE_S = 0.012
-GYRO_SAMPLES = 4
 # The velocity is the mean of the distinct local-position velocities of the last VELOCITY_AVERAGE_S (white
 # noise of the estimate; at 50 Hz up to three samples) taken after the last impact's pulse; without one, the
 # last impact's pre-impact velocity plus its impulse over the mass (the momentum jump of a short impact).
@@ -129,7 +124,6 @@ class ImpactTracker:
         # the last HISTORY_SAMPLES processed samples' (t_s, attitude) and the last distinct velocities (t, v)
         # (bounded deques: no per-sample trimming)
         self._hist: deque[tuple[float, Quat]] = deque(maxlen=HISTORY_SAMPLES)
-        self._gyro: deque[tuple[float, Vec3]] = deque(maxlen=GYRO_SAMPLES)  # (t_s, gyro_b) of the last samples
         self._vels: deque[tuple[float, Vec3]] = deque(maxlen=VELOCITY_SAMPLES)
         # the state after the latest impact: (end of its pulse, velocity NED, body rate), from its
         # pre-impact state and its impulse (None: no impact yet, or its state was unknown)
@@ -140,19 +134,14 @@ class ImpactTracker:
         self.impact = None
         self._detections = []
         self._hist.clear()
-        self._gyro.clear()
         self._vels.clear()
         self._after = None
         self.last_detect_t_s = -math.inf
 
-    def note(self, t_s: float, q: Quat, vel_ned: Vec3 | None, vel_t_s: float | None,
-             gyro_b: Vec3 | None = None) -> None:
-        """One processed sample's attitude, the velocity then known (taken at ``vel_t_s``) and the gyro's body
-        rate over the sample (None: not given): the state before an impact is read from these (the body rate
-        from the gyro, else from successive attitudes)."""
+    def note(self, t_s: float, q: Quat, vel_ned: Vec3 | None, vel_t_s: float | None) -> None:
+        """One processed sample's attitude and the velocity then known (taken at ``vel_t_s``): the state
+        before an impact is read from these (the body rate from successive attitudes)."""
         self._hist.append((t_s, q))
-        if gyro_b is not None:
-            self._gyro.append((t_s, gyro_b))
         if vel_ned is not None:
             tv = vel_t_s if vel_t_s is not None else t_s
             vels = self._vels
@@ -182,10 +171,6 @@ class ImpactTracker:
             vel = after[1]
         elif self._vels and self._vels[-1][0] <= t_end:
             vel = self._vels[-1][1]  # only a velocity from before the last impact: the best there is
-        g = [w for tg, w in self._gyro if t_after < tg <= t_end and tg >= t_before_s - GYRO_AVERAGE_S - TIME_EPS_S]
-        if g:
-            k = 1.0 / len(g)
-            return vel, (sum(w[0] for w in g) * k, sum(w[1] for w in g) * k, sum(w[2] for w in g) * k)
         h = [x for x in self._hist if t_after < x[0] <= t_end and x[0] >= t_before_s - RATE_FIT_WINDOW_S]
         omega: Vec3 | None = None
         if len(h) >= RATE_FIT_MIN_SAMPLES:

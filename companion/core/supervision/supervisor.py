@@ -209,13 +209,12 @@ class Supervisor:
     # --------------------------------------------------------------- main step
     def step(self, t_s: float, dt_s: float, force_ned: Vec3, torque_b: Vec3, q_ned_b: Quat,
              pos_ned: Vec3 | None = None, vel_ned: Vec3 | None = None, pos_t_s: float | None = None,
-             rot_ned_b: Mat3 | None = None, gyro_b: Vec3 | None = None) -> list[Event]:
+             rot_ned_b: Mat3 | None = None) -> list[Event]:
         """One IMU sample of per-sample mean external wrench. Returns the events it completes.
 
         ``pos_ned``/``vel_ned`` are the latest local position and velocity, taken at ``pos_t_s``
         (default ``t_s``); the position is extrapolated to the sample time with that velocity.
         ``rot_ned_b``: ``rot_f(q_ned_b)`` when the caller has it already (the pipeline's estimator does).
-        ``gyro_b``: the IMU sample's body rate (rad/s; the pre-impact rate an impact's friction reading needs).
         """
         out: list[Event] = []
         isfinite = math.isfinite
@@ -269,7 +268,7 @@ class Supervisor:
             self._step_airborne(t_s, dt_s, force_ned, torque_b, q_ned_b, pos_ned, vel_ned, band, out)
         self._prev_raw = (t_s, force_ned, torque_b, q_ned_b)
         self._prev_rot = rot_ned_b
-        self.impacts.note(t_s, q_ned_b, vel_ned, pos_t_s if vel_ned is not None else None, gyro_b)
+        self.impacts.note(t_s, q_ned_b, vel_ned, pos_t_s if vel_ned is not None else None)
         for ev in out:
             self.counters[ev.type] += 1
         return out

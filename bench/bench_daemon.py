@@ -4,8 +4,10 @@ the same run.
 
 Parts (``--parts``, default all):
 
-- ``latency``: the daemon runs in this process (``Daemon.run`` on this thread's asyncio loop) on
-  ``udpin:127.0.0.1:PORT``; a pymavlink "autopilot" in a child process (``--role autopilot``)
+- ``latency``: the daemon runs in a child process of its own (``--role daemon-latency``:
+  ``Daemon.run`` on its asyncio loop) on ``udpin:127.0.0.1:PORT``; with ``--old-tree DIR`` the daemon
+  of that checkout runs the same way after it, in each of ``--latency-rounds`` rounds (interleaved).
+  A pymavlink "autopilot" in a child process of that one (``--role autopilot``)
   sends HEARTBEAT (PX4, component 1, armed, POSCTL), answers every COMMAND_LONG with an accepted
   COMMAND_ACK, and streams ATTITUDE_QUATERNION, ACTUATOR_OUTPUT_STATUS, LOCAL_POSITION_NED and
   HIGHRES_IMU (in that order, one datagram each) at the IMU rate with paper-quad hover values.
@@ -16,7 +18,8 @@ Parts (``--parts``, default all):
   callback gives IMU sent -> setpoint handed to the socket. Baseline, same traffic, same child:
   a bare asyncio + pymavlink echo that parses every datagram and answers each HIGHRES_IMU with
   a SET_ATTITUDE_TARGET. Both processes use ``time.perf_counter`` (CLOCK_MONOTONIC: one clock
-  for every process on Linux). Daemon CPU: ``getrusage`` of this process over the window.
+  for every process on Linux). Daemon CPU: ``getrusage`` of the daemon's process over the window
+  (also per IMU frame: four datagrams).
 - ``reflex``: ``companion run --reaction stop`` and ``companion sim --scenario wall`` as child
   processes (daemon first; the simulator once the daemon prints ``link_up``); afterwards the
   simulator's tlog (frames stamped on the simulator clock) gives the arrival of the first
@@ -63,7 +66,10 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+# the tree whose ``companion`` is imported: this checkout, or (``--role daemon-latency`` children of
+# ``--old-tree``) another one
+TREE = Path(os.environ.get("BENCH_DAEMON_TREE", str(REPO)))
+sys.path.insert(0, str(TREE))
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 G = 9.80665
 HEARTBEAT_PERIOD_S = 1.0
@@ -336,6 +342,7 @@ async def run_daemon_latency(hz: float, window_s: float, tmp: Path, seed: int) -
         "imu_to_setpoint_received_ms": pcts(lat),
         "imu_to_setpoint_sent_ms": pcts(in_daemon),  # IMU sendto -> the daemon's sendto (on_setpoint)
         "daemon_cpu_fraction": (cpu1 - cpu0) / (w1 - w0),
+        "daemon_cpu_us_per_imu_frame": (cpu1 - cpu0) / (w1 - w0) * 1e6 / hz,
         "gc_pauses_ms": {f"gen{g}": pcts(v) for g, v in gc_ms.items()},
         "setpoints_over_2ms": int(np.sum(lat > 2.0)),
         "child_cpu_fraction": rec["cpu_fraction"], "child_late_ticks": rec["late_ticks"], "acks": rec["acks"],
@@ -344,16 +351,37 @@ async def run_daemon_latency(hz: float, window_s: float, tmp: Path, seed: int) -
     }
 
 
-async def part_latency(rates: list[float], window_s: float, tmp: Path, seed: int) -> dict[str, Any]:
+async def _daemon_latency_child(tree: Path, hz: float, window_s: float, out: Path, seed: int) -> dict[str, Any]:
+    """run_daemon_latency in a child process importing ``companion`` from ``tree``."""
+    env = os.environ | {"BENCH_DAEMON_TREE": str(tree), "PYTHONPATH": str(tree)}
+    p = await asyncio.create_subprocess_exec(
+        sys.executable, SCRIPT, "--role", "daemon-latency", "--hz", str(hz), "--duration", str(window_s),
+        "--out", str(out), "--seed", str(seed), env=env)
+    if await p.wait() != 0:
+        raise RuntimeError(f"the daemon-latency child for {tree} failed (rc {p.returncode})")
+    return dict(json.loads(await asyncio.to_thread(out.read_text)))
+
+
+async def part_latency(rates: list[float], window_s: float, tmp: Path, seed: int, old_tree: Path | None = None,
+                       rounds: int = 1) -> dict[str, Any]:
+    """Per rate and round: the echo baseline, then the daemon of this tree (and of ``old_tree``), each in a
+    child process of its own; with ``old_tree`` the trees are interleaved round by round."""
     res: dict[str, Any] = {}
+    trees = [("current", REPO)] + ([("old", old_tree)] if old_tree is not None else [])
     for hz in rates:
-        echo = await run_echo(hz, window_s, tmp, seed)
-        d = await run_daemon_latency(hz, window_s, tmp, seed)
-        d["echo"] = echo
-        e = echo["round_trip_ms"]
-        r = d["imu_to_setpoint_received_ms"]
-        d["ratio_to_echo"] = {k: r[k] / e[k] for k in ("p50", "p99", "p99.9", "max") if k in r and k in e and e[k] > 0}
-        res[f"{hz:g}"] = d
+        runs = []
+        for k in range(rounds):
+            echo = await run_echo(hz, window_s, tmp, seed)
+            e = echo["round_trip_ms"]
+            one: dict[str, Any] = {"echo": echo}
+            for name, tree in trees:
+                d = await _daemon_latency_child(tree, hz, window_s, tmp / f"latency_{name}_{hz:g}_{k}.json", seed)
+                r = d["imu_to_setpoint_received_ms"]
+                d["ratio_to_echo"] = {q: r[q] / e[q] for q in ("p50", "p99", "p99.9", "max")
+                                      if q in r and q in e and e[q] > 0}
+                one[name] = d
+            runs.append(one)
+        res[f"{hz:g}"] = runs
     return res
 
 
@@ -591,10 +619,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pipeline-samples", type=int, default=20000)
     ap.add_argument("--pipeline-rounds", type=int, default=3)
     ap.add_argument("--old-tree", type=Path,
-                    help="also time the pipeline of this checkout (a directory holding companion/)")
+                    help="also time the pipeline and the daemon's latency of this checkout (a directory holding "
+                         "companion/ and configs/)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", type=Path, help="also write the results here")
-    ap.add_argument("--role", choices=["autopilot"], help=argparse.SUPPRESS)
+    ap.add_argument("--latency-rounds", type=int, default=1,
+                    help="latency part: rounds per rate (with --old-tree the trees alternate within each round)")
+    ap.add_argument("--role", choices=["autopilot", "daemon-latency"], help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--hz", type=float, help=argparse.SUPPRESS)
     ap.add_argument("--duration", type=float, help=argparse.SUPPRESS)
@@ -602,6 +633,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.role == "autopilot":
         return run_autopilot(args.port, args.hz, args.duration, args.out, args.seed)
+    if args.role == "daemon-latency":
+        logging.basicConfig(level=logging.WARNING)
+        r = asyncio.run(run_daemon_latency(args.hz, args.duration, args.out.parent, args.seed))
+        args.out.write_text(json.dumps(r))
+        return 0
 
     logging.basicConfig(level=logging.WARNING)
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
@@ -622,21 +658,31 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"  {name:8s} median {x['median_us']:6.2f} us  p99 {x['p99_us']:6.2f} us  "
                           f"= {x['over_decode']:.2f} x decode")
         if "latency" in parts:
-            r = asyncio.run(part_latency(rates, args.window, tmp, args.seed))
+            r = asyncio.run(part_latency(rates, args.window, tmp, args.seed, args.old_tree, args.latency_rounds))
             results["latency"] = r
             print("\nIMU frame sent -> setpoint received (ms), first arrival per setpoint, window only")
-            for hz, d in r.items():
-                a, s, e = d["imu_to_setpoint_received_ms"], d["imu_to_setpoint_sent_ms"], d["echo"]["round_trip_ms"]
-                print(f"  {hz:>5s} Hz: {d['setpoints_from_window']} setpoints from {d['imu_frames']} IMU frames; "
-                      f"received p50 {a['p50']:.3f} p99 {a['p99']:.3f} p99.9 {a['p99.9']:.3f} max {a['max']:.3f}; "
-                      f"sent (on_setpoint) p50 {s['p50']:.3f} p99 {s['p99']:.3f} max {s['max']:.3f}")
-                ratio = {k: round(v, 2) for k, v in d["ratio_to_echo"].items()}
-                print(f"         echo baseline ({d['echo']['replies']} replies): p50 {e['p50']:.3f} p99 {e['p99']:.3f} "
-                      f"p99.9 {e['p99.9']:.3f} max {e['max']:.3f}; ratio {ratio}")
-                gcs = {g: (x["n"], round(x.get("max", 0.0), 2)) for g, x in d["gc_pauses_ms"].items()}
-                print(f"         {d['setpoints_over_2ms']} setpoints over 2 ms; gc pauses (n, max ms) {gcs}")
-                print(f"         daemon CPU {d['daemon_cpu_fraction']:.1%}, "
-                      f"autopilot child {d['child_cpu_fraction']:.1%}, stats {d['daemon_stats']}")
+            for hz, runs in r.items():
+                for k, one in enumerate(runs):
+                    e = one["echo"]["round_trip_ms"]
+                    print(f"  {hz:>5s} Hz round {k + 1}: echo baseline ({one['echo']['replies']} replies): "
+                          f"p50 {e['p50']:.3f} p99 {e['p99']:.3f} p99.9 {e['p99.9']:.3f} max {e['max']:.3f}")
+                    for name in ("current", "old"):
+                        if name not in one:
+                            continue
+                        d = one[name]
+                        a, s = d["imu_to_setpoint_received_ms"], d["imu_to_setpoint_sent_ms"]
+                        if not a.get("n"):
+                            print(f"    {name:7s}: no setpoint matched an IMU frame of the window "
+                                  f"(stats {d['daemon_stats']})")
+                            continue
+                        ratio = {q: round(v, 2) for q, v in d["ratio_to_echo"].items()}
+                        print(f"    {name:7s}: {d['setpoints_from_window']} setpoints from {d['imu_frames']} IMU "
+                              f"frames; received p50 {a['p50']:.3f} p99 {a['p99']:.3f} p99.9 {a['p99.9']:.3f} "
+                              f"max {a['max']:.3f}; sent p50 {s['p50']:.3f} p99 {s['p99']:.3f}; ratio {ratio}")
+                        gcs = {g: (x["n"], round(x.get("max", 0.0), 2)) for g, x in d["gc_pauses_ms"].items()}
+                        print(f"             {d['setpoints_over_2ms']} over 2 ms; CPU {d['daemon_cpu_fraction']:.1%} "
+                              f"({d['daemon_cpu_us_per_imu_frame']:.0f} us per IMU frame); gc {gcs}; "
+                              f"stats {d['daemon_stats']}")
         if "reflex" in parts:
             r = part_reflex(tmp, args.reflex_repeats)
             results["reflex"] = r

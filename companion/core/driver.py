@@ -152,6 +152,12 @@ class Driver:
         return self.tick(t)
 
     @property
+    def next_tick_t_s(self) -> float:
+        """Vehicle time from which the next scheduled tick runs (on the first sample at or after it; -inf before
+        the first tick)."""
+        return self._next_t
+
+    @property
     def ready(self) -> bool:
         """An attitude and a position have been seen: a tick can build a vehicle state."""
         return self._att is not None and self._pos is not None

@@ -41,6 +41,8 @@ RX_RATE_BYTES_S = 2_000_000.0  # per-peer budget; above it datagrams are dropped
 RX_BURST_BYTES = 262_144.0
 TCP_WRITE_LIMIT_BYTES = 262_144  # a client that does not read loses frames beyond this backlog
 SOCKET_BUFFER_BYTES = 1 << 20
+UDP_READS_PER_WAKEUP = 8  # datagrams read per readiness callback (the loop's other callbacks wait no longer)
+UDP_READ_BYTES = 65536  # a UDP datagram's largest payload fits
 RESOLVE_TIMEOUT_S = 5.0  # a host name the resolver cannot answer in this time is an open failure
 TCP_CONNECT_TIMEOUT_S = 5.0  # an autopilot that does not accept in this time is down (retry with backoff)
 SERIAL_OPEN_TIMEOUT_S = 5.0  # some USB adapters stall open(2) while they enumerate
@@ -191,11 +193,29 @@ def _name(prefix: str, addr: tuple[Any, ...] | None) -> str:
 
 
 class _UdpProtocol(asyncio.DatagramProtocol):
-    def __init__(self, link: UdpLink) -> None:
+    """Each readiness callback reads what the socket already holds, up to UDP_READS_PER_WAKEUP datagrams
+    (asyncio reads one per loop iteration: an autopilot's IMU frame arrives as several datagrams, each
+    costing a loop iteration, an epoll call and a callback of its own); the order is the socket's."""
+
+    def __init__(self, link: UdpLink, sock: socket.socket) -> None:
         self._link = link
+        self._sock = sock
 
     def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
-        self._link._received(data, addr)
+        link = self._link
+        link._received(data, addr)
+        sock = self._sock
+        for _ in range(UDP_READS_PER_WAKEUP - 1):
+            if link._transport is None:
+                return  # closed meanwhile
+            try:
+                data, addr = sock.recvfrom(UDP_READ_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # as asyncio's own read would report it
+                self.error_received(exc)
+                return
+            link._received(data, addr)
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable from a peer that went away: count, keep serving
@@ -235,7 +255,7 @@ class UdpLink(Link):
         except OSError as e:
             sock.close()
             raise OSError(e.errno, f"{self.url}: cannot bind {local[0]}:{local[1]}: {e.strerror}") from e
-        transport, _ = await loop.create_datagram_endpoint(lambda: _UdpProtocol(self), sock=sock)
+        transport, _ = await loop.create_datagram_endpoint(lambda: _UdpProtocol(self, sock), sock=sock)
         self._transport = transport
         self.local_address = sock.getsockname()[:2]
         log.info("MAVLink %s bound to %s:%d", self.url.kind.value, *self.local_address)

@@ -107,6 +107,12 @@ STUCK_MOTION = 1e-3  # quaternion components / metres: the autopilot's own estim
 # measured over the rate checks' windows); a loop that stalled finds a queue of old samples that arrive back to
 # back with fresh wall times: more than streams.stale_timeout_s late inhibits (and hands control back) on the
 # first of them, and they count as good for the recovery only once this close to the pace again
+# the setpoint timer sends no copy of the last setpoint when the next tick's fresh one is due within the slack:
+# this many IMU periods, at most RESEND_SLACK_MAX_PERIODS of the timer's (a tick runs on the first IMU sample at
+# or after its mark: a 250 Hz IMU's ticks are 8 or 12 ms apart, and the 100 Hz timer re-sent 13-22 % of the
+# setpoints 0-2 ms before a fresh one). A fresh setpoint past due (a late or stalled IMU) is not waited for.
+RESEND_SLACK_IMU_PERIODS = 1.5
+RESEND_SLACK_MAX_PERIODS = 0.5
 INPUT_LAG_SLACK = 0.1  # the lag pays back 10 % faster than the pace, so arrival jitter never adds up
 INPUT_FRESH_S = 0.05
 PACE_LIMITS = (0.02, 50.0)  # wall s per vehicle s the pace is clamped to (a simulator at 1/50x .. 50x)
@@ -969,7 +975,20 @@ class Daemon:
             flying_us = self.authority in (Authority.COMPANION, Authority.REQUESTING)
             if self.autopilot_kind is AutopilotKind.ARDUPILOT and not flying_us:
                 continue
+            slack = min(RESEND_SLACK_IMU_PERIODS * self._imu_wall_period_s, RESEND_SLACK_MAX_PERIODS * period)
+            if 0.0 <= self._fresh_setpoint_due_wall() - now <= slack:
+                continue  # a fresh one comes with an IMU sample due within the slack: no copy just before it
             self._send_setpoint(cmd, resend=True)
+
+    def _fresh_setpoint_due_wall(self) -> float:
+        """When (monotonic) the next scheduled tick's setpoint should leave: the IMU sample at or after the
+        driver's next tick time, counted in samples from the latest one at the stream's wall period (-inf when
+        not known). Past due (a late or stalled stream): the resend goes out."""
+        t_last, nxt = self._prev_imu_t, self.driver.next_tick_t_s
+        if t_last is None or not math.isfinite(nxt) or self._imu_period_s <= 0.0:
+            return -math.inf
+        n = max(0, math.ceil((nxt - t_last) / self._imu_period_s - 1e-6))
+        return self._last_imu_wall + n * self._imu_wall_period_s
 
     async def _watchdog_task(self) -> None:
         while not await self._sleep(RATE_CHECK_PERIOD_S / 4):

@@ -30,8 +30,9 @@ POINT_TOL_M = 0.02
 REST_TOL_M = 0.03
 TAKEOVER_LAG_MAX_S = 0.2  # the simulator applied the reflex's DO_SET_MODE within this (else the run is not scored)
 # the daemon's own share of a takeover's delay: its IMU sample's arrival to the mode request's sendto (wall);
-# 0.1-0.5 ms on an idle machine
-DAEMON_TAKEOVER_REACTION_MAX_MS = 5.0
+# measured 1.1-2.3 ms at load averages 1-8 (mostly the detecting sample's pipeline step), 6.8 ms once when
+# descheduled; far below the 20 ms aim from the contact's onset to the reflex's first setpoint
+DAEMON_TAKEOVER_REACTION_MAX_MS = 15.0
 
 
 def run(tmp_path: Path, spec: DemoSpec) -> DemoResult:

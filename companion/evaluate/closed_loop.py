@@ -39,6 +39,7 @@ from sim.autopilot import FlightMode, OffboardSetpoint, SetpointKind
 from sim.scenario import Scenario
 
 MAX_LINK_DELAY_S = 1.0
+DELIVERY_TOL_S = 1e-6  # a command due within this of a step's start is applied in that step
 
 
 @dataclass(frozen=True, slots=True)
@@ -156,8 +157,9 @@ class ClosedLoop:
 
     def _deliver(self, sim: Any) -> None:
         """Before each physics step: the commands due by its start reach the autopilot (as the simulator's
-        MAVLink server applies what it has received, stamped with its own clock)."""
-        t = sim.t_s + 1e-9
+        MAVLink server applies what it has received, stamped with its own clock; to the microsecond of its tlog's
+        stamps)."""
+        t = sim.t_s + DELIVERY_TOL_S
         ap = sim.autopilot
         q = self._in_flight
         while q and q[0][0] <= t:

@@ -5,7 +5,6 @@ simulator's truth and against the same scenario flown by the driver in one proce
 from __future__ import annotations
 
 import asyncio
-import csv
 import json
 import math
 from pathlib import Path
@@ -13,13 +12,10 @@ from typing import Any
 
 import numpy as np
 import pytest
-from pymavlink import mavutil
 
 from companion.core.control.controller import ReactionKind
 from companion.demo.orchestrate import DemoResult, DemoRun, DemoSpec
-from companion.evaluate.closed_loop import ClosedLoop, LinkModel
-from companion.evaluate.run import controller_params, pipeline_config
-from sim.scenario import load_scenario
+from companion.evaluate.over_mavlink import final_position, in_process_rest, takeover_lag_s
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240),
               # one live flight at a time: sim + daemon in real time are timing-sensitive on a 2-core machine
@@ -47,42 +43,10 @@ def truth_contacts(res: DemoResult, obstacle: str = "wall") -> list[dict[str, An
     return [c for c in (json.loads(x) for x in lines) if c["obstacle"] == obstacle]
 
 
-def final_position(res: DemoResult) -> np.ndarray:
-    with (res.out_dir / "truth.csv").open() as f:
-        rows = list(csv.DictReader(f))
-    last = rows[-1]
-    return np.array([float(last[k]) for k in ("pos_ned_x", "pos_ned_y", "pos_ned_z")])
-
-
-def takeover_lag_s(res: DemoResult, reflex_t_s: float) -> float:
-    """When the simulator accepted the daemon's first DO_SET_MODE after ``reflex_t_s`` (its tlog stamps what it
-    receives and sends on its own clock: the COMMAND_ACK it sent), minus ``reflex_t_s``; inf if it never did."""
-    m = mavutil.mavlink_connection(str(res.out_dir / "sim.tlog"))
-    offset = None  # tlog stamp - vehicle time, from the first HIGHRES_IMU it sent
-    while (msg := m.recv_match(blocking=False)) is not None:
-        kind = msg.get_type()
-        if kind == "HIGHRES_IMU" and offset is None:
-            offset = msg._timestamp - msg.time_usec * 1e-6
-        elif (kind == "COMMAND_ACK" and msg.command == mavutil.mavlink.MAV_CMD_DO_SET_MODE and offset is not None
-              and msg.result == mavutil.mavlink.MAV_RESULT_ACCEPTED and msg._timestamp - offset >= reflex_t_s - 1e-6):
-            return max(0.0, float(msg._timestamp - offset - reflex_t_s))  # (the stamps' rounding)
-    return math.inf
-
-
 def angle_deg(a: Any, b: Any) -> float:
     a, b = np.asarray(a, float), np.asarray(b, float)
     c = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
-
-
-def in_process_rest(scenario: str, reaction: str, takeover_delay_s: float = 0.0) -> np.ndarray:
-    """Where ``companion evaluate``'s run of ``scenario`` (the driver flying the simulator in process, 1 kHz IMU)
-    comes to rest, with the autopilot applying the OFFBOARD switch ``takeover_delay_s`` after the tick asking
-    for it."""
-    sc = load_scenario(scenario)
-    cl = ClosedLoop(sc, pipeline_config(sc), controller_params(reaction, None, 100.0),
-                    link=LinkModel(takeover_delay_s=takeover_delay_s)).run()
-    return cl.evaluation.sim.truth.data[-1, 1:4].copy()
 
 
 def check_wall_collision(res: DemoResult, reaction: str) -> None:

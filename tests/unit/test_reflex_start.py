@@ -89,8 +89,8 @@ def test_a_gap_in_the_stream_restarts_the_prestream(vehicle) -> None:  # type: i
 
 
 def test_the_link_model_delays_the_takeover() -> None:
-    # GIVEN the wall flown in process with the stop reflex, the OFFBOARD switch reaching the autopilot at once
-    # and 15 ms after the reflex's tick
+    # GIVEN the wall flown in process with the stop reflex, the OFFBOARD switch reaching the autopilot at once,
+    # 1 ms after the reflex's tick (as a tlog's float stamps give it) and 15 ms after
     from companion.evaluate.closed_loop import ClosedLoop, LinkModel
     from companion.evaluate.run import controller_params, pipeline_config
     from sim.autopilot import FlightMode
@@ -98,7 +98,7 @@ def test_the_link_model_delays_the_takeover() -> None:
 
     sc = load_scenario("wall")
     switched = []
-    for delay in (0.0, 0.015):
+    for delay in (0.0, 0.0010001, 0.015):
         cl = ClosedLoop(sc, pipeline_config(sc), controller_params("stop", None, 100.0),
                         link=LinkModel(takeover_delay_s=delay))
         seen: list[float] = []
@@ -107,8 +107,7 @@ def test_the_link_model_delays_the_takeover() -> None:
         r = cl.run(3.5)
         reflex_t = next(x.t_s for x in r.transitions if x.new.value == "reflex")
         switched.append(seen[0] - reflex_t)
-    # THEN the autopilot switched in the step after the tick, and 15 ms later
-    assert switched[0] == pytest.approx(0.0, abs=0.0011)
-    assert switched[1] == pytest.approx(0.015, abs=0.0011)
+    # THEN the autopilot switched in the step after the tick, 1 ms and 15 ms later (1 ms steps)
+    assert switched == pytest.approx([0.0, 0.001, 0.015], abs=1e-6)
     with pytest.raises(ValueError, match="takeover_delay_s"):
         LinkModel(takeover_delay_s=-0.001)

@@ -113,7 +113,6 @@ class Driver:
         self._att: Quat | None = None
         self._pending: list[Collision] = []
         self._t_stream0: float | None = None
-        self._t_stream0_last = -math.inf  # the latest tick's time, for the stream's gaps
         self._pos: tuple[float, Vec3, Vec3] | None = None  # t, pos, vel
         # (t, f_hat_ned) of the latest valid estimates, for the onset impulse
         self._f_hist: deque[tuple[float, Vec3]] = deque(maxlen=_HISTORY_MAX_SAMPLES)
@@ -193,7 +192,8 @@ class Driver:
         for c in self._pending:
             ctrl.collide(replace(c, impulse_ned=self.onset_impulse(c.t_s, t_s)), s)
         self._pending = []
-        dt = t_s - self._last_t if self._last_t is not None else self.period_s
+        prev_t = self._last_t
+        dt = t_s - prev_t if prev_t is not None else self.period_s
         if not dt > 0.0:
             dt = self.period_s
         self._last_t = t_s
@@ -205,9 +205,8 @@ class Driver:
         r = out.reference
         climb = -(r.vel_ned[2] + CLIMB_RATE_GAIN_1_S * (r.pos_ned[2] - s.pos_ned[2]))
         cmd = SetpointCommand(t_s, sp.q_ned_b, sp.thrust_n, sp.thrust_norm, climb, out.rates_b, out.engaged)
-        if self._t_stream0 is None or t_s - self._t_stream0_last > PRESTREAM_MAX_GAP_S:
+        if self._t_stream0 is None or prev_t is None or t_s - prev_t > PRESTREAM_MAX_GAP_S:
             self._t_stream0 = t_s  # (no ticks while the daemon's input was inhibited: the autopilot saw no stream)
-        self._t_stream0_last = t_s
         # engaged, and setpoints have streamed long enough for the autopilot to accept the switch
         want = out.engaged and t_s - self._t_stream0 >= self.dp.prestream_s - 1e-9
         self.ticks += 1

@@ -64,7 +64,7 @@ class Envelope:
         self.tmax = self.p.thrust_max_frac * vehicle.thrust_max_n
         self._last: AttitudeThrustSetpoint | None = None
         self._last_axis: Vec3 | None = None
-        self._min_rate_dt_s = 0.0  # the next setpoint's rate limits count from at least this long
+        self._min_rate_dt_s = 0.0  # > 0: the next setpoint's rate limits count this long (not_flown)
         self.counts = {c: 0 for c in EnvelopeClip}
 
     def reset(self) -> None:

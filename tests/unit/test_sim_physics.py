@@ -9,7 +9,7 @@ import pytest
 from scipy.optimize import brentq
 from scipy.signal import lsim
 
-from companion.core.frames import G_M_S2, euler_to_quat, quat_to_euler
+from companion.core.frames import G_M_S2, euler_to_quat, quat_to_euler, quat_to_rot
 from sim.autopilot import FlightMode, OffboardSetpoint, SetpointKind
 from sim.kernel.layout import X_W
 from sim.materials import material
@@ -290,3 +290,24 @@ def test_box_obstacle_contact_has_the_face_normal() -> None:
     np.testing.assert_allclose(ep.surface_normal_ned, [0.0, -1.0, 0.0], atol=1e-9)
     np.testing.assert_allclose(ep.surface_point_ned[1], 0.5, atol=1e-3)
     assert ep.impact_speed_m_s == pytest.approx(0.6, rel=0.01)
+
+
+def test_drag_acts_at_the_centre_of_pressure() -> None:
+    # GIVEN a hovering vehicle whose drag acts 10 cm above its centre of mass, in a steady 4 m/s wind from north
+    cp = np.array([0.0, 0.0, -0.1])
+    sim = Simulator(scenario(duration_s=4.0, wind={"mean_ned_m_s": [-4.0, 0.0, 0.0]}), vehicle=vehicle(drag_cp_b=cp))
+    # WHEN it has held its position for 3 s
+    sim.run(3.0)
+    # THEN the truth's external torque is the drag's about the centre of mass, cp x f_aero (body), and it is the
+    # roll/pitch the wind's centre of pressure gives, no yaw
+    assert sim.truth is not None
+    d = sim.truth.data[: sim.truth.n]
+    cols = sim.truth.columns
+    last = d[-200:]
+    f_ned = last[:, [cols.index(f"force_ext_ned_{a}") for a in "xyz"]].mean(axis=0)
+    m_b = last[:, [cols.index(f"torque_ext_b_{a}") for a in "xyz"]].mean(axis=0)
+    q = last[-1, [cols.index(c) for c in ("q_w", "q_x", "q_y", "q_z")]]
+    f_b = quat_to_rot(q).T @ f_ned
+    assert np.linalg.norm(f_ned) > 0.1  # the wind's drag (the vehicle is still: no modelled drag to remove)
+    np.testing.assert_allclose(m_b, np.cross(cp, f_b), atol=2e-3 * np.linalg.norm(f_ned))
+    assert abs(m_b[2]) < 1e-9

@@ -14,8 +14,8 @@ machines are shared and noisy). Three parts:
    at 1 kHz: wall time of ``rotorpy.simulate.simulate`` only (objects built and one short warm-up run
    before the timing). RotorPy is slow, so by default it flies a shorter span; a real-time factor does not
    depend on the span, and the 60 s wall time is extrapolated linearly (reported as such).
-3. Our cost per physics step (median, microseconds) in free flight and in contact, with the sub-steps
-   counted, split into the compiled kernel and the Python around it.
+3. Our cost per physics step (microseconds) in calls of free flight and calls with contact, with the
+   sub-steps counted, split into the compiled kernel and the Python around it.
 
 4. With ``--startup``: the start-up of ``companion sim --scenario hover`` (interpreter, imports, numba's
    initialisation and cache loads, scenario and simulator set-up), measured as the difference between two
@@ -240,27 +240,26 @@ def machine_reference_us(n: int = 300) -> float:
 # ------------------------------------------------------------------------------ part 3: cost per step
 def step_costs(scenario: Scenario) -> dict[str, Any]:
     """Time every ``Simulator.advance`` call and the compiled kernel inside it; report per physics step,
-    classified by sub-steps and contact (a call runs the steps up to the next IMU sample, or, headless,
-    up to the next autopilot event)."""
+    classified by contact and sub-steps (headless, a call runs on through IMU samples and position-loop
+    ticks until Python has something to do: a contact episode that ends, a wind update with gusts, at most
+    ``simulator.MAX_CALL_STEPS`` steps), and fit the kernel's time to calls, steps and sub-steps."""
     sim = Simulator(scenario)
     sim.step()  # compile / load the kernel
     n_total = round((scenario.duration_s - sim.dt_s) / sim.dt_s)
-    rec: list[tuple[int, float, float, int, bool]] = []  # steps, block ns, kernel ns, max sub-steps, contact
+    # steps, call ns, kernel ns, sub-steps, steps in contact
+    rec: list[tuple[int, float, float, int, int]] = []
     last = [0, 0]
-    real_blocks = integrator.run_blocks
+    real_run = integrator.run
 
-    def timed(real: Callable[..., int]) -> Callable[..., int]:
-        def call(*args: Any) -> int:
-            t0 = time.perf_counter_ns()
-            r = real(*args)
-            last[0] = time.perf_counter_ns() - t0
-            last[1] = r
-            return r
-        return call
+    def timed(*args: Any) -> tuple[int, int, int, int]:
+        t0 = time.perf_counter_ns()
+        r = real_run(*args)
+        last[0] = time.perf_counter_ns() - t0
+        last[1] = r[3]
+        return r
 
-    # the Simulator looks the kernel's entry points (one block; several held together) up on the module at
-    # every call; swap them for timers, then restore
-    integrator.run_blocks = timed(real_blocks)
+    # the Simulator looks the kernel's entry point up on the module at every call; swap it for a timer
+    integrator.run = timed
     try:
         done = 0
         truth = sim.truth
@@ -271,41 +270,40 @@ def step_costs(scenario: Scenario) -> dict[str, Any]:
             k = sim.advance(n_total - done)
             dt_ns = time.perf_counter_ns() - t0
             f = truth.data[row0 : row0 + k, 14:17]
-            rec.append((k, dt_ns, last[0], int(last[1]), bool(np.any(f != 0.0))))
+            rec.append((k, dt_ns, last[0], int(last[1]), int(np.count_nonzero(np.any(f != 0.0, axis=1)))))
             done += k
         sim.finish()
     finally:
-        integrator.run_blocks = real_blocks
+        integrator.run = real_run
 
     steps = np.array([r[0] for r in rec], dtype=float)
-    step_us = np.array([r[1] for r in rec]) / 1e3 / steps
-    kern_us = np.array([r[2] for r in rec]) / 1e3 / steps
-    nsub = np.array([r[3] for r in rec])
+    call_ns = np.array([r[1] for r in rec])
+    kern_ns = np.array([r[2] for r in rec])
+    nsub = np.array([r[3] for r in rec], dtype=float)
     contact = np.array([r[4] for r in rec])
     classes = {
-        "free flight": (nsub == 1) & ~contact,
-        "near a surface, no contact": (nsub > 1) & ~contact,
-        "in contact": contact,
+        "free flight": (nsub == steps) & (contact == 0),
+        "near a surface, no contact": (nsub > steps) & (contact == 0),
+        "with contact": contact > 0,
     }
-    out: dict[str, Any] = {"scenario": scenario.name, "steps": int(steps.sum()), "blocks": len(rec),
-                           "steps_per_block_mean": float(steps.mean()), "classes": {}}
+    out: dict[str, Any] = {"scenario": scenario.name, "steps": int(steps.sum()), "calls": len(rec),
+                           "steps_per_call_mean": float(steps.mean()), "classes": {}}
     for name, m in classes.items():
         if not m.any():
             out["classes"][name] = {"steps": 0}
             continue
-        ns = nsub[m]
-        w = steps[m]
+        w = steps[m].sum()
         out["classes"][name] = {
-            "steps": int(w.sum()),
-            "step_us_median": percentile(step_us[m], 50), "step_us_p90": percentile(step_us[m], 90),
-            "kernel_us_median": percentile(kern_us[m], 50),
-            "python_us_median": percentile(step_us[m] - kern_us[m], 50),
-            "substeps_median": float(np.median(ns)), "substeps_max": int(ns.max()),
-            "kernel_us_per_substep_median": percentile(kern_us[m] / ns, 50),
+            "steps": int(w), "calls": int(m.sum()), "steps_per_call": float(w / m.sum()),
+            "step_us": float(call_ns[m].sum() / 1e3 / w), "kernel_us": float(kern_ns[m].sum() / 1e3 / w),
+            "python_us": float((call_ns[m] - kern_ns[m]).sum() / 1e3 / w),
+            "substeps_per_step": float(nsub[m].sum() / w),
+            "contact_share": float(contact[m].sum() / w),
         }
-    if np.ptp(nsub) > 0:
-        b, a = np.polyfit(nsub.astype(float), kern_us, 1)
-        out["kernel_fit_us"] = {"per_step": float(a), "per_substep": float(b)}
+    # kernel ns per call = c + a * steps + b * sub-steps (least squares over the calls)
+    A = np.column_stack([np.ones_like(steps), steps, nsub])
+    (c, a, b), *_ = np.linalg.lstsq(A, kern_ns, rcond=None)
+    out["kernel_fit_us"] = {"per_call": float(c) / 1e3, "per_step": float(a) / 1e3, "per_substep": float(b) / 1e3}
     return out
 
 
@@ -603,17 +601,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         srows = []
         for name, c in sc["classes"].items():
             if c["steps"] == 0:
-                srows.append([name, "0", "-", "-", "-", "-", "-", "-"])
+                srows.append([name, "0", "-", "-", "-", "-", "-", "-", "-"])
                 continue
-            srows.append([name, str(c["steps"]), fmt(c["step_us_median"], 1), fmt(c["step_us_p90"], 1),
-                          fmt(c["kernel_us_median"], 1), fmt(c["python_us_median"], 1),
-                          f"{c['substeps_median']:g} / {c['substeps_max']}", fmt(c["kernel_us_per_substep_median"], 2)])
-        out.table(f"Cost per physics step, {sc['scenario']} ({sc['steps']} steps, one instrumented run)",
-                  ["steps", "n", "step µs median", "p90", "kernel µs", "python µs", "sub-steps med/max",
-                   "kernel µs/sub"], srows)
-        if "kernel_fit_us" in sc:
-            f = sc["kernel_fit_us"]
-            out.text(f"kernel fit over all steps: {f['per_step']:.1f} µs + {f['per_substep']:.2f} µs × sub-steps")
+            srows.append([name, str(c["steps"]), str(c["calls"]), fmt(c["steps_per_call"], 0), fmt(c["step_us"], 1),
+                          fmt(c["kernel_us"], 1), fmt(c["python_us"], 2), fmt(c["substeps_per_step"], 1),
+                          fmt(100.0 * c["contact_share"], 0)])
+        out.table(f"Cost per physics step, {sc['scenario']} ({sc['steps']} steps in {sc['calls']} calls, one "
+                  "instrumented run)",
+                  ["class", "steps", "calls", "steps/call", "step µs", "kernel µs", "python µs", "sub-steps/step",
+                   "% in contact"], srows)
+        f = sc["kernel_fit_us"]
+        out.text(f"kernel fit over the calls: {f['per_call']:.1f} µs per call + {f['per_step']:.2f} µs per step "
+                 f"+ {f['per_substep']:.2f} µs per sub-step")
 
     if a.startup:
         su = startup(repo, a.startup_runs, *a.startup_lengths)

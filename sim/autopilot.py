@@ -22,6 +22,8 @@ import numpy as np
 
 from companion.core.frames import G_M_S2, quat_to_rot
 from companion.core.vehicle import VehicleParams
+from sim.kernel import autopilot as kernel
+from sim.kernel import reference
 from sim.kernel.autopilot import (
     C_MODE,
     C_QD,
@@ -31,7 +33,11 @@ from sim.kernel.autopilot import (
     MODE_IDLE,
     MODE_OFF,
     MODE_RATES,
+    clamp_thrust,
+    next_event_t,
+    next_tick_t,
     position_control,
+    tick_due,
 )
 from sim.scenario import AutopilotGains
 from sim.trajectory import WaypointTrajectory
@@ -174,6 +180,18 @@ class Autopilot:
         self._climb_z_d = 0.0
         self._climb_last_t = -1.0
         self.mode_listeners: list = []  # callables(mode, armed) on every change
+        # the position loop as the kernel runs it (sim.kernel.autopilot.A_*): the constants once, the rest in
+        # kernel_ticks() and back in from_kernel()
+        A = np.zeros(kernel.A_LEN)
+        A[kernel.A_PERIOD] = self.pos_period_s
+        A[kernel.A_MASS] = vehicle.mass_kg
+        A[kernel.A_G] = G_M_S2
+        A[kernel.A_KP : kernel.A_KP + 3] = self.kp
+        A[kernel.A_KD : kernel.A_KD + 3] = self.kd
+        A[kernel.A_TILT_MAX] = self.tilt_max_rad
+        A[kernel.A_THRUST_MAX] = self._thrust_max_n
+        A[kernel.A_DETECT_THRUST] = LAND_DETECT_THRUST_FRAC * self._weight_n
+        self.kernel_state = A
 
     # ------------------------------------------------------------------ commands
     def _set_mode(self, mode: FlightMode, t_s: float) -> None:
@@ -288,7 +306,7 @@ class Autopilot:
         """The first time after ``t_s`` at which :meth:`update` must run again: the next position-loop
         tick, or sooner in OFFBOARD (its setpoint-loss timer). Until then the control vector it filled
         holds (the attitude loop runs in the kernel at every physics step)."""
-        nxt = self._next_pos_t if self._next_pos_t > t_s + 1e-9 else t_s + self.pos_period_s
+        nxt = next_event_t(self._next_pos_t, self.pos_period_s, t_s)
         if self.mode is FlightMode.OFFBOARD:
             nxt = min(nxt, t_s + OFFBOARD_CHECK_PERIOD_S)
         return nxt
@@ -299,7 +317,7 @@ class Autopilot:
         ground or in MANUAL; until the next position-loop tick when flying in HOLD, POSITION, MISSION or LAND
         while the land detector cannot count (in MISSION; with the thrust above its threshold outside LAND;
         or ``HOLD_CLEARANCE_M`` above the height where it starts to look); otherwise not at all (``-inf``).
-        The simulator may skip those updates, and tells :meth:`note_held_updates`."""
+        The simulator may skip those updates in a compiled call, and tells :meth:`from_kernel`."""
         if not self.armed:
             return math.inf
         if self.landed:
@@ -311,15 +329,61 @@ class Autopilot:
         detector_idle = (self.mode is FlightMode.MISSION  # not one of the land detector's modes
                          or (self.mode is not FlightMode.LAND
                              and self._thrust_n >= LAND_DETECT_THRUST_FRAC * self._weight_n)
-                         or est.pos_ned[2] < self.ground_z_ned - LAND_DETECT_HEIGHT_M - HOLD_CLEARANCE_M)
+                         or est.pos_ned[2] < self._detector_clear_z())
         return self._next_pos_t if detector_idle else -math.inf  # update() ticks at t + 1e-12 >= _next_pos_t
 
-    def note_held_updates(self, last_t_s: float) -> None:
-        """The updates :meth:`held_until_s` allowed to skip happened, the last at ``last_t_s``: what
-        they would have changed (the time stamp; the land detector's timer, reset clear of the ground)."""
-        self._last_t = last_t_s
+    def _detector_clear_z(self) -> float:
+        """Above this (NED z below it) the land detector cannot start counting before the next update."""
+        return self.ground_z_ned - LAND_DETECT_HEIGHT_M - HOLD_CLEARANCE_M
+
+    def kernel_ticks(self, est: EstimatedState) -> int:
+        """Prepare :attr:`kernel_state` for a compiled call that runs this autopilot's later updates itself,
+        and say how (``sim.kernel.autopilot.TICKS_*``): flying a mission, its position-loop ticks; flying in
+        HOLD or POSITION, its ticks while the land detector cannot count; otherwise none, the updates held
+        until :meth:`held_until_s`. Read the result back with :meth:`from_kernel`."""
+        A = self.kernel_state
+        flying = self.armed and not self.landed
+        if flying and self.mode is FlightMode.MISSION:
+            ticks = kernel.TICKS_MISSION
+        elif flying and self.mode in (FlightMode.HOLD, FlightMode.POSITION):
+            ticks = kernel.TICKS_HOLD
+        else:
+            ticks = kernel.TICKS_NONE
+            A[kernel.A_HELD_UNTIL] = self.held_until_s(est)
+        A[kernel.A_TICKS] = ticks
+        A[kernel.A_NEXT_TICK] = self._next_pos_t
+        A[kernel.A_LAST_T] = self._last_t
+        if ticks != kernel.TICKS_NONE:
+            A[kernel.A_DETECT_Z] = self._detector_clear_z()
+            A[kernel.A_THRUST] = self._thrust_n
+            A[kernel.A_QD : kernel.A_QD + 4] = self._q_d
+            r = kernel.A_REF
+            A[r + reference.REF_POS : r + reference.REF_POS + 3] = self.r_d
+            A[r + reference.REF_VEL : r + reference.REF_VEL + 3] = self.v_d
+            A[r + reference.REF_ACC : r + reference.REF_ACC + 3] = self.a_d
+            A[r + reference.REF_YAW] = self.yaw_d
+        return ticks
+
+    def from_kernel(self) -> None:
+        """The updates a compiled call ran (see :meth:`kernel_ticks`) happened, the last at
+        ``kernel_state[A_LAST_T]``: their time stamp, the land detector's timer (reset, clear of the ground or
+        above its thrust) and, with ticks, the position loop's reference, command and next tick."""
+        A = self.kernel_state
+        self._last_t = float(A[kernel.A_LAST_T])
         if self.armed and not self.landed:
             self._land_timer_s = 0.0
+        ticks = int(A[kernel.A_TICKS])
+        if ticks == kernel.TICKS_NONE:
+            return
+        self._next_pos_t = float(A[kernel.A_NEXT_TICK])
+        self._thrust_n = float(A[kernel.A_THRUST])
+        self._q_d[:] = A[kernel.A_QD : kernel.A_QD + 4]
+        if ticks == kernel.TICKS_MISSION:
+            r = kernel.A_REF
+            self.r_d = A[r + reference.REF_POS : r + reference.REF_POS + 3].copy()
+            self.v_d = A[r + reference.REF_VEL : r + reference.REF_VEL + 3].copy()
+            self.a_d = A[r + reference.REF_ACC : r + reference.REF_ACC + 3].copy()
+            self.yaw_d = float(A[r + reference.REF_YAW])
 
     def update(self, est: EstimatedState, C: np.ndarray) -> None:
         """Fill the kernel's control vector for the steps until :meth:`next_event_t_s` (its attitude and
@@ -362,11 +426,8 @@ class Autopilot:
                 and t - self._takeoff_t0 < self.takeoff_profile.spool_s):
             C[C_MODE] = MODE_IDLE  # spooling up: the climb starts when the motors are at speed
             return
-        if t + 1e-12 >= self._next_pos_t:
-            # keep the loop's rate exact when its period is not a whole number of physics steps
-            self._next_pos_t += self.pos_period_s
-            if self._next_pos_t <= t + 1e-12:
-                self._next_pos_t = t + self.pos_period_s
+        if tick_due(self._next_pos_t, t):
+            self._next_pos_t = next_tick_t(self._next_pos_t, self.pos_period_s, t)
             self._update_reference(est)
             self._position_control(est)
         C[C_MODE] = MODE_ATTITUDE
@@ -433,12 +494,11 @@ class Autopilot:
             self._set_mode(FlightMode.HOLD, est.t_s)
 
     def _position_control(self, est: EstimatedState) -> None:
-        """Paper (5) and the attitude/thrust extraction (compiled: ``sim.kernel.autopilot.position_control``)."""
+        """Paper (5) and the attitude/thrust extraction (compiled: ``sim.kernel.autopilot.position_control``, which
+        the kernel's own ticks run too, ``position_tick``)."""
         T = position_control(self.vehicle.mass_kg, G_M_S2, self.kp, self.kd, self.tilt_max_rad, self.yaw_d,
                                self.r_d, self.v_d, self.a_d, est.pos_ned, est.vel_ned, est.q_ned_b, self._q_d)
-        if self.mode is FlightMode.LAND and self.landed:
-            T = 0.0
-        self._thrust_n = min(max(T, 0.0), self._thrust_max_n)
+        self._thrust_n = 0.0 if self.mode is FlightMode.LAND and self.landed else clamp_thrust(T, self._thrust_max_n)
         if self.landed and self.mode is not FlightMode.LAND and self._thrust_n > LIFTOFF_THRUST_FRAC * self._weight_n:
             self.landed = False
 

@@ -11,9 +11,10 @@ The autopilot's state estimate (attitude, rates, position, velocity) is the
 truth plus white noise of the profile's size; the simulated autopilot flies on
 it and the MAVLink endpoint reports it.
 
-All randomness from one seeded ``numpy.random.Generator``, drawn in blocks. The arithmetic of a sample
-and of an estimate is compiled (``sim.kernel.sensors``) and runs at the end of each kernel block; these
-classes hold the constants and serve the draws.
+All randomness from seeded ``numpy.random.Generator``s, drawn ahead (``NoiseSource``, ``sim.kernel.noise``).
+The arithmetic of a sample and of an estimate is compiled (``sim.kernel.sensors``) and runs at the end of
+each kernel block, which takes its draws from the sources; these classes hold the constants and the
+sources.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim.kernel import noise
 from sim.kernel import sensors as sensors_kernel
 from sim.scenario import Estimate, ImuProfileName
 
@@ -78,39 +80,41 @@ IMU_PROFILES: dict[ImuProfileName, ImuProfile] = {
 }
 
 
-_NO_NOISE4 = np.zeros((4, 3))
-_NO_ROWS = np.zeros((0, 3))
-_ROWS_OF_PLAN = [bin(p).count("1") for p in range(16)]  # rows of noise an estimate's draw plan takes
+class NoiseSource:
+    """One generator's standard normal draws, drawn ahead into the array ``src`` the compiled kernel reads
+    (``sim.kernel.noise``: a stream and a window of rows), in the generator's order."""
 
-
-class NoiseBlock:
-    """Standard normal draws served one 3-vector at a time from pre-drawn blocks."""
-
-    def __init__(self, rng: np.random.Generator, block: int = 4096) -> None:
+    def __init__(self, rng: np.random.Generator) -> None:
         self._rng = rng
-        self._block = block
-        self._buf = rng.standard_normal((block, 3))
-        self._i = 0
+        self.src = np.zeros(noise.SOURCE_LEN)
+        self.top_up()
+        noise.refill_window(self.src)  # the first window is drawn at construction, before any other draw
 
-    def next3(self) -> np.ndarray:
-        if self._i >= self._block:
-            self._buf = self._rng.standard_normal((self._block, 3))
-            self._i = 0
-        v = self._buf[self._i]
-        self._i += 1
-        return v
+    def top_up(self) -> None:
+        """Fill the stream: its unread numbers move to the front, the generator's next ones follow them."""
+        src = self.src
+        r, e = int(src[noise.N_READ]), int(src[noise.N_END])
+        left = e - r
+        stream = src[noise.N_STREAM : noise.N_WINDOW]
+        stream[:left] = stream[r:e].copy()
+        stream[left:] = self._rng.standard_normal(noise.STREAM_LEN - left)
+        src[noise.N_READ] = 0
+        src[noise.N_END] = noise.STREAM_LEN
 
-    def available(self) -> int:
-        """Rows left before the next draw from the generator."""
-        return self._block - self._i
+    def ensure(self, n: int) -> None:
+        """At least ``n`` unread numbers in the stream."""
+        if noise.available(self.src) < n:
+            self.top_up()
 
-    def next_rows(self, k: int) -> np.ndarray:
-        """The next ``k`` 3-vectors as rows, the same draws as ``k`` calls of :meth:`next3`."""
-        i = self._i
-        if i + k <= self._block:
-            self._i = i + k
-            return self._buf[i : i + k]
-        return np.stack([self.next3() for _ in range(k)])
+    def take(self, n: int) -> np.ndarray:
+        """The generator's next ``n`` numbers (a copy), as ``rng.standard_normal(n)`` would give them."""
+        self.ensure(n)
+        return noise.take(self.src, n).copy()
+
+    def rows(self, k: int, out: np.ndarray) -> None:
+        """The window's next ``k`` rows into ``out[:k]``."""
+        self.ensure(noise.window_need(self.src, k))
+        noise.window_rows(self.src, k, out)
 
 
 class ImuModel:
@@ -121,10 +125,10 @@ class ImuModel:
         self.steps_per_sample = max(1, round(1.0 / (rate_hz * physics_dt_s)))
         self.period_s = self.steps_per_sample * physics_dt_s
         self.rate_hz = 1.0 / self.period_s
-        self._noise = NoiseBlock(rng)
+        self.noise = NoiseSource(rng)  # rows of 4 per sample: accel noise, gyro noise, accel and gyro bias steps
         p = profile
-        self.gyro_bias = rng.standard_normal(3) * p.gyro_turn_on_sigma
-        self.accel_bias = rng.standard_normal(3) * p.accel_turn_on_sigma
+        self.gyro_bias = self.noise.take(3) * p.gyro_turn_on_sigma
+        self.accel_bias = self.noise.take(3) * p.accel_turn_on_sigma
         self._sig_g = p.gyro_noise_density * math.sqrt(self.rate_hz)
         self._sig_a = p.accel_noise_density * math.sqrt(self.rate_hz)
         self._rw_g = p.gyro_bias_rw * math.sqrt(self.period_s)
@@ -167,25 +171,14 @@ class ImuModel:
         S[K.S_IMU_SIG_STILL : K.S_IMU_SIG_STILL + 6] = self._sig_still
         S[K.S_IMU_SIG_SPIN : K.S_IMU_SIG_SPIN + 6] = self._sig_spinning
 
-    def completes_with(self, n_steps: int) -> bool:
-        """Does the sample under way complete after ``n_steps`` more physics steps?"""
-        return self._n + n_steps >= self.steps_per_sample
-
-    def noise_rows(self, samples: int = 1) -> np.ndarray:
-        """The draws of ``samples`` samples, four rows each: accel noise, gyro noise, accel bias step, gyro
-        bias step (zeros and no draw for a noiseless profile)."""
-        if not self._noisy:
-            return _NO_NOISE4 if samples == 1 else np.zeros((4 * samples, 3))
-        return self._noise.next_rows(4 * samples)
-
     @property
     def pending_steps(self) -> int:
         """Physics steps already integrated into the sample under way."""
         return self._n
 
     def add_steps(self, n_steps: int) -> int:
-        """``n_steps`` more steps have been integrated (by the kernel, which took every sample they completed,
-        see :meth:`completes_with`); returns how many samples they completed."""
+        """``n_steps`` more steps have been integrated (by the kernel, which took every sample they completed);
+        returns how many samples they completed."""
         done, self._n = divmod(self._n + n_steps, self.steps_per_sample)
         return done
 
@@ -202,31 +195,8 @@ class EstimateModel:
         self.vel_sigma_m_s = vel
         # the rate loop sees the gyro at the physics rate
         self.rate_sigma = profile.gyro_noise_density * math.sqrt(1.0 / physics_dt_s)
-        self._noise = NoiseBlock(rng)
-        self._rng = rng
-        self._zero = np.zeros((32, 3))
-        # the estimate's draw plan is fixed unless the rates draw only because of a gyro bias that may appear
-        bias_may_change = profile.gyro_turn_on_sigma > 0.0 or profile.gyro_bias_rw > 0.0
-        self._fixed_plan = self._plan(np.zeros(3)) if self.rate_sigma != 0.0 or not bias_may_change else -1
-
-    def att_noise_block(self, n: int) -> np.ndarray:
-        """Small-rotation vectors (rad) for the attitude loop's estimate at each of ``n`` steps."""
-        if self.att_sigma_rad == 0.0:
-            return self._zeros(n)
-        return self._rng.standard_normal((n, 3)) * self.att_sigma_rad
-
-    def rate_noise_block(self, n: int) -> np.ndarray:
-        """Rate noise (rad/s) the attitude loop sees at each of ``n`` steps (bias added in the kernel)."""
-        if self.rate_sigma == 0.0:
-            return self._zeros(n)
-        return self._rng.standard_normal((n, 3)) * self.rate_sigma
-
-    def noise_blocks(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """``att_noise_block(n), rate_noise_block(n)`` (the same draws, in one call when both are noisy)."""
-        if self.att_sigma_rad != 0.0 and self.rate_sigma != 0.0:
-            z = self._rng.standard_normal((2 * n, 3))
-            return z[:n] * self.att_sigma_rad, z[n:] * self.rate_sigma
-        return self.att_noise_block(n), self.rate_noise_block(n)
+        # one generator: the attitude loop's noise straight from its stream, the estimate's rows from its window
+        self.noise = NoiseSource(rng)
 
     def kernel_constants(self, S: np.ndarray) -> None:
         """This model's sigmas into the kernel's sensor block ``S`` (``sim.kernel.sensors.S_*``)."""
@@ -235,57 +205,4 @@ class EstimateModel:
         S[K.S_EST_VEL] = self.vel_sigma_m_s
         S[K.S_EST_ATT_HALF] = self.att_sigma_rad / 2.0
         S[K.S_EST_RATE] = self.rate_sigma
-
-    @property
-    def plan_is_fixed(self) -> bool:
-        """Is the draw plan the same for every estimate of the run?"""
-        return self._fixed_plan >= 0
-
-    def plan(self, gyro_bias: np.ndarray) -> int:
-        """Which parts of the next estimate take a row of noise (``sim.kernel.sensors.EST_*``): those with a
-        nonzero sigma; the rates also when the gyro has a bias (which they then carry)."""
-        return self._fixed_plan if self._fixed_plan >= 0 else self._plan(gyro_bias)
-
-    def _plan(self, gyro_bias: np.ndarray) -> int:
-        K = sensors_kernel
-        plan = K.EST_POS if self.pos_sigma_m != 0.0 else 0
-        if self.vel_sigma_m_s != 0.0:
-            plan |= K.EST_VEL
-        if self.att_sigma_rad != 0.0:
-            plan |= K.EST_ATT
-        if self.rate_sigma != 0.0 or gyro_bias.any():
-            plan |= K.EST_RATES
-        return plan
-
-    def draws_for_blocks(self, blocks: list[int], plan: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The attitude loop's noise (stacked) and the estimates' rows (``plan``'s rows per block) for
-        consecutive blocks of ``blocks`` steps: the same draws as :meth:`noise_blocks` then :meth:`noise_rows`
-        block after block (in one generator call when that gives the same numbers)."""
-        k = _ROWS_OF_PLAN[plan]
-        rows = k * len(blocks)
-        if self.att_sigma_rad == 0.0 and self.rate_sigma == 0.0:  # no direct draws: nothing to interleave
-            n = sum(blocks)
-            return self._zeros(n)[:n], self._zeros(n)[:n], self._noise.next_rows(rows) if rows else _NO_ROWS
-        if (self.att_sigma_rad != 0.0 and self.rate_sigma != 0.0 and self._noise.available() >= rows
-                and all(b == 1 for b in blocks)):
-            # one step per block, no refill of the estimate's rows in between: the stream is att, rate, att, ...
-            z = self._rng.standard_normal((2 * len(blocks), 3))
-            return z[0::2] * self.att_sigma_rad, z[1::2] * self.rate_sigma, (
-                self._noise.next_rows(rows) if rows else _NO_ROWS)
-        atts, rates, ests = [], [], []
-        for nb in blocks:
-            a, r = self.noise_blocks(nb)
-            atts.append(a[:nb])
-            rates.append(r[:nb])
-            ests.append(self.noise_rows(plan))
-        return np.concatenate(atts), np.concatenate(rates), np.concatenate(ests)
-
-    def noise_rows(self, plan: int) -> np.ndarray:
-        """The draws of one estimate with this plan, one row per part that takes noise, in X's order."""
-        k = _ROWS_OF_PLAN[plan]
-        return self._noise.next_rows(k) if k else _NO_ROWS
-
-    def _zeros(self, n: int) -> np.ndarray:
-        if self._zero.shape[0] < n:
-            self._zero = np.zeros((n, 3))
-        return self._zero
+        S[K.S_EST_ATT] = self.att_sigma_rad

@@ -33,11 +33,8 @@ from sim.wind import WindModel
 
 log = logging.getLogger(__name__)
 
-EPISODE_MERGE_GAP_S = 0.010  # contacts with one obstacle closer than this in time are one episode
-MAX_BLOCK_STEPS = 20
 WIND_RATE_HZ = 100.0
-NO_IMU_NOISE = np.zeros((4, 3))  # the noise rows of a block whose IMU sample does not complete
-MAX_HELD_BLOCKS = 32  # blocks run in one compiled call when nothing needs Python between them
+MAX_CALL_STEPS = 2000  # steps one compiled call runs at most when nothing needs Python in between
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,6 +130,7 @@ class Simulator:
         self._wind_every = max(1, round(1.0 / (WIND_RATE_HZ * self.dt_s)))
         self.wind_ned = self.wind.mean_ned.copy()
         self._pack()
+        self._est_rows = np.zeros((sensors_kernel.EST_MAX_ROWS, 3))  # the estimate's noise rows, for _estimate
         self.trajectory = WaypointTrajectory(scenario.reference.waypoints, scenario.reference.yaw_deg)
         self.autopilot = Autopilot(v, scenario.autopilot, self.trajectory)
         self.est = self._estimate()
@@ -151,9 +149,7 @@ class Simulator:
         self.episode_listeners: list[Callable[[ContactEpisode], None]] = []
         self.pre_step_hooks: list[Callable[[Simulator], None]] = []  # before every step (forces 1-step blocks)
         self.step_listeners: list[Callable[[float, np.ndarray], None]] = []  # (t_start, omega_cmd) per step
-        self._cmd_hist = np.zeros((MAX_BLOCK_STEPS, v.n_rotors))
-        self._one_block = np.zeros(1, dtype=np.int64)  # a single block's steps and tail, for run_blocks
-        self._one_tail = np.zeros(1, dtype=np.int64)
+        self._cmd_hist = np.zeros((integrator.MAX_BLOCK_STEPS, v.n_rotors))  # per step of a block (step listeners)
         self._scratch: np.ndarray | None = None
         self.last_imu: SimImuSample | None = None
         self.max_substeps_used = 1
@@ -228,9 +224,10 @@ class Simulator:
 
     def _estimate(self) -> EstimatedState:
         """The autopilot's estimate now (the compiled estimate, as at the end of every block)."""
-        plan = self.estimate_model.plan(self.imu.gyro_bias)
-        sensors_kernel.estimate(self._sensor_constants, self.X, self.imu.gyro_bias, plan,
-                                self.estimate_model.noise_rows(plan), self._est)
+        S = self._sensor_constants
+        plan = sensors_kernel.estimate_plan(S, self.imu.gyro_bias)
+        self.estimate_model.noise.rows(sensors_kernel.plan_rows(plan), self._est_rows)
+        sensors_kernel.estimate(S, self.X, self.imu.gyro_bias, plan, self._est_rows, self._est)
         return self._last_estimate()
 
     def _last_estimate(self) -> EstimatedState:
@@ -294,195 +291,104 @@ class Simulator:
         return (a.force_b_n is not None or a.torque_ned_nm is not None
                 or (a.force_ned_n is not None and any(x != 0.0 for x in a.point_b_m)))
 
+    def _next_action_t(self) -> float:
+        return self._actions[self._next_action].t_s if self._next_action < len(self._actions) else math.inf
+
     def _block_len(self, max_steps: int) -> int:
         """Steps until the next thing that needs Python: an IMU sample, a position-loop tick, a scenario
-        action, a change of an applied wrench, a wind update (the control vector is held in between)."""
-        return self._block_len_at(self.step_index, self.imu.pending_steps, max_steps)
-
-    def _block_len_at(self, i: int, pending: int, max_steps: int) -> int:
-        """:meth:`_block_len` for a block starting at step ``i`` with ``pending`` steps of the IMU sample done,
-        the autopilot, the wind and the scenario as they are now."""
-        if max_steps <= 1 or self.imu.steps_per_sample == 1 or self.pre_step_hooks:
+        action, a change of an applied wrench, a wind update (the control vector is held in between;
+        ``integrator.block_len``, which the kernel runs for its later blocks)."""
+        if self.pre_step_hooks:
             return 1
-        return max(1, min(self.imu.steps_per_sample - pending, self._event_len(max_steps, i)))
-
-    def _event_len(self, max_steps: int, i: int) -> int:
-        """Steps from step ``i`` until the next thing that needs Python other than an IMU sample."""
+        i = self.step_index
         dt = self.dt_s
         t = i * dt
-        n = min(max_steps, MAX_BLOCK_STEPS, self._wind_every - i % self._wind_every)
-        n = min(n, max(1, math.ceil((self.autopilot.next_event_t_s(t) - t) / dt - 1e-9)))
-        if self._next_action < len(self._actions):
-            n = min(n, max(1, math.ceil((self._actions[self._next_action].t_s - t) / dt - 1e-9)))
         for a in self.scenario.applied:
             if a.t_start_s - dt < t < a.t_end_s and (a.ramp_s > 0.0 or self._attitude_dependent(a)):
                 return 1  # ramps, and wrenches that turn with the body, are evaluated at every step
             for edge in (a.t_start_s, a.t_end_s):
                 if edge > t + 1e-12:
-                    n = min(n, max(1, math.ceil((edge - t) / dt - 1e-9)))
-        return max(1, n)
+                    max_steps = min(max_steps, max(1, math.ceil((edge - t) / dt - 1e-9)))
+        return integrator.block_len(self.imu.steps_per_sample, self.imu.pending_steps, i, dt, max_steps,
+                                    self._wind_every, self.autopilot.next_event_t_s(t), self._next_action_t())
 
     def advance(self, max_steps: int = 1 << 30) -> int:
-        """Advance by up to ``max_steps`` physics steps in one compiled block; returns the steps taken.
+        """Advance by up to ``max_steps`` physics steps in one compiled call; returns the steps taken.
 
         The autopilot, the scenario and the listeners run at block boundaries, which fall on every IMU
         sample, position-loop tick, scenario action and applied-wrench edge; within a block only the
         attitude loop (at every step, on a fresh noisy estimate) and the physics run. When nothing needs
-        Python at the IMU samples up to the next such event (see :meth:`_held_blocks`), those blocks run
-        in the same compiled call, with the same result.
+        Python at the IMU samples and ticks that follow (no listener, hook or applied wrench), the call runs
+        on through them: the kernel runs the autopilot's updates there (``Autopilot.kernel_ticks``) and stops
+        where Python has something to do (``integrator.run``), with the same result as block by block.
         """
         for hook in self.pre_step_hooks:
             hook(self)
         t0 = self.step_index * self.dt_s
         if self._next_action < len(self._actions):
             self._run_actions()
-        self.autopilot.update(self.est, self.C)
+        ap = self.autopilot
+        ap.update(self.est, self.C)
         if self.scenario.applied:
             self._applied_wrench(t0)
         if self.step_index % self._wind_every == 0:
             self.wind_ned[:] = self.wind.update()
         n = self._block_len(max_steps)
-        blocks = self._held_blocks(max_steps, n)
-        if blocks is not None:
-            return self._advance_held(blocks)
+        chained = (max_steps > n and not (self.imu_listeners or self.step_listeners or self.pre_step_hooks
+                                          or self.scenario.applied))
+        if chained:
+            max_steps = min(max_steps, MAX_CALL_STEPS)
+            ap.kernel_ticks(self.est)
+        else:
+            max_steps = n
         em = self.estimate_model
         imu = self.imu
-        att, rate = em.noise_blocks(n)
-        # the draws of the block's tail: the estimate's (after the attitude loop's, as always) and, when the
-        # IMU sample completes with this block, the sample's
-        plan = em.plan(imu.gyro_bias)
-        est_rows = em.noise_rows(plan)
-        tail = plan
-        imu_rows = NO_IMU_NOISE
-        if imu.completes_with(n):
-            tail |= integrator.TAIL_IMU_SAMPLE
-            imu_rows = imu.noise_rows()
-        truth = self.truth
-        rows, row0, cmd = self._block_buffers(n)
-        # the kernel adds this block's IMU integrals straight into the IMU model's accumulator
-        self._one_block[0] = n
-        self._one_tail[0] = tail
-        max_sub = integrator.run_blocks(self.model, self.state, self.step_index, self.dt_s, self._one_block, att,
-                                        rate, rows, row0, cmd, imu_rows, est_rows, self._one_tail, est_rows.shape[0])
-        self.step_index += n
-        if truth is not None:
-            truth.commit(n)
+        em.noise.ensure(integrator.EST_NOISE_RESERVE)
+        imu.noise.ensure(integrator.IMU_NOISE_RESERVE)
+        rows, row0, cmd = self._block_buffers(max_steps)
+        steps, blocks, max_sub, _ = integrator.run(
+            self.model, self.state, ap.kernel_state, self.trajectory.table, em.noise.src, imu.noise.src, rows, row0,
+            cmd, self.step_index, self.dt_s, n, max_steps, MAX_CALL_STEPS if chained else 1, imu.pending_steps,
+            imu.steps_per_sample, self._wind_every, self.wind.enabled, self._next_action_t())
+        self.step_index += steps
+        if self.truth is not None:
+            self.truth.commit(steps)
         if max_sub > self.max_substeps_used:
             self.max_substeps_used = max_sub
+        if blocks > 1:
+            ap.from_kernel()
         if self.step_listeners:
-            for k in range(n):
+            for k in range(steps):
                 for f in self.step_listeners:
                     f(t0 + k * self.dt_s, cmd[k])
-        t1 = self.t_s
-        self.close_episodes(t1)
-        if imu.add_steps(n):
-            s = self._imu_sample.copy()
-            sample = SimImuSample(t1, s[0:3], s[3:6])
-            self.last_imu = sample
-            for f in self.imu_listeners:
-                f(sample)
-        self.est = self._last_estimate()
-        return n
-
-    def _held_blocks(self, max_steps: int, n: int) -> list[int] | None:
-        """The blocks (step counts) that block-by-block stepping would run, from this one (``n`` steps) on,
-        while nothing needs Python at their boundaries: no IMU or step listener or pre-step hook, no applied
-        wrench, an estimate whose draws are fixed, an autopilot whose updates there would change nothing
-        (:meth:`Autopilot.held_until_s`), no wind update or scenario action there, and no contact episode
-        that could close there. They then run in one compiled call, exactly as block by block. None: one
-        block only."""
-        imu = self.imu
-        if (self.imu_listeners or self.step_listeners or self.pre_step_hooks or self.scenario.applied
-                or max_steps <= n or not self.estimate_model.plan_is_fixed):
-            return None
-        held_until = self.autopilot.held_until_s(self.est)
-        dt = self.dt_s
-        i0 = self.step_index
-        if not (i0 + n) * dt + 1e-12 < held_until:
-            return None
-        spp = imu.steps_per_sample
-        E = self.E
-        active = E[:, contacts.E_ACTIVE] > 0.0
-        last_touch = float(E[active, contacts.E_T_LAST].min()) if active.any() else math.inf
-        next_action_t = self._actions[self._next_action].t_s if self._next_action < len(self._actions) else math.inf
-        blocks = [n]
-        k = n
-        pending = (imu.pending_steps + n) % spp
-        while k < max_steps and len(blocks) < MAX_HELD_BLOCKS:
-            s = i0 + k  # the next block's first step: would Python have anything to do there?
-            t = s * dt
-            if (s % self._wind_every == 0 or next_action_t <= t + 1e-12 or not t + 1e-12 < held_until
-                    or t - last_touch > EPISODE_MERGE_GAP_S):
-                break
-            nb = self._block_len_at(s, pending, max_steps - k)
-            blocks.append(nb)
-            k += nb
-            pending = (pending + nb) % spp
-        return blocks if len(blocks) > 1 else None
-
-    def _advance_held(self, blocks: list[int]) -> int:
-        """Run ``blocks`` (see :meth:`_held_blocks`) in one compiled call; the autopilot's skipped updates are
-        noted, the bookkeeping runs as after a single block."""
-        em = self.estimate_model
-        imu = self.imu
-        plan = em.plan(imu.gyro_bias)
-        att, rate, est_rows = em.draws_for_blocks(blocks, plan)
-        tails = []
-        pending = imu.pending_steps
-        spp = imu.steps_per_sample
-        k_sample = 0  # steps into the call at which the last IMU sample completes
-        samples = 0
-        k = 0
-        for nb in blocks:
-            pending += nb
-            k += nb
-            if pending >= spp:
-                pending = 0
-                k_sample = k
-                samples += 1
-                tails.append(plan | integrator.TAIL_IMU_SAMPLE)
-            else:
-                tails.append(plan)
-        imu_rows = imu.noise_rows(samples) if samples else NO_IMU_NOISE
-        n = sum(blocks)
-        truth = self.truth
-        rows, row0, cmd = self._block_buffers(n)
-        i0 = self.step_index
-        max_sub = integrator.run_blocks(self.model, self.state, i0, self.dt_s, np.array(blocks), att, rate, rows,
-                                        row0, cmd, imu_rows, est_rows, np.array(tails),
-                                        est_rows.shape[0] // len(blocks))
-        self.step_index += n
-        if truth is not None:
-            truth.commit(n)
-        if max_sub > self.max_substeps_used:
-            self.max_substeps_used = max_sub
-        self.autopilot.note_held_updates((i0 + n - blocks[-1]) * self.dt_s)
         self.close_episodes(self.t_s)
-        if imu.add_steps(n):
+        if imu.add_steps(steps):
             s = self._imu_sample.copy()
-            self.last_imu = SimImuSample((i0 + k_sample) * self.dt_s, s[0:3], s[3:6])
+            sample = SimImuSample((self.step_index - imu.pending_steps) * self.dt_s, s[0:3], s[3:6])
+            self.last_imu = sample
+            for on_imu in self.imu_listeners:
+                on_imu(sample)
         self.est = self._last_estimate()
-        return n
+        return steps
 
     def _block_buffers(self, n: int) -> tuple[np.ndarray, int, np.ndarray]:
         """The rows the kernel writes ``n`` steps of truth into (the recorder's, or scratch without one), the
-        first row's index, and the per-step motor command history (at least ``n`` rows)."""
+        first row's index, and the per-step motor command history (a block's rows)."""
         if self.truth is not None:
             rows, row0 = self.truth.block(n)
         else:
             if self._scratch is None or self._scratch.shape[0] < n:
-                self._scratch = np.zeros((max(n, MAX_BLOCK_STEPS), len(TRUTH_COLUMNS) + 2 * self.vehicle.n_rotors))
+                self._scratch = np.zeros((max(n, integrator.MAX_BLOCK_STEPS),
+                                          len(TRUTH_COLUMNS) + 2 * self.vehicle.n_rotors))
             rows, row0 = self._scratch, 0
-        if self._cmd_hist.shape[0] < n:
-            self._cmd_hist = np.zeros((n, self.vehicle.n_rotors))
         return rows, row0, self._cmd_hist
 
     def close_episodes(self, t: float) -> None:
-        """Record every contact episode whose last touch is more than ``EPISODE_MERGE_GAP_S`` before ``t``
+        """Record every contact episode whose last touch is more than ``contacts.EPISODE_MERGE_GAP_S`` before ``t``
         (the simulator does this after every block; callers that stop early pass a later ``t``)."""
         E = self.E
         for j in range(E.shape[0]):
-            if E[j, contacts.E_ACTIVE] > 0.0 and t - E[j, contacts.E_T_LAST] > EPISODE_MERGE_GAP_S:
+            if contacts.episode_ends(E, j, t):
                 ep = ContactEpisode.from_row(self.obstacle_names[j], E[j])
                 E[j, contacts.E_ACTIVE] = 0.0
                 self.episodes.append(ep)

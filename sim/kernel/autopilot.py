@@ -3,7 +3,10 @@ every physics step on the autopilot's *estimated* attitude and rates, the mixer 
 with yaw given up first when a motor saturates), and the position controller (5) with its tilt limit
 and attitude extraction that ``sim.autopilot.Autopilot`` calls at its position-loop rate.
 
-The control vector C is what the Python autopilot hands the physics for a block of steps.
+The control vector C is what the Python autopilot hands the physics for a block of steps. The
+autopilot's position loop A (``A_*``) is what the kernel needs to run the position loop's ticks itself
+over many blocks (``position_tick``, when ``sim.autopilot.Autopilot.kernel_ticks`` allows it): the gains,
+the reference, the next tick's time and the last command; the Python autopilot reads it back.
 """
 
 from __future__ import annotations
@@ -12,8 +15,10 @@ import math
 
 import numpy as np
 from numba import njit
+from numba.extending import register_jitable
 
 from sim.kernel.layout import P_ATT_C, P_KW, P_OMEGA_MAX, P_OMEGA_MIN
+from sim.kernel.reference import REF_ACC, REF_POS, REF_VEL, REF_YAW, reference_sample
 from sim.kernel.rotation import mat3_vec_into, quat_to_rot, rot_to_quat
 
 # ---- control vector C
@@ -29,6 +34,29 @@ MODE_OFF = 0  # disarmed: motors stopped
 MODE_ATTITUDE = 1
 MODE_RATES = 2
 MODE_IDLE = 3  # armed on the ground: motors at idle
+
+# ---- the position loop's state A (the kernel runs its ticks between two calls from Python)
+A_TICKS = 0  # see TICKS_*
+A_HELD_UNTIL = 1  # TICKS_NONE: the autopilot's updates change nothing before this time, s
+A_NEXT_TICK = 2  # time of the next position-loop tick, s
+A_PERIOD = 3  # position-loop period, s
+A_MASS = 4  # kg
+A_G = 5  # gravity, m/s^2
+A_KP = 6  # 6..8 position gains, 1/s^2
+A_KD = 9  # 9..11 velocity gains, 1/s
+A_TILT_MAX = 12  # rad
+A_THRUST_MAX = 13  # N
+A_DETECT_THRUST = 14  # TICKS_HOLD: the land detector is idle at or above this thrust, N ...
+A_DETECT_Z = 15  # ... or with the estimate above (NED z below) this, m
+A_THRUST = 16  # the last commanded collective thrust, N
+A_LAST_T = 17  # time of the last update, s
+A_QD = 18  # 18..21 the last desired attitude
+A_REF = 22  # 22..31 the reference (sim.kernel.reference.REF_*: position, velocity, acceleration NED, yaw)
+A_LEN = 32
+
+TICKS_NONE = 0  # the kernel runs no tick: it stops where the autopilot's updates would do something
+TICKS_MISSION = 1  # flying a mission: the reference is sampled at every tick
+TICKS_HOLD = 2  # holding a fixed reference; the kernel stops where the land detector could count
 
 # ---- the simulated autopilot's position controller (5)
 # Lowest upward force it asks for, a fraction of the weight (PX4's MPC_THR_MIN is of this order): it keeps
@@ -126,6 +154,66 @@ def mix(P: np.ndarray, Minv: np.ndarray, thrust_n: float, m_b: np.ndarray, omega
         if u > umax:
             u = umax
         omega_cmd[i] = math.sqrt(u)
+
+
+@register_jitable
+def next_tick_t(next_tick_s: float, period_s: float, t_s: float) -> float:
+    """The position loop's next tick after the one due at ``next_tick_s`` runs at ``t_s``: one period on (the
+    loop's rate stays exact when its period is not a whole number of physics steps), or one period after
+    ``t_s`` when the loop fell behind."""
+    nxt = next_tick_s + period_s
+    if nxt <= t_s + 1e-12:
+        nxt = t_s + period_s
+    return nxt
+
+
+@register_jitable
+def tick_due(next_tick_s: float, t_s: float) -> bool:
+    """Is the position loop's tick due at ``t_s``?"""
+    return t_s + 1e-12 >= next_tick_s
+
+
+@register_jitable
+def next_event_t(next_tick_s: float, period_s: float, t_s: float) -> float:
+    """The first time after ``t_s`` at which the position loop needs to run."""
+    return next_tick_s if next_tick_s > t_s + 1e-9 else t_s + period_s
+
+
+@register_jitable
+def clamp_thrust(thrust_n: float, thrust_max_n: float) -> float:
+    return min(max(thrust_n, 0.0), thrust_max_n)
+
+
+@njit(cache=True)
+def position_tick(A: np.ndarray, C: np.ndarray, table: np.ndarray, est: np.ndarray, t_s: float) -> None:
+    """One tick of the position loop at ``t_s`` on the estimate ``est`` (X's layout), flying (TICKS_MISSION or
+    TICKS_HOLD): the reference (sampled from the waypoint ``table`` in a mission), the position law (5), the
+    thrust limits; the command into A and the control vector."""
+    A[A_NEXT_TICK] = next_tick_t(A[A_NEXT_TICK], A[A_PERIOD], t_s)
+    ref = A[A_REF : A_REF + REF_YAW + 1]
+    if int(A[A_TICKS]) == TICKS_MISSION:
+        reference_sample(table, t_s, ref)
+    T = position_control(A[A_MASS], A[A_G], A[A_KP : A_KP + 3], A[A_KD : A_KD + 3], A[A_TILT_MAX], ref[REF_YAW],
+                         ref[REF_POS : REF_POS + 3], ref[REF_VEL : REF_VEL + 3], ref[REF_ACC : REF_ACC + 3],
+                         est[0:3], est[3:6], est[6:10], A[A_QD : A_QD + 4])
+    A[A_THRUST] = clamp_thrust(T, A[A_THRUST_MAX])
+    C[C_MODE] = MODE_ATTITUDE
+    for i in range(4):
+        C[C_QD + i] = A[A_QD + i]
+    C[C_THRUST] = A[A_THRUST]
+
+
+@register_jitable
+def updates_held(A: np.ndarray, est: np.ndarray, t_s: float) -> bool:
+    """May the kernel run the autopilot's update at ``t_s`` itself (a tick when due, or nothing)? Not when
+    the update would need Python: past ``A_HELD_UNTIL`` without ticks, or holding where the land detector
+    could count (``sim.autopilot.Autopilot.held_until_s``)."""
+    ticks = int(A[A_TICKS])
+    if ticks == TICKS_NONE:
+        return t_s + 1e-12 < A[A_HELD_UNTIL]
+    if ticks == TICKS_HOLD:
+        return A[A_THRUST] >= A[A_DETECT_THRUST] or est[2] < A[A_DETECT_Z]
+    return True
 
 
 @njit(cache=True)

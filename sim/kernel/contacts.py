@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 from numba import njit
+from numba.extending import register_jitable
 
 from sim.kernel.layout import P_MASS, P_MAX_SUB, X_Q, X_W
 from sim.kernel.rotation import quat_to_rot
@@ -45,6 +46,13 @@ E_VIMP = 16  # normal approach speed at onset, m/s
 E_IMPULSE = 17  # integral of the normal force, N s
 E_OBS = 18  # obstacle index
 E_LEN = 19
+EPISODE_MERGE_GAP_S = 0.010  # contacts with one obstacle closer than this in time are one episode
+
+
+@register_jitable
+def episode_ends(E: np.ndarray, j: int, t_s: float) -> bool:
+    """Has obstacle ``j``'s contact episode ended by ``t_s`` (open, last touch more than the merge gap ago)?"""
+    return E[j, E_ACTIVE] > 0.0 and t_s - E[j, E_T_LAST] > EPISODE_MERGE_GAP_S
 
 
 @njit(cache=True, inline="always")

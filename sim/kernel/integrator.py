@@ -4,8 +4,9 @@
 motors (exact first-order lag, saturation) and the rigid body (``sim.kernel.vehicle``) with its
 contacts (``sim.kernel.contacts``), integrated by velocity-Verlet (leapfrog) sub-steps: symplectic
 for the position-dependent contact forces, so a stiff impact gains no energy; the rates' second half
-kick is implicit in the gyroscopic term. ``run_blocks`` runs blocks of them with the control vector
-held and writes the truth rows and the IMU integrals.
+kick is implicit in the gyroscopic term. ``run`` runs blocks of them with the control vector held,
+writes the truth rows and the IMU integrals, takes the IMU samples and the autopilot's estimates, and
+runs the autopilot's position loop between the blocks while nothing needs Python.
 
 The per-step outputs Y (``sim.kernel.layout.Y_*``) are the step's integrals (trapezoid over the sub-steps).
 """
@@ -16,8 +17,13 @@ import math
 
 import numpy as np
 from numba import njit
+from numba.extending import register_jitable
 
 from sim.kernel.autopilot import (
+    A_LAST_T,
+    A_NEXT_TICK,
+    A_PERIOD,
+    A_TICKS,
     ATT_SCRATCH_LEN,
     C_EST_Q,
     C_EST_W,
@@ -25,10 +31,15 @@ from sim.kernel.autopilot import (
     C_THRUST,
     MODE_IDLE,
     MODE_OFF,
+    TICKS_NONE,
     attitude_control,
     mix,
+    next_event_t,
+    position_tick,
+    tick_due,
+    updates_held,
 )
-from sim.kernel.contacts import substeps_needed
+from sim.kernel.contacts import episode_ends, substeps_needed
 from sim.kernel.layout import (
     P_MOTOR_LAG,
     P_OMEGA_MIN,
@@ -48,14 +59,27 @@ from sim.kernel.layout import (
     Y_MEXT_B,
     Y_NSUB,
 )
+from sim.kernel.noise import WINDOW_LEN, available, take, window_rows
 from sim.kernel.packing import unpack_model, unpack_state
 from sim.kernel.rotation import mat3_vec_into, noisy_quat, quat_integrate
-from sim.kernel.sensors import estimate, imu_sample
+from sim.kernel.sensors import (
+    EST_MAX_ROWS,
+    S_EST_ATT,
+    S_EST_RATE,
+    S_IMU_NOISY,
+    estimate,
+    estimate_plan,
+    imu_sample,
+    plan_rows,
+)
 from sim.kernel.vehicle import DERIV_SCRATCH_LEN, rigid_body_derivatives, specific_force_at_imu
 
-TAIL_IMU_SAMPLE = 16  # a block's tail: the IMU sample completes with this block
-TAIL_EST_PLAN = 15  # a block's tail: the estimate's draw plan (sim.kernel.sensors.EST_*)
 STEP_SCRATCH_LEN = 36  # floats of scratch a physics step needs besides the derivatives
+MAX_BLOCK_STEPS = 20  # steps in one block at most
+# stream numbers a block may take: the attitude loop's two rows per step and a window refill (the estimate's;
+# the IMU's)
+EST_NOISE_RESERVE = 6 * MAX_BLOCK_STEPS + WINDOW_LEN
+IMU_NOISE_RESERVE = WINDOW_LEN
 
 
 @njit(cache=True)
@@ -204,98 +228,153 @@ def step(
         _accumulate_half(Y, X, h, sf, fext, mext, fdrag, fcon)
 
 
-@njit(cache=True)
-def _steps_and_tail(P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, S, X, CS, E, C, f_app_ned,
-                    m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias, accel_bias, sample, est,
-                    t0, dt, nsteps, att_noise, rate_noise, truth, row0, cmd_hist, imu_noise, est_noise, tail,
-                    qe, R, R2, W) -> int:
-    """One block (see :func:`run_blocks`) on the unpacked views; returns the largest sub-step count."""
-    n = rotor_pos.shape[0]
-    inv = 1.0 / dt
-    max_sub = 1
-    for k in range(nsteps):
-        noisy_quat(X[X_Q : X_Q + 4], att_noise[k], qe)
-        for i in range(4):
-            C[C_EST_Q + i] = qe[i]
-        for i in range(3):
-            C[C_EST_W + i] = X[X_W + i] + gyro_bias[i] + rate_noise[k, i]
-        t = t0 + k * dt
-        step(P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, X, CS, E, C, f_app_ned, m_app_b, wind_ned,
-             t, dt, Y, omega_cmd, m_cmd_b, R, R2, W)
-        row = truth[row0 + k]
-        row[0] = t + dt
-        for i in range(13):
-            row[1 + i] = X[i]
-        for i in range(3):
-            row[14 + i] = Y[Y_FEXT_NED + i] * inv
-            row[17 + i] = Y[Y_MEXT_B + i] * inv
-            row[20 + i] = Y[Y_FDRAG_NED + i] * inv
-        for i in range(n):
-            row[23 + i] = X[X_ROT + i]
-            row[23 + n + i] = omega_cmd[i]
-            cmd_hist[k, i] = omega_cmd[i]
-        for i in range(3):
-            imu_acc[i] += Y[Y_DV_B + i]
-            imu_acc[3 + i] += Y[Y_DTHETA_B + i]
-        ns = int(Y[Y_NSUB])
-        if ns > max_sub:
-            max_sub = ns
-    if tail & TAIL_IMU_SAMPLE:
-        imu_sample(S, X, imu_acc, accel_bias, gyro_bias, imu_noise, sample)
-    estimate(S, X, gyro_bias, tail & TAIL_EST_PLAN, est_noise, est)
-    return max_sub
+@register_jitable
+def block_len(steps_per_sample: int, pending: int, i: int, dt: float, max_steps: int, wind_every: int,
+              next_event_t_s: float, next_action_t_s: float) -> int:
+    """Steps of the block that starts at step ``i`` (time ``i * dt``) with ``pending`` steps of the IMU sample
+    done: until the sample completes, the position loop's next event, the next scenario action, the next
+    wind update, at most ``max_steps`` and ``MAX_BLOCK_STEPS`` (the control vector is held in a block)."""
+    if max_steps <= 1 or steps_per_sample == 1:
+        return 1
+    t = i * dt
+    n = min(max_steps, MAX_BLOCK_STEPS, wind_every - i % wind_every)
+    n = min(n, max(1, math.ceil((next_event_t_s - t) / dt - 1e-9)))
+    if next_action_t_s < math.inf:
+        n = min(n, max(1, math.ceil((next_action_t_s - t) / dt - 1e-9)))
+    return max(1, min(steps_per_sample - pending, max(1, n)))
+
+
+@register_jitable
+def noise_for_block(est_src: np.ndarray, imu_src: np.ndarray) -> bool:
+    """Do the noise sources hold what any block can take (the attitude loop's noise of ``MAX_BLOCK_STEPS`` and a
+    window refill of each)?"""
+    return available(est_src) >= EST_NOISE_RESERVE and available(imu_src) >= IMU_NOISE_RESERVE
 
 
 @njit(cache=True)
-def run_blocks(
+def run(
     model: np.ndarray,
     state: np.ndarray,
-    step0: int,
-    dt: float,
-    block_steps: np.ndarray,
-    att_noise: np.ndarray,
-    rate_noise: np.ndarray,
+    ap: np.ndarray,
+    table: np.ndarray,
+    est_src: np.ndarray,
+    imu_src: np.ndarray,
     truth: np.ndarray,
     row0: int,
     cmd_hist: np.ndarray,
-    imu_noise: np.ndarray,
-    est_noise: np.ndarray,
-    tails: np.ndarray,
-    est_rows: int,
-) -> int:
-    """Blocks of physics steps back to back, the first starting at step ``step0`` (time ``step0 * dt``, as
-    the simulator counts it), with the control vector held: block ``b`` has ``block_steps[b]`` steps.
+    step0: int,
+    dt: float,
+    first_len: int,
+    max_steps: int,
+    max_blocks: int,
+    pending0: int,
+    steps_per_sample: int,
+    wind_every: int,
+    wind_gusts: bool,
+    next_action_t_s: float,
+) -> tuple[int, int, int, int]:
+    """Blocks of physics steps back to back from step ``step0`` (time ``step0 * dt``, as the simulator counts
+    it), the first of ``first_len`` steps (the simulator ran the autopilot's update before it), at most
+    ``max_blocks`` blocks and ``max_steps`` steps. Returns the steps and blocks run, the largest sub-step
+    count used and the sub-steps run.
 
     Within a block the control vector is held except the attitude loop's inputs: the autopilot's attitude
-    and rate estimates are the truth plus the given noise at every step (``att_noise``, ``rate_noise``: one
-    row per step, the blocks' rows one after the other). ``model`` and ``state`` are the packed arrays of
-    ``sim.kernel.packing``. Writes one truth row per step (``truth[row0 + k]``), adds the IMU integrals to
-    the state's IMU accumulator and the commanded rotor speeds to ``cmd_hist``. At the end of block ``b``,
-    with ``TAIL_IMU_SAMPLE`` in ``tails[b]``, the IMU sample into the state's sample (4 rows of
-    ``imu_noise`` per sample taken), and always the autopilot's estimate with the draw plan in the low
-    bits of ``tails[b]`` (``sim.kernel.sensors.EST_*``; ``est_rows`` rows of ``est_noise`` per block). The
-    state keeps the last sample and estimate. Returns the largest sub-step count used."""
+    and rate estimates are the truth plus noise at every step, from ``est_src`` (``sim.kernel.noise``). At the
+    end of a block the IMU sample when it completes (``pending0``: steps of it done before the call; its
+    noise from ``imu_src``) and always the autopilot's estimate (its noise from ``est_src``'s window), into
+    the state. Before each later block the autopilot's update runs here (``ap``: ``sim.kernel.autopilot.A_*``;
+    a position-loop tick when due, the reference from the waypoint ``table``), or the call ends where Python
+    has something to do: an update that needs it (``updates_held``), a wind update with gusts (every
+    ``wind_every`` steps), a scenario action (at ``next_action_t_s``), a contact episode that ends, noise
+    running low. ``model`` and ``state`` are the packed arrays of ``sim.kernel.packing``. Writes one truth row
+    per step (``truth[row0 + k]``) and, while it has rows, the commanded rotor speeds to ``cmd_hist``."""
     P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, S = unpack_model(model)
     (X, CS, E, C, f_app_ned, m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias, accel_bias, sample,
      est) = unpack_state(model, state)
+    n = rotor_pos.shape[0]
     qe = np.empty(4)
+    att = np.zeros(3)
+    est_rows = np.zeros((EST_MAX_ROWS, 3))
+    imu_rows = np.zeros((4, 3))
     R = np.empty((3, 3))
     R2 = np.empty((3, 3))
     W = np.empty(step_scratch_len(Minv.shape[0]))
+    att_sigma = S[S_EST_ATT]
+    rate_sigma = S[S_EST_RATE]
+    imu_noisy = S[S_IMU_NOISY] > 0.0
+    ticks = int(ap[A_TICKS])
+    inv = 1.0 / dt
     max_sub = 1
-    k0 = 0
-    i_imu = 0
-    for b in range(block_steps.shape[0]):
-        nb = block_steps[b]
-        tail = tails[b]
-        ni = 4 if tail & TAIL_IMU_SAMPLE else 0
-        ms = _steps_and_tail(P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, S, X, CS, E, C, f_app_ned,
-                             m_app_b, wind_ned, Y, omega_cmd, m_cmd_b, imu_acc, gyro_bias, accel_bias, sample, est,
-                             (step0 + k0) * dt, dt, nb, att_noise[k0 : k0 + nb], rate_noise[k0 : k0 + nb], truth,
-                             row0 + k0, cmd_hist[k0 : k0 + nb], imu_noise[i_imu : i_imu + ni],
-                             est_noise[b * est_rows : (b + 1) * est_rows], tail, qe, R, R2, W)
-        if ms > max_sub:
-            max_sub = ms
-        k0 += nb
-        i_imu += ni
-    return max_sub
+    total_sub = 0
+    k = 0
+    b = 0
+    pending = pending0
+    while b < max_blocks and k < max_steps:
+        i = step0 + k
+        t0 = i * dt
+        nb = first_len
+        if b > 0:
+            # would Python have anything to do at this block's start?
+            if wind_gusts and i % wind_every == 0:
+                break
+            if next_action_t_s <= t0 + 1e-12:
+                break
+            ends = False
+            for j in range(E.shape[0]):
+                ends = ends or episode_ends(E, j, t0)
+            if ends or not noise_for_block(est_src, imu_src) or not updates_held(ap, est, t0):
+                break
+            # the autopilot's update at t0
+            ap[A_LAST_T] = t0
+            if ticks != TICKS_NONE and tick_due(ap[A_NEXT_TICK], t0):
+                position_tick(ap, C, table, est, t0)
+            nb = block_len(steps_per_sample, pending, i, dt, max_steps - k, wind_every,
+                           next_event_t(ap[A_NEXT_TICK], ap[A_PERIOD], t0), next_action_t_s)
+        plan = estimate_plan(S, gyro_bias)
+        # the attitude loop's noise for the block: its attitude rows, then its rate rows
+        za = take(est_src, 3 * nb if att_sigma != 0.0 else 0)
+        zr = take(est_src, 3 * nb if rate_sigma != 0.0 else 0)
+        for s in range(nb):
+            if att_sigma != 0.0:
+                for a in range(3):
+                    att[a] = za[3 * s + a] * att_sigma
+            noisy_quat(X[X_Q : X_Q + 4], att, qe)
+            for a in range(4):
+                C[C_EST_Q + a] = qe[a]
+            for a in range(3):
+                C[C_EST_W + a] = X[X_W + a] + gyro_bias[a] + (zr[3 * s + a] * rate_sigma if rate_sigma != 0.0 else 0.0)
+            t = t0 + s * dt
+            step(P, inertia, inertia_inv, rotor_pos, spin, Minv, pts, O, X, CS, E, C, f_app_ned, m_app_b, wind_ned,
+                 t, dt, Y, omega_cmd, m_cmd_b, R, R2, W)
+            row = truth[row0 + k + s]
+            row[0] = t + dt
+            for a in range(13):
+                row[1 + a] = X[a]
+            for a in range(3):
+                row[14 + a] = Y[Y_FEXT_NED + a] * inv
+                row[17 + a] = Y[Y_MEXT_B + a] * inv
+                row[20 + a] = Y[Y_FDRAG_NED + a] * inv
+            for a in range(n):
+                row[23 + a] = X[X_ROT + a]
+                row[23 + n + a] = omega_cmd[a]
+            if k + s < cmd_hist.shape[0]:
+                for a in range(n):
+                    cmd_hist[k + s, a] = omega_cmd[a]
+            for a in range(3):
+                imu_acc[a] += Y[Y_DV_B + a]
+                imu_acc[3 + a] += Y[Y_DTHETA_B + a]
+            ns = int(Y[Y_NSUB])
+            total_sub += ns
+            if ns > max_sub:
+                max_sub = ns
+        pending += nb
+        if pending >= steps_per_sample:
+            pending = 0
+            if imu_noisy:
+                window_rows(imu_src, 4, imu_rows)
+            imu_sample(S, X, imu_acc, accel_bias, gyro_bias, imu_rows, sample)
+        window_rows(est_src, plan_rows(plan), est_rows)
+        estimate(S, X, gyro_bias, plan, est_rows, est)
+        k += nb
+        b += 1
+    return k, b, max_sub, total_sub

@@ -1,7 +1,7 @@
 """The sensors' arithmetic, compiled: the IMU sample at the end of its interval (averages of the kernel's
 integrals plus turn-on bias, white noise and the bias random walk) and the autopilot's state estimate
 (the truth plus white noise, the attitude as a small body-frame rotation). ``sim.sensors`` holds the
-models (profiles, sigmas, the pre-drawn noise); ``integrator.run_blocks`` calls these at the end of a block, so a
+models (profiles, sigmas, the noise sources); ``integrator.run`` calls these at the end of a block, so a
 block costs one compiled call.
 
 Sensor constants are a block of the packed model (``S_*``), their outputs part of the packed state.
@@ -28,7 +28,8 @@ S_EST_POS = 16  # position noise sigma, m
 S_EST_VEL = 17  # velocity noise sigma, m/s
 S_EST_ATT_HALF = 18  # half the attitude noise sigma, rad
 S_EST_RATE = 19  # rate noise sigma, rad/s
-S_LEN = 20
+S_EST_ATT = 20  # attitude noise sigma, rad (the attitude loop's small rotation per step)
+S_LEN = 21
 
 ROTOR_SPINNING_RAD_S = 1.0  # above this the first rotor counts as spinning (vibration noise on)
 
@@ -37,6 +38,27 @@ EST_POS = 1
 EST_VEL = 2
 EST_ATT = 4
 EST_RATES = 8
+EST_MAX_ROWS = 4  # rows of noise an estimate takes at most
+
+
+@register_jitable
+def estimate_plan(S: np.ndarray, gyro_bias: np.ndarray) -> int:
+    """Which parts of the next estimate take a row of noise (``EST_*``): those with a nonzero sigma; the rates
+    also when the gyro has a bias (which they then carry)."""
+    plan = EST_POS if S[S_EST_POS] != 0.0 else 0
+    if S[S_EST_VEL] != 0.0:
+        plan |= EST_VEL
+    if S[S_EST_ATT] != 0.0:
+        plan |= EST_ATT
+    if S[S_EST_RATE] != 0.0 or gyro_bias[0] != 0.0 or gyro_bias[1] != 0.0 or gyro_bias[2] != 0.0:
+        plan |= EST_RATES
+    return plan
+
+
+@register_jitable
+def plan_rows(plan: int) -> int:
+    """Rows of noise an estimate with draw plan ``plan`` takes."""
+    return (plan & EST_POS) + ((plan & EST_VEL) >> 1) + ((plan & EST_ATT) >> 2) + ((plan & EST_RATES) >> 3)
 
 
 @njit(cache=True)

@@ -57,43 +57,69 @@ def test_two_runs_with_one_seed_are_identical(name: str, duration_s: float) -> N
         assert other == first
 
 
-def _run(sc: Scenario, listen: bool, duration_s: float) -> tuple[bytes, bytes, int]:
+def _run(sc: Scenario, listen: bool, duration_s: float) -> tuple[bytes, bytes, int, int]:
+    """The truth, the estimate and the kernel state after ``duration_s``; compiled calls that ran several
+    blocks, and the most steps one call ran."""
     sim = Simulator(sc)
     if listen:
         sim.imu_listeners.append(lambda s: None)  # someone at every IMU sample: block by block
     calls = 0
-    real = integrator.run_blocks
+    longest = 0
+    real = integrator.run
 
     def counted(*args):  # type: ignore[no-untyped-def]
-        nonlocal calls
-        calls += len(args[4]) > 1  # block_steps: several blocks held together in this call
-        return real(*args)
+        nonlocal calls, longest
+        r = real(*args)
+        calls += r[1] > 1  # several blocks run in this call
+        longest = max(longest, r[0])
+        return r
 
-    integrator.run_blocks = counted
+    integrator.run = counted
     try:
         sim.run(duration_s)
     finally:
-        integrator.run_blocks = real
+        integrator.run = real
     assert sim.truth is not None
     est = sim.est
+    ap = sim.autopilot
     return (sim.truth.data.tobytes(),
-            b"".join(a.tobytes() for a in (est.pos_ned, est.vel_ned, est.q_ned_b, est.rates_b, sim.state)), calls)
+            b"".join(a.tobytes() for a in (est.pos_ned, est.vel_ned, est.q_ned_b, est.rates_b, sim.state, ap.r_d,
+                                           ap.v_d, ap.a_d)) + repr((ap.yaw_d, ap.mode, ap.armed, ap.landed)).encode(),
+            calls, longest)
+
+
+def _wall_flight(imu_hz: float) -> Scenario:
+    return scenario(duration_s=4.0, imu={"profile": "icm42688", "rate_hz": imu_hz},
+                    reference={"waypoints": [{"t_s": 0.0, "pos_ned_m": [0.0, 0.0, -1.0]},
+                                             {"t_s": 1.0, "pos_ned_m": [0.0, 0.0, -1.0]},
+                                             {"t_s": 3.0, "pos_ned_m": [2.0, 0.0, -1.0]}]},
+                    obstacles=[{"name": "wall", "type": "plane", "point_ned_m": [1.0, 0.0, 0.0],
+                                "normal_ned": [-1.0, 0.0, 0.0], "material": "polycarbonate"}])
 
 
 @pytest.mark.parametrize("imu_hz", [1000.0, 250.0])
-def test_blocks_held_together_run_as_block_by_block(imu_hz: float) -> None:
-    # GIVEN a hover with a noisy IMU and estimate, then a flight into a wall (contact episodes)
-    sc = scenario(duration_s=4.0, imu={"profile": "icm42688", "rate_hz": imu_hz},
-                  reference={"waypoints": [{"t_s": 0.0, "pos_ned_m": [0.0, 0.0, -1.0]},
-                                           {"t_s": 1.0, "pos_ned_m": [0.0, 0.0, -1.0]},
-                                           {"t_s": 3.0, "pos_ned_m": [2.0, 0.0, -1.0]}]},
-                  obstacles=[{"name": "wall", "type": "plane", "point_ned_m": [1.0, 0.0, 0.0],
-                              "normal_ned": [-1.0, 0.0, 0.0], "material": "polycarbonate"}])
-    # WHEN it runs headless (blocks between autopilot events in one call) and with an IMU listener
+def test_headless_calls_run_as_block_by_block(imu_hz: float) -> None:
+    # GIVEN a hover in MISSION with a noisy IMU and estimate, then a flight into a wall (contact episodes)
+    sc = _wall_flight(imu_hz)
+    # WHEN it runs headless (the kernel runs the position loop's ticks between its blocks) and with an IMU
+    # listener (one block per call, the autopilot in Python at every block)
     headless = _run(sc, listen=False, duration_s=4.0)
     listened = _run(sc, listen=True, duration_s=4.0)
-    # THEN the truth, the estimate and the whole kernel state are the same bytes
+    # THEN the truth, the estimate, the whole kernel state and the autopilot's reference are the same bytes
     assert headless[:2] == listened[:2]
     assert listened[2] == 0
-    if imu_hz == 1000.0:  # at 1 kHz the samples between two position-loop ticks were run together
-        assert headless[2] > 100
+    # AND headless calls ran through many position-loop ticks (4 steps apart at 250 Hz)
+    assert headless[2] > 1
+    assert headless[3] > 100
+
+
+@pytest.mark.parametrize("name", ["takeoff-land", "wall-noisy"])
+def test_hold_take_off_and_landing_run_as_block_by_block(name: str) -> None:
+    # GIVEN a take-off, HOLD near the ground and a landing (the land detector counts), or HOLD against a
+    # wall with a noisy IMU
+    sc = load_scenario(name)
+    # WHEN it runs headless and block by block, THEN the outputs are the same bytes
+    headless = _run(sc, listen=False, duration_s=min(sc.duration_s, 9.0))
+    listened = _run(sc, listen=True, duration_s=min(sc.duration_s, 9.0))
+    assert headless[:2] == listened[:2]
+    assert headless[3] > 100  # the hovers ran in long calls

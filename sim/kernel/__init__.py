@@ -17,16 +17,46 @@ numba's cache checks only the file a function is written in, not the files of th
 a cached ``integrator.run`` would keep an old ``contacts.contact_forces`` compiled into it. So on
 import the sources of this package are hashed together; when the hash differs from the one recorded
 beside the cache, every kernel function's cache is flushed and compiles afresh once (~20 s).
+
+numba's CPU target, when it first loads (the first cached kernel call), imports ``numba.np.arraymath``,
+whose module-level check for a BLAS imports scipy.linalg: 0.2-0.3 s of the simulator's start-up, for a
+kernel that calls no BLAS. So that one check is answered here, before the kernel loads, by whether scipy
+can be found at all (without importing it): ``numba.np.linalg.ensure_blas`` is swapped for that test while
+``numba.np.arraymath`` is imported, then put back, so numba's linear algebra, when anything compiles it
+later, checks scipy for real.
 """
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
+import importlib.util
+import sys
 from pathlib import Path
 from types import ModuleType
 
-from sim.kernel import autopilot, contacts, integrator, layout, noise, packing, reference, rotation, sensors, vehicle
+
+def _import_numba_arraymath_without_scipy_linalg() -> None:
+    if "numba.np.arraymath" in sys.modules:
+        return
+    import numba.np.linalg as numba_linalg
+
+    real = numba_linalg.ensure_blas
+
+    def scipy_found() -> None:
+        if importlib.util.find_spec("scipy") is None:
+            raise ImportError("scipy is required for numba's linear algebra")
+
+    numba_linalg.ensure_blas = scipy_found
+    try:
+        import numba.np.arraymath  # noqa: F401
+    finally:
+        numba_linalg.ensure_blas = real
+
+
+_import_numba_arraymath_without_scipy_linalg()
+
+from sim.kernel import autopilot, contacts, integrator, layout, noise, packing, reference, rotation, sensors, vehicle  # noqa: E402
 
 _HERE = Path(__file__).resolve().parent
 _STAMP_NAME = "kernel-sources.sha256"

@@ -1,11 +1,43 @@
-"""Quaternion and rotation helpers of the compiled kernel (plain loops, no BLAS)."""
+"""Quaternion and rotation helpers of the compiled kernel (plain loops, no BLAS), and a fused multiply-add."""
 
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import intrinsic, overload, register_jitable
+
+
+def fma(a: float, b: float, c: float) -> float:
+    """``a * b + c`` rounded once (IEEE fused multiply-add), whatever the CPU: exact rational arithmetic in
+    Python (``math.fma`` arrived in Python 3.13), LLVM's ``llvm.fma`` compiled."""
+    return float(Fraction(a) * Fraction(b) + Fraction(c))
+
+
+@intrinsic
+def _llvm_fma(typingctx, a, b, c):  # type: ignore[no-untyped-def]
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        return builder.fma(*args)
+
+    return sig, codegen
+
+
+@overload(fma)
+def _fma_compiled(a, b, c):  # type: ignore[no-untyped-def]
+    return lambda a, b, c: _llvm_fma(float(a), float(b), float(c))
+
+
+@register_jitable
+def sum_squares4(r: np.ndarray) -> float:
+    """``r . r`` for four entries, accumulated with fused multiply-adds in order: the sum OpenBLAS's ``ddot``
+    (numpy's and scipy's) forms for so short a vector on an FMA-capable x86-64, as the estimate's
+    normalisation always used; here without a BLAS call, so the kernel needs no BLAS (numba then starts
+    without scipy.linalg, see ``sim.kernel``) and the sum is the same on every CPU."""
+    return fma(r[3], r[3], fma(r[2], r[2], fma(r[1], r[1], r[0] * r[0])))
 
 
 @njit(cache=True, inline="always")

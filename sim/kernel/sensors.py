@@ -16,6 +16,7 @@ from numba import njit
 from numba.extending import register_jitable
 
 from sim.kernel.layout import X_ROT
+from sim.kernel.rotation import sum_squares4
 
 # ---- sensor constants in the model
 S_IMU_PERIOD = 0  # s
@@ -92,7 +93,7 @@ def estimate(S: np.ndarray, X: np.ndarray, gyro_bias: np.ndarray, plan: int, noi
     """The autopilot's estimate of position, velocity, attitude and rates into ``out13`` (X's layout).
     ``plan``: the ``EST_*`` parts that take a row of ``noise`` (in that order); the others are the truth
     (the rates with the gyro bias when they draw). Compiled into the kernel's block; the simulator's first
-    estimate runs it as Python (the same arithmetic: numpy's norm is the same BLAS dot)."""
+    estimate runs it as Python (the same arithmetic)."""
     k = 0
     if plan & EST_POS:
         for i in range(3):
@@ -116,12 +117,12 @@ def estimate(S: np.ndarray, X: np.ndarray, gyro_bias: np.ndarray, plan: int, noi
         k += 1
         w, x, y, z = X[6], X[7], X[8], X[9]
         r = out13[6:10]
-        # q ⊗ [1, e] (small body-frame rotation), renormalised (np.dot: the same sum as numpy's norm)
+        # q ⊗ [1, e] (small body-frame rotation), renormalised
         r[0] = w - x * e0 - y * e1 - z * e2
         r[1] = x + w * e0 + y * e2 - z * e1
         r[2] = y + w * e1 - x * e2 + z * e0
         r[3] = z + w * e2 + x * e1 - y * e0
-        nrm = math.sqrt(np.dot(r, r))
+        nrm = math.sqrt(sum_squares4(r))
         for i in range(4):
             r[i] = r[i] / nrm
     else:

@@ -34,6 +34,9 @@ from sim.wind import WindModel
 log = logging.getLogger(__name__)
 
 WIND_RATE_HZ = 100.0
+# added to the contact points' reach when a plane is skipped as out of it: far more than the rounding of a
+# point's distance (~1e-16 of the positions), far less than any penetration
+CONTACT_REACH_MARGIN_M = 1e-6
 MAX_CALL_STEPS = 2000  # steps one compiled call runs at most when nothing needs Python in between
 
 
@@ -84,6 +87,7 @@ class Simulator:
         A = np.vstack([-B[2], B[3], B[4], B[5]]) * 1.0  # [T, m_x, m_y, m_z] = A u
         self.Minv = np.ascontiguousarray(np.linalg.pinv(A))
         self.pts = np.ascontiguousarray(v.contact_points_b, dtype=float)
+        P[layout.P_REACH] = float(np.linalg.norm(self.pts, axis=1).max(initial=0.0)) + CONTACT_REACH_MARGIN_M
 
         # ---- world: ground first, then the scenario's obstacles
         self.obstacle_names = ["ground"]

@@ -17,7 +17,7 @@ import numpy as np
 from numba import njit
 from numba.extending import register_jitable
 
-from sim.kernel.layout import P_MASS, P_MAX_SUB, X_Q, X_W
+from sim.kernel.layout import P_MASS, P_MAX_SUB, P_REACH, X_Q, X_W
 from sim.kernel.rotation import quat_to_rot
 
 # ---- obstacle rows O
@@ -84,15 +84,25 @@ def contact_forces(
     f_ned: np.ndarray,
     m_b: np.ndarray,
 ) -> None:
-    """Sum of contact forces (NED) and torques (body) over all points and obstacles."""
+    """Sum of contact forces (NED) and torques (body) over all points and obstacles (``P_REACH``: how far the
+    contact points reach from the CoM, so that a plane out of reach costs one distance)."""
     f_ned[:] = 0.0
     m_b[:] = 0.0
     npts = pts.shape[0]
     nobs = O.shape[0]
     m_share = P[P_MASS] / 4.0
+    reach = P[P_REACH]
     for j in range(nobs):
         touching = False
         fn_total = 0.0
+        if int(O[j, O_TYPE]) == 0:
+            # a plane farther from the CoM than any contact point reaches: no point penetrates it
+            com = (X[0] - O[j, 1]) * O[j, O_N] + (X[1] - O[j, 2]) * O[j, O_N + 1] + (X[2] - O[j, 3]) * O[j, O_N + 2]
+            if com > reach:
+                if update:
+                    for i in range(npts):
+                        CS[i, j, 0] = 0.0
+                continue
         for i in range(npts):
             rb = pts[i]
             # point position and velocity, NED

@@ -22,7 +22,8 @@ P_ATT_C = 14
 P_KW = 15  # 15, 16, 17
 P_IMU = 18  # 18, 19, 20
 P_MAX_SUB = 21
-P_LEN = 22
+P_REACH = 22  # farthest contact point from the CoM, plus a margin for rounding, m
+P_LEN = 23
 
 # ---- state vector X: position, velocity (NED), quaternion body->NED, body rates, rotor speeds
 X_POS = 0

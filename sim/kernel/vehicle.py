@@ -130,9 +130,8 @@ def rigid_body_derivatives(
 def specific_force_at_imu(
     P: np.ndarray, X: np.ndarray, acc_ned: np.ndarray, wdot_b: np.ndarray, out_b: np.ndarray, R: np.ndarray
 ) -> None:
-    """Accelerometer reading at the IMU's lever arm r: R^T (r'' - g e3) + w' x r + w x (w x r); ``R``: 3x3
-    scratch."""
-    quat_to_rot(X[X_Q : X_Q + 4], R)
+    """Accelerometer reading at the IMU's lever arm r: R^T (r'' - g e3) + w' x r + w x (w x r); ``R``: the
+    body-to-NED rotation of ``X``'s attitude (what :func:`rigid_body_derivatives` left in its scratch)."""
     ax, ay, az = acc_ned[0], acc_ned[1], acc_ned[2] - P[P_G]
     for a in range(3):
         out_b[a] = R[0, a] * ax + R[1, a] * ay + R[2, a] * az

@@ -326,10 +326,11 @@ class Autopilot:
             return math.inf
         if self.mode not in (FlightMode.HOLD, FlightMode.POSITION, FlightMode.MISSION, FlightMode.LAND):
             return -math.inf
+        # in LAND the detector counts whatever the thrust: only the height keeps it idle
+        thrust_n = -math.inf if self.mode is FlightMode.LAND else self._thrust_n
         detector_idle = (self.mode is FlightMode.MISSION  # not one of the land detector's modes
-                         or (self.mode is not FlightMode.LAND
-                             and self._thrust_n >= LAND_DETECT_THRUST_FRAC * self._weight_n)
-                         or est.pos_ned[2] < self._detector_clear_z())
+                         or kernel.land_detector_idle(thrust_n, LAND_DETECT_THRUST_FRAC * self._weight_n,
+                                                      float(est.pos_ned[2]), self._detector_clear_z()))
         return self._next_pos_t if detector_idle else -math.inf  # update() ticks at t + 1e-12 >= _next_pos_t
 
     def _detector_clear_z(self) -> float:

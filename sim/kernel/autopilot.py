@@ -204,6 +204,13 @@ def position_tick(A: np.ndarray, C: np.ndarray, table: np.ndarray, est: np.ndarr
 
 
 @register_jitable
+def land_detector_idle(thrust_n: float, detect_thrust_n: float, z_ned_m: float, clear_z_ned_m: float) -> bool:
+    """Can the land detector not start counting before the next update: the commanded thrust at or above its
+    threshold, or the estimate clear above the ground (NED z below ``clear_z_ned_m``)?"""
+    return thrust_n >= detect_thrust_n or z_ned_m < clear_z_ned_m
+
+
+@register_jitable
 def updates_held(A: np.ndarray, est: np.ndarray, t_s: float) -> bool:
     """May the kernel run the autopilot's update at ``t_s`` itself (a tick when due, or nothing)? Not when
     the update would need Python: past ``A_HELD_UNTIL`` without ticks, or holding where the land detector
@@ -212,7 +219,7 @@ def updates_held(A: np.ndarray, est: np.ndarray, t_s: float) -> bool:
     if ticks == TICKS_NONE:
         return t_s + 1e-12 < A[A_HELD_UNTIL]
     if ticks == TICKS_HOLD:
-        return A[A_THRUST] >= A[A_DETECT_THRUST] or est[2] < A[A_DETECT_Z]
+        return land_detector_idle(A[A_THRUST], A[A_DETECT_THRUST], est[2], A[A_DETECT_Z])
     return True
 
 

@@ -41,7 +41,9 @@ def _import_numba_arraymath_without_scipy_linalg() -> None:
         return
     import numba.np.linalg as numba_linalg
 
-    real = numba_linalg.ensure_blas
+    real = getattr(numba_linalg, "ensure_blas", None)
+    if real is None:  # another numba: its own start, whatever it imports
+        return
 
     def scipy_found() -> None:
         if importlib.util.find_spec("scipy") is None:

@@ -1,12 +1,13 @@
 """Same seed, same run: everything the simulator emits is a function of the scenario and the seed.
 
 The kernel runs blocks of physics steps in one compiled call, with the IMU sample and the autopilot's
-estimate computed at the block's end from pre-drawn noise; these tests compare two runs bit for bit —
-the truth rows, every IMU sample, the contact episodes, the autopilot's last estimate — and check that
-another seed changes them; and that a headless run, where the blocks between two autopilot events run
-in one compiled call, gives the same bytes as stepping block by block (an IMU listener forces that).
-(The shipped scenarios' outputs before and after the kernel was split and packed were compared the same
-way, once, by hand: ``companion sim --scenario wall --truth DIR --seed 1``.)
+estimate computed at the block's end from noise drawn ahead (``sim.kernel.noise``); these tests compare two
+runs bit for bit — the truth rows, every IMU sample, the contact episodes, the autopilot's last estimate —
+and check that another seed changes them; and that a headless run, where one compiled call runs on through
+IMU samples and the autopilot's position-loop ticks (in the kernel), gives the same bytes as stepping
+block by block with the autopilot in Python (an IMU listener forces that): in a mission, in HOLD, through a
+take-off and a landing. (The shipped scenarios' outputs before and after each kernel change were also
+compared by hash against the tree before it: ``companion sim --scenario NAME --truth DIR --seed N``.)
 """
 
 from __future__ import annotations

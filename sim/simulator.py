@@ -37,7 +37,7 @@ WIND_RATE_HZ = 100.0
 # added to the contact points' reach when a plane is skipped as out of it: far more than the rounding of a
 # point's distance (~1e-16 of the positions), far less than any penetration
 CONTACT_REACH_MARGIN_M = 1e-6
-MAX_CALL_STEPS = 2000  # steps one compiled call runs at most when nothing needs Python in between
+MAX_CALL_STEPS = 2000  # one compiled call starts no block after this many steps (nothing needing Python)
 
 
 @dataclass(frozen=True, slots=True)
@@ -341,7 +341,6 @@ class Simulator:
         chained = (max_steps > n and not (self.imu_listeners or self.step_listeners or self.pre_step_hooks
                                           or self.scenario.applied))
         if chained:
-            max_steps = min(max_steps, MAX_CALL_STEPS)
             ap.kernel_ticks(self.est)
         else:
             max_steps = n
@@ -349,11 +348,12 @@ class Simulator:
         imu = self.imu
         em.noise.ensure(integrator.EST_NOISE_RESERVE)
         imu.noise.ensure(integrator.IMU_NOISE_RESERVE)
-        rows, row0, cmd = self._block_buffers(max_steps)
+        # a call starts no block after MAX_CALL_STEPS, and its last block may run MAX_BLOCK_STEPS past it
+        rows, row0, cmd = self._block_buffers(min(max_steps, MAX_CALL_STEPS + integrator.MAX_BLOCK_STEPS))
         steps, blocks, max_sub, _ = integrator.run(
             self.model, self.state, ap.kernel_state, self.trajectory.table, em.noise.src, imu.noise.src, rows, row0,
-            cmd, self.step_index, self.dt_s, n, max_steps, MAX_CALL_STEPS if chained else 1, imu.pending_steps,
-            imu.steps_per_sample, self._wind_every, self.wind.enabled, self._next_action_t())
+            cmd, self.step_index, self.dt_s, n, max_steps, MAX_CALL_STEPS if chained else 1, MAX_CALL_STEPS,
+            imu.pending_steps, imu.steps_per_sample, self._wind_every, self.wind.enabled, self._next_action_t())
         self.step_index += steps
         if self.truth is not None:
             self.truth.commit(steps)

@@ -267,6 +267,7 @@ def run(
     first_len: int,
     max_steps: int,
     max_blocks: int,
+    soft_max_steps: int,
     pending0: int,
     steps_per_sample: int,
     wind_every: int,
@@ -275,8 +276,9 @@ def run(
 ) -> tuple[int, int, int, int]:
     """Blocks of physics steps back to back from step ``step0`` (time ``step0 * dt``, as the simulator counts
     it), the first of ``first_len`` steps (the simulator ran the autopilot's update before it), at most
-    ``max_blocks`` blocks and ``max_steps`` steps. Returns the steps and blocks run, the largest sub-step
-    count used and the sub-steps run.
+    ``max_blocks`` blocks and ``max_steps`` steps, and no block started after ``soft_max_steps`` (a bound on
+    one call that, unlike ``max_steps``, shortens no block: the blocks are those of stepping block by
+    block). Returns the steps and blocks run, the largest sub-step count used and the sub-steps run.
 
     Within a block the control vector is held except the attitude loop's inputs: the autopilot's attitude
     and rate estimates are the truth plus noise at every step, from ``est_src`` (``sim.kernel.noise``). At the
@@ -309,7 +311,7 @@ def run(
     k = 0
     b = 0
     pending = pending0
-    while b < max_blocks and k < max_steps:
+    while b < max_blocks and k < max_steps and (b == 0 or k < soft_max_steps):
         i = step0 + k
         t0 = i * dt
         nb = first_len

@@ -77,7 +77,8 @@ def _run(sc: Scenario, listen: bool, duration_s: float) -> tuple[bytes, bytes, i
 
     integrator.run = counted
     try:
-        sim.run(duration_s)
+        sim.step()  # as run_headless does: later calls then start one step into an IMU sample
+        sim.run(duration_s - sim.dt_s)
     finally:
         integrator.run = real
     assert sim.truth is not None
@@ -114,10 +115,10 @@ def test_headless_calls_run_as_block_by_block(imu_hz: float) -> None:
     assert headless[3] > 100
 
 
-@pytest.mark.parametrize("name", ["takeoff-land", "wall-noisy"])
+@pytest.mark.parametrize("name", ["takeoff-land", "wall-noisy", "wall-foam"])
 def test_hold_take_off_and_landing_run_as_block_by_block(name: str) -> None:
-    # GIVEN a take-off, HOLD near the ground and a landing (the land detector counts), or HOLD against a
-    # wall with a noisy IMU
+    # GIVEN a take-off, HOLD near the ground and a landing (the land detector counts), or a mission into a
+    # wall with a noisy 250 Hz IMU (calls of up to 2000 steps that must not cut an IMU sample's block short)
     sc = load_scenario(name)
     # WHEN it runs headless and block by block, THEN the outputs are the same bytes
     headless = _run(sc, listen=False, duration_s=min(sc.duration_s, 9.0))

@@ -22,8 +22,9 @@ P_ATT_C = 14
 P_KW = 15  # 15, 16, 17
 P_IMU = 18  # 18, 19, 20
 P_MAX_SUB = 21
-P_CP = 22  # 22, 23, 24: where the aerodynamic force acts (body, m)
-P_LEN = 25
+P_REACH = 22  # farthest contact point from the CoM, plus a margin for rounding, m
+P_CP = 23  # 23, 24, 25: where the aerodynamic force acts (body, m)
+P_LEN = 26
 
 # ---- state vector X: position, velocity (NED), quaternion body->NED, body rates, rotor speeds
 X_POS = 0

@@ -1,7 +1,7 @@
 """The sensors' arithmetic, compiled: the IMU sample at the end of its interval (averages of the kernel's
 integrals plus turn-on bias, white noise and the bias random walk) and the autopilot's state estimate
 (the truth plus white noise, the attitude as a small body-frame rotation). ``sim.sensors`` holds the
-models (profiles, sigmas, the pre-drawn noise); ``integrator.run_blocks`` calls these at the end of a block, so a
+models (profiles, sigmas, the noise sources); ``integrator.run`` calls these at the end of a block, so a
 block costs one compiled call.
 
 Sensor constants are a block of the packed model (``S_*``), their outputs part of the packed state.
@@ -16,6 +16,7 @@ from numba import njit
 from numba.extending import register_jitable
 
 from sim.kernel.layout import X_ROT
+from sim.kernel.rotation import sum_squares4
 
 # ---- sensor constants in the model
 S_IMU_PERIOD = 0  # s
@@ -28,7 +29,8 @@ S_EST_POS = 16  # position noise sigma, m
 S_EST_VEL = 17  # velocity noise sigma, m/s
 S_EST_ATT_HALF = 18  # half the attitude noise sigma, rad
 S_EST_RATE = 19  # rate noise sigma, rad/s
-S_LEN = 20
+S_EST_ATT = 20  # attitude noise sigma, rad (the attitude loop's small rotation per step)
+S_LEN = 21
 
 ROTOR_SPINNING_RAD_S = 1.0  # above this the first rotor counts as spinning (vibration noise on)
 
@@ -37,6 +39,27 @@ EST_POS = 1
 EST_VEL = 2
 EST_ATT = 4
 EST_RATES = 8
+EST_MAX_ROWS = 4  # rows of noise an estimate takes at most
+
+
+@register_jitable
+def estimate_plan(S: np.ndarray, gyro_bias: np.ndarray) -> int:
+    """Which parts of the next estimate take a row of noise (``EST_*``): those with a nonzero sigma; the rates
+    also when the gyro has a bias (which they then carry)."""
+    plan = EST_POS if S[S_EST_POS] != 0.0 else 0
+    if S[S_EST_VEL] != 0.0:
+        plan |= EST_VEL
+    if S[S_EST_ATT] != 0.0:
+        plan |= EST_ATT
+    if S[S_EST_RATE] != 0.0 or gyro_bias[0] != 0.0 or gyro_bias[1] != 0.0 or gyro_bias[2] != 0.0:
+        plan |= EST_RATES
+    return plan
+
+
+@register_jitable
+def plan_rows(plan: int) -> int:
+    """Rows of noise an estimate with draw plan ``plan`` takes."""
+    return (plan & EST_POS) + ((plan & EST_VEL) >> 1) + ((plan & EST_ATT) >> 2) + ((plan & EST_RATES) >> 3)
 
 
 @njit(cache=True)
@@ -70,7 +93,7 @@ def estimate(S: np.ndarray, X: np.ndarray, gyro_bias: np.ndarray, plan: int, noi
     """The autopilot's estimate of position, velocity, attitude and rates into ``out13`` (X's layout).
     ``plan``: the ``EST_*`` parts that take a row of ``noise`` (in that order); the others are the truth
     (the rates with the gyro bias when they draw). Compiled into the kernel's block; the simulator's first
-    estimate runs it as Python (the same arithmetic: numpy's norm is the same BLAS dot)."""
+    estimate runs it as Python (the same arithmetic)."""
     k = 0
     if plan & EST_POS:
         for i in range(3):
@@ -94,12 +117,12 @@ def estimate(S: np.ndarray, X: np.ndarray, gyro_bias: np.ndarray, plan: int, noi
         k += 1
         w, x, y, z = X[6], X[7], X[8], X[9]
         r = out13[6:10]
-        # q ⊗ [1, e] (small body-frame rotation), renormalised (np.dot: the same sum as numpy's norm)
+        # q ⊗ [1, e] (small body-frame rotation), renormalised
         r[0] = w - x * e0 - y * e1 - z * e2
         r[1] = x + w * e0 + y * e2 - z * e1
         r[2] = y + w * e1 - x * e2 + z * e0
         r[3] = z + w * e2 + x * e1 - y * e0
-        nrm = math.sqrt(np.dot(r, r))
+        nrm = math.sqrt(sum_squares4(r))
         for i in range(4):
             r[i] = r[i] / nrm
     else:

@@ -217,14 +217,9 @@ class ContactTracker:
                     gx -= c.force_ned[0]
                     gy -= c.force_ned[1]
                     gz -= c.force_ned[2]
-                if (abs(left) / u < CONTACT_OFF_RATIO * k
-                        and math.sqrt((gx / s0) ** 2 + (gy / s1) ** 2 + (gz / s2) ** 2) < k):
-                    if self._low_since < 0.0:
-                        self._low_since = t_s
-                    if t_s - self._low_since >= self.contact_off_s:
-                        self._pop(top, q_ned_b, aero_force_ned, out)
-                else:
-                    self._low_since = -1.0
+                self._newest_below(abs(left) / u < CONTACT_OFF_RATIO * k
+                                   and math.sqrt((gx / s0) ** 2 + (gy / s1) ** 2 + (gz / s2) ** 2) < k,
+                                   t_s, top, q_ned_b, aero_force_ned, out)
             if not opened:
                 self._off_since = -1.0
             return not opened
@@ -242,17 +237,21 @@ class ContactTracker:
             f, m = top.force_ned, top.torque_b
             top.force_ned = (f[0] + a * d[0], f[1] + a * d[1], f[2] + a * d[2])
             top.torque_b = (m[0] + a * dm[0], m[1] + a * dm[1], m[2] + a * dm[2])
-        if self.size(top.force_ned, top.torque_b[2]) < CONTACT_OFF_RATIO * k:  # what is left of it is below the end bar
-            if self._low_since < 0.0:
-                self._low_since = t_s
-            if t_s - self._low_since >= self.contact_off_s:
-                self._pop(top, q_ned_b, aero_force_ned, out)
-        else:
-            self._low_since = -1.0
+        # what is left of it is below the end bar
+        self._newest_below(self.size(top.force_ned, top.torque_b[2]) < CONTACT_OFF_RATIO * k, t_s, top, q_ned_b,
+                           aero_force_ned, out)
         return not self.open
 
-    def _pop(self, top: OpenContact, q_ned_b: Quat, aero_force_ned: Vec3, out: list[Event]) -> None:
-        """The newest contact ends (dated when its level first fell below the end bar)."""
+    def _newest_below(self, below: bool, t_s: float, top: OpenContact, q_ned_b: Quat, aero_force_ned: Vec3,
+                      out: list[Event]) -> None:
+        """The newest contact's end: ``below`` the end bar for ``contact_off_s`` ends it (dated when it fell)."""
+        if not below:
+            self._low_since = -1.0
+            return
+        if self._low_since < 0.0:
+            self._low_since = t_s
+        if t_s - self._low_since < self.contact_off_s:
+            return
         self.open.pop()
         out.append(ContactEvent(self._low_since, top.force_ned, mat_vec_f(rot_f(q_ned_b), top.torque_b), None,
                                 self._low_since - top.t_start_s, self.settings, EventType.CONTACT_END,

@@ -33,6 +33,16 @@ def pytest_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "pytest", "-p", "sim.pytest_plugin", "-p", "no:cacheprovider", *args]
 
 
+def interactive_pytest_cmd(*args: str) -> list[str]:
+    """:func:`pytest_cmd` with SIGINT at Python's default, as in a terminal where Ctrl-C reaches it: a suite run
+    as a background job of a non-interactive shell (``cmd &``, nohup) has SIGINT ignored, and an ignored
+    signal stays ignored in every child."""
+    return [sys.executable, "-c",
+            "import signal, sys, runpy; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "sys.argv = ['pytest'] + sys.argv[1:]; runpy.run_module('pytest', run_name='__main__')",
+            *pytest_cmd(*args)[3:]]
+
+
 def run_sample(*args: str, timeout_s: float, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     e = dict(os.environ, **(env or {}))
     e.pop("PYTEST_ADDOPTS", None)
@@ -109,7 +119,7 @@ def test_teardown_leaves_no_process_and_no_port(tmp_path: Path) -> None:
     ready = tmp_path / "interrupt-ready"
     e = dict(os.environ, SIM_TEARDOWN_RECORD=str(record2))
     e.pop("PYTEST_ADDOPTS", None)
-    p = subprocess.Popen(pytest_cmd("-q", "teardown/test_interrupted.py"), cwd=SAMPLE, env=e,
+    p = subprocess.Popen(interactive_pytest_cmd("-q", "teardown/test_interrupted.py"), cwd=SAMPLE, env=e,
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 60

@@ -30,6 +30,7 @@ import numpy as np
 from companion.config.vehicle import load_vehicle
 from companion.core.pipeline import PipelineConfig
 from companion.core.supervision.events import CollisionEvent, ContactEvent, EventType
+from companion.core.supervision.supervisor import SupervisorParams
 from companion.evaluate.harness import Harness
 from sim.scenario import Scenario, parse_scenario
 
@@ -118,8 +119,8 @@ class CellRun:
     thrust_learning: bool = True  # the pipeline's in-flight thrust-model learner on (the default)
 
 
-def _config(thrust_learning: bool) -> PipelineConfig:
-    c = PipelineConfig()
+def _config(thrust_learning: bool, supervisor: SupervisorParams | None = None) -> PipelineConfig:
+    c = PipelineConfig() if supervisor is None else PipelineConfig(supervisor=supervisor)
     if thrust_learning:
         return c
     ep = c.estimator_params
@@ -128,11 +129,13 @@ def _config(thrust_learning: bool) -> PipelineConfig:
 
 
 def run_cell(vehicle: str, wind_m_s: float, sigma_m_s: float, duration_s: float, seed: int = 1,
-             pushes: bool = False, thrust_learning: bool = True) -> CellRun:
+             pushes: bool = False, thrust_learning: bool = True, supervisor: SupervisorParams | None = None
+             ) -> CellRun:
+    """One flight of a cell (``supervisor``: the supervisor's parameters, default the pipeline's)."""
     import time
 
     sc, plist = wind_scenario(vehicle, wind_m_s, sigma_m_s, duration_s, seed, pushes)
-    h = Harness(sc, _config(thrust_learning))
+    h = Harness(sc, _config(thrust_learning, supervisor))
     sup = h.pipeline.supervisor
     winds: list[float] = []
     every = max(1, round(0.1 / h.sim.dt_s))

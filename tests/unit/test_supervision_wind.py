@@ -168,6 +168,20 @@ def test_simulated_flight_in_gusty_wind_has_no_contact_and_a_push_in_it_is_one()
     assert pushed.collisions == 0 and pushed.delays_s[0] < 0.6
 
 
+def test_a_push_lost_in_strong_gusts_on_a_heavy_draggy_airframe_is_found_by_its_twist() -> None:
+    # GIVEN the x500-3kg (drag 0.25 N/(m/s), its drag acting 6 cm above the centre of mass), 8 m/s of wind with
+    # 2 m/s gusts: their force wanders by more than 1 N, so a 1 N push on its rear rim is not separable by force
+    # alone (the twist test switched off: its bar raised out of reach)
+    no_twist = SupervisorParams(contact_lever_frac=1e6)
+    blind = run_cell("x500-3kg", 8.0, 2.0, 40.0, seed=5, pushes=True, supervisor=no_twist)
+    assert blind.pushes_total == 2 and blind.pushes_detected == 0
+    # WHEN the supervisor also sizes the yaw torque residual (the default)
+    pushed = run_cell("x500-3kg", 8.0, 2.0, 40.0, seed=5, pushes=True)
+    # THEN both pushes are contacts within 0.5 s, and nothing else is
+    assert pushed.pushes_detected == 2 and pushed.false_contacts == 0 and pushed.collisions == 0
+    assert max(pushed.delays_s) < 0.5
+
+
 @pytest.mark.skipif(os.environ.get("COMPANION_SOAK", "") in ("", "0"), reason="soak: COMPANION_SOAK=1")
 @pytest.mark.parametrize("vehicle", ["paper-quad", "hummingbird", "hexa-x"])
 def test_ten_minutes_in_gusty_wind_without_contact(vehicle: str) -> None:

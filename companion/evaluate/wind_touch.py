@@ -8,7 +8,7 @@ seeded random horizontal direction with Dryden gusts (L = 50 m): a hover at 1.5 
   applied force);
 - *pushes*: the same flight with a 1 N push (0.2 s ramps, held 3 s) on the airframe's rearmost contact
   point every 15 s, along a seeded random horizontal direction; a push is detected when a `contact` starts
-  between its start and 1 s after its end, and every other `contact` is false.
+  while it acts (from its start to the end of its ramp down), and every other `contact` is false.
 
 ``python -m companion.evaluate.wind_touch --minutes 10`` prints the table; ``companion report supervision``
 writes it to docs/SUPERVISION.md (:func:`section`).
@@ -42,7 +42,9 @@ PUSH_N = 1.0
 PUSH_HOLD_S = 3.0
 PUSH_RAMP_S = 0.2
 PUSH_EVERY_S = 15.0
-PUSH_DETECT_AFTER_END_S = 1.0  # a contact that starts this long after a push ended is not that push's
+# a contact is dated when its step first crossed the bar: one dated after the push has gone (its ramp down
+# ended) is its release, not the push (a false contact)
+PUSH_DETECT_AFTER_END_S = PUSH_RAMP_S
 HOVER_ALT_M = 1.5
 LEG_EVERY_S = 12.0
 
@@ -225,10 +227,10 @@ def section_text(runs: list[CellRun], minutes: float, push_minutes: float) -> li
          f"horizontal direction with Dryden gusts (L = {GUST_LENGTH_M:g} m), ICM-42688 IMU at 250 Hz. "
          "Wind only: every `collision` or `contact` is false. With pushes: the same flight with a 1 N push "
          f"(held {PUSH_HOLD_S:g} s, {PUSH_RAMP_S:g} s ramps) every {PUSH_EVERY_S:g} s at the rearmost contact "
-         "point in a random horizontal direction; detected when a `contact` starts during the push or within "
-         f"{PUSH_DETECT_AFTER_END_S:g} s of its end. The wind estimate error is the RMS of the distance between "
-         "the supervisor's wind estimate and the simulator's wind (gusts included) over the second half of the "
-         "flight, outside contacts.", ""]
+         "point in a random horizontal direction; detected when a `contact` is dated while the push acts (from "
+         "its start to the end of its ramp down; a contact dated after that is its release, a false one). The "
+         "wind estimate error is the RMS of the distance between the supervisor's wind estimate and the "
+         "simulator's wind (gusts included) over the second half of the flight, outside contacts.", ""]
     L += markdown(runs)
     L += ["", "Method (`companion/core/supervision/aero.py`, `contacts.py`): the aerodynamic force is the "
           "vehicle file's linear drag on the air-relative velocity, with the wind estimated online from the "

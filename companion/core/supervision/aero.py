@@ -35,8 +35,9 @@ Where the force acts: wind acts on the whole airframe, about its centre of press
 a touch on the hull, a lever arm away from the centre of mass. So the slow torque is tracked the same way
 as the force (``torque_bias_b``: a slowly varying torque — the wind's about the centre of pressure, a
 centre-of-mass offset, a model error — learnt on quiet samples with the same time constant, against the
-estimate of ``lag_s`` before, held under a contact), with its own measured spread (``spread_m_b``); the torque
-residual ``r_m = m_slow - torque_bias`` lets :mod:`companion.core.supervision.contacts` see a push whose
+estimate of ``lag_s`` before, held under a contact), with the measured spread of its yaw axis
+(``spread_m_z``: the axis the contact test uses, see contacts.py); the torque residual
+``r_m = m_slow - torque_bias`` lets :mod:`companion.core.supervision.contacts` see a push whose
 force alone is lost in the gusts' wander.
 
 Nothing here is the simulator's: the wind is estimated from the external force, the attitude and the
@@ -60,7 +61,7 @@ class AeroEstimator:
     __slots__ = ("_alpha_dt", "_alphas", "_bounded", "_d", "_dinv", "_hist", "_k_slow", "_t_first", "_t_start",
                  "_vb_cache",
                  "aero_force_ned", "lag_s", "max_wind_m_s", "spread_tau_s", "torque_bias_b", "torque_residual_b",
-                 "track_tau_s", "v_slow_ned", "var_m_b", "var_ned", "wind_ned")
+                 "track_tau_s", "v_slow_ned", "var_m_z", "var_ned", "wind_ned")
 
     def __init__(self, drag_b: Vec3, *, k_slow_rad_s: float, track_tau_s: float, spread_tau_s: float,
                  max_wind_m_s: float, lag_s: float) -> None:
@@ -93,7 +94,7 @@ class AeroEstimator:
         self.var_ned: Vec3 = _Z3  # per-axis mean square of the quiet residual, N^2
         self.torque_bias_b: Vec3 = _Z3  # the slowly varying torque learnt on quiet samples (N m, body)
         self.torque_residual_b: Vec3 = _Z3  # the slow torque less the reference torque bias, last sample
-        self.var_m_b: Vec3 = _Z3  # per-axis mean square of the quiet torque residual, (N m)^2
+        self.var_m_z = 0.0  # mean square of the quiet torque residual's yaw axis, (N m)^2
         self._t_start = math.nan  # first sample of the current tracking (nan: seed it on the next sample)
         self._t_first = math.nan  # first sample since the reset (the running means count from it)
         self._hist.clear()
@@ -122,15 +123,9 @@ class AeroEstimator:
         return self._hist[0][1] if self._hist else self.wind_ned
 
     @property
-    def reference_torque_bias_b(self) -> Vec3:
-        """The torque bias of ``lag_s`` before: the one the torque residual is taken against (N m, body)."""
-        return self._hist[0][2] if self._hist else self.torque_bias_b
-
-    @property
-    def spread_m_b(self) -> Vec3:
-        """Per-axis RMS of the torque residual on quiet samples, N m."""
-        v = self.var_m_b
-        return (math.sqrt(v[0]), math.sqrt(v[1]), math.sqrt(v[2]))
+    def spread_m_z(self) -> float:
+        """RMS of the torque residual's yaw axis on quiet samples, N m."""
+        return math.sqrt(self.var_m_z)
 
     @property
     def spread_ned(self) -> Vec3:
@@ -198,8 +193,8 @@ class AeroEstimator:
               rot_ned_b: Mat3 | None = None, m_slow_b: Vec3 = _Z3, scale_m: float | None = None) -> None:
         """A sample without a contact or an impact: the wind follows the slow force and the torque bias the
         slow torque ``m_slow_b``; the spreads take the residuals :meth:`residual` computed for it, clipped at
-        ``SPREAD_CLIP`` times ``scale_ned`` (force, per axis) and ``scale_m`` (torque, every axis; None: the
-        torque spread is not updated).
+        ``SPREAD_CLIP`` times ``scale_ned`` (force, per axis) and ``scale_m`` (the yaw torque; None: its spread
+        is not updated).
 
         ``rot_ned_b`` as in :meth:`residual`. The implied wind is unrolled (same operations, same order as
         :meth:`_implied`), reusing the body-axis velocity :meth:`residual` computed with the same rotation."""
@@ -258,13 +253,9 @@ class AeroEstimator:
         self.var_ned = (v[0] + a_s * ((c0 if c0 < e0 else e0) - v[0]), v[1] + a_s * ((c1 if c1 < e1 else e1) - v[1]),
                         v[2] + a_s * ((c2 if c2 < e2 else e2) - v[2]))
         if scale_m is not None:
-            v = self.var_m_b
-            rm = self.torque_residual_b
             c0 = k * scale_m * scale_m
-            e0, e1, e2 = rm[0] ** 2, rm[1] ** 2, rm[2] ** 2
-            self.var_m_b = (v[0] + a_s * ((c0 if c0 < e0 else e0) - v[0]),
-                            v[1] + a_s * ((c0 if c0 < e1 else e1) - v[1]),
-                            v[2] + a_s * ((c0 if c0 < e2 else e2) - v[2]))
+            e2 = self.torque_residual_b[2] ** 2
+            self.var_m_z += a_s * ((c0 if c0 < e2 else e2) - self.var_m_z)
 
     # ------------------------------------------------------------------ the drag model
     def _implied(self, R: Mat3, f_ned: Vec3, v_ned: Vec3) -> Vec3:

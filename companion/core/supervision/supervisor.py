@@ -319,7 +319,7 @@ class Supervisor:
         m_slow = filters.m_slow
         r = aero.residual(t_s, dt_s, f_slow, q_last, vel, rot_ned_b=rot_last, m_slow_b=m_slow)
         was_open = contacts.in_contact
-        if contacts.step(t_s, dt_s, r, aero.torque_residual_b, q_last, aero.spread_ned, aero.spread_m_b[2],
+        if contacts.step(t_s, dt_s, r, aero.torque_residual_b, q_last, aero.spread_ned, aero.spread_m_z,
                          aero.aero_force_ned, out):
             if impacts.impact is None and not was_open:
                 aero.learn(t_s, f_slow, q_last, r, contacts.scale_ned, rot_ned_b=rot_last, m_slow_b=m_slow,
